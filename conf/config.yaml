@@ -1,0 +1,92 @@
+# ptsf_torch default configuration: the paper's two-link experiment (section IV).
+# Compose with e.g. `python -m ptsf_torch.train +experiment=two_link runs=10 seed=1`.
+defaults:
+  - robot: two_link
+  - uncertainty: paper
+  - kernel: rbf
+  - barrier: paper_joint
+  - controller@controllers.nominal: nominal
+  - controller@controllers.ptsc: ptsc
+  - controller@controllers.ptsgpc: ptsgpc
+  - controller@controllers.oracle: oracle
+  - _self_
+
+experiment_name: default
+seed: 0
+runs: 100            # Monte Carlo runs, simulated together as one batch
+device: cpu          # any torch device, e.g. cuda
+dtype: float64       # float64 recommended for GP, bound, chain and QP math
+progress: true       # progress bars
+
+sim:
+  dt: 0.001          # integration step = control period [s]
+  horizon: 3.0       # [s]
+  method: rk4        # rk4 | euler
+
+initial_state:
+  randomize: true    # q(0) ~ U[q_d(0) - spread, q_d(0)], zero velocity; false: x(0) = [q_d(0), 0]
+  spread: 1.0
+
+reference:           # q_d,j(t) = amplitude_j sin(frequency_j t + phase_j) + offset_j
+  _target_: ptsf_torch.reference.SinusoidalReference
+  amplitude: [3.141592653589793, 3.141592653589793]
+  frequency: [1.0, 1.0]
+  phase: [0.7853981633974483, -0.7853981633974483]
+  offset: [1.5707963267948966, 0.0]
+
+nominal:             # u_nom = Kp (q_d - q) + Kd (dq_d - dq)
+  kp: [50.0, 50.0]
+  kd: [25.0, 25.0]
+
+data:
+  num_points: 900    # 30 x 30 grid
+  sampling: grid     # grid | uniform
+  box: null          # GP input domain [[lo, hi], ...]; null: [-2 pi, 2 pi] per joint
+  noise_std: 0.01    # measurement noise std per output
+  input: x1          # x1 (joint positions) | state
+
+gp:
+  optimize: false    # false: the paper's fixed hyperparameters (kernel group)
+  iterations: 100
+  lr: 0.05
+  optimizer: adam    # adam | lbfgs
+  learn_noise: false
+  noise_std: null    # null: the known data noise std
+  variance_mode: exact   # exact | cached
+
+bound:
+  delta: 0.01        # in (0, 1/m)
+  tau: 1.0e-10
+  safety_factor: 2.0 # on the estimated Lipschitz constant of d
+  test_points: 2500  # held-out points per run for RMSE and coverage
+
+safety:
+  windows: [[0.0, 1.0], [1.0, 3.0]]   # [t0, T_pre] per prescribed-time window
+  alpha: 400.0
+  kappa: 0.5         # phi is frozen once c*phi >= kappa/dt (sampled-loop stability)
+  gains:
+    c_last: 1.0      # c_n > 0
+    floor: 1.0       # c_i >= floor (i < n), chosen per window from the state (Theorem 1)
+    margin: 0.1
+    ceiling: 1000.0
+    fixed: null      # or a list of constant c_1..c_{n-1}
+
+qp:
+  solver: MOREAU     # MOREAU (fast) | DIFFCP (reference)
+  u_min: null
+  u_max: null
+  slack_weight: 1.0e6
+  polish: true
+
+metrics:
+  tol: 1.0e-3
+
+output:
+  save_arrays: true
+  figures: true
+  formats: [png, pdf]
+  plot_runs: 100
+
+hydra:
+  job:
+    chdir: false

@@ -1,0 +1,4 @@
+_target_: ptsf_torch.controllers.ControllerSpec
+name: nominal
+filter: false
+model: none

@@ -1,0 +1,5 @@
+# Filter with GP mean and uniform error bound (the paper's controller).
+_target_: ptsf_torch.controllers.ControllerSpec
+name: ptsgpc
+filter: true
+model: gp

@@ -1,0 +1,36 @@
+"""ptsf_torch: learning-based prescribed-time safety (GP + control barrier functions) in PyTorch.
+
+Implements Huang et al., "Learning-based Prescribed-Time Safety for Control of Unknown Systems with
+Control Barrier Functions" (PTSGPC) and its no-learning baseline PTSC (Abel et al.).
+"""
+
+from .controllers import (
+    ControllerSpec,
+    GPModel,
+    NominalController,
+    OracleModel,
+    SafetyFilterController,
+    ZeroModel,
+)
+from .exceptions import ConfigError, PTSFError, ShapeError, SimulationError, ValueRangeError
+from .systems import ControlAffineSystem, IntegratorChain, Plant
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ControllerSpec",
+    "GPModel",
+    "NominalController",
+    "OracleModel",
+    "SafetyFilterController",
+    "ZeroModel",
+    "ConfigError",
+    "PTSFError",
+    "ShapeError",
+    "SimulationError",
+    "ValueRangeError",
+    "ControlAffineSystem",
+    "IntegratorChain",
+    "Plant",
+    "__version__",
+]

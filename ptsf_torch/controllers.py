@@ -1,0 +1,170 @@
+"""Controllers: the nominal controller and the prescribed-time safety filter with a model of d.
+
+- ``nominal``: u = u_nom (no filter).
+- ``ptsc``: the filter with no learning (mu = 0, eta = 0): the baseline of Abel et al. 2024.
+- ``ptsgpc``: the filter with the GP mean and the uniform error bound (Theorem 1).
+- ``oracle``: the filter with the exact d and no bound (an ablation: perfect model knowledge).
+
+Every controller follows ``simulate.Controller``: ``u, info = controller(t, x)`` with ``x (R, m*n)``,
+``u (R, m)``; ``info`` holds per-run diagnostics ``(R, ...)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from .exceptions import ConfigError, expected
+from .learning.bound import ErrorBound
+from .learning.data import InputMap
+from .learning.gp import MultiOutputGP
+from .safety.chain import BarrierChain
+from .safety.filter import SafetyQP
+from .systems import ControlAffineSystem
+
+__all__ = [
+    "ControllerSpec",
+    "DisturbanceModel",
+    "ZeroModel",
+    "GPModel",
+    "OracleModel",
+    "NominalController",
+    "SafetyFilterController",
+]
+
+MODELS = ("none", "gp", "oracle")
+
+
+@dataclass
+class ControllerSpec:
+    """What a ``controller/`` config selects: a name, whether the safety filter is on and which
+    model of d it uses (``none`` | ``gp`` | ``oracle``)."""
+
+    name: str
+    filter: bool = True
+    model: str = "none"
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ConfigError(
+                expected(f"controller.{self.name}.model", f"one of {list(MODELS)}", self.model)
+            )
+        if not self.filter and self.model != "none":
+            raise ConfigError(
+                expected(f"controller.{self.name}.model", "'none' without a filter", self.model)
+            )
+
+
+class DisturbanceModel:
+    """mu(x), eta(x) ``(R, m)`` each for ``x (R, m*n)`` (mean and error bound of d)."""
+
+    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        raise NotImplementedError
+
+
+class ZeroModel(DisturbanceModel):
+    def __call__(self, x):
+        return None, None
+
+
+class OracleModel(DisturbanceModel):
+    def __init__(self, d_true: Callable[[torch.Tensor], torch.Tensor]) -> None:
+        self.d_true = d_true
+
+    def __call__(self, x):
+        return self.d_true(x), None
+
+
+class GPModel(DisturbanceModel):
+    """GP mean and the Lemma 1 bound eta = sqrt(beta) sigma + gamma."""
+
+    def __init__(
+        self, gp: MultiOutputGP, bound: ErrorBound, input_map: InputMap, use_bound: bool = True
+    ) -> None:
+        self.gp, self.bound, self.input_map, self.use_bound = gp, bound, input_map, use_bound
+
+    def __call__(self, x):
+        mean, var = self.gp.posterior(self.input_map(x), return_var=self.use_bound)
+        if not self.use_bound:
+            return mean, None
+        return mean, self.bound.eta(var.sqrt())
+
+
+class NominalController:
+    def __init__(self, nominal: Callable[[float, torch.Tensor], torch.Tensor]) -> None:
+        self.nominal = nominal
+
+    def reset(self, t0: float, x0: torch.Tensor) -> None:
+        pass
+
+    def __call__(self, t, x):
+        u = self.nominal(t, x)
+        return u, {"u_nom": u}
+
+
+class SafetyFilterController:
+    """u = QP filter of u_nom subject to the chain constraint of the active window (eq. 13-14).
+
+    Diagnostics per step: ``u_nom (R, m)``, ``h (R, d_h)`` (h_1 values), ``slack (R, d_h)``,
+    ``infeasible (R,)``, ``cap_active (R, d_h)``, ``eta (R, m)`` (zeros without a bound),
+    ``gain_violated (R, d_h)`` (Theorem 1 condition not met by a capped/fixed gain).
+    """
+
+    def __init__(
+        self,
+        system: ControlAffineSystem,
+        nominal: Callable[[float, torch.Tensor], torch.Tensor],
+        chain: BarrierChain,
+        qp: SafetyQP,
+        model: DisturbanceModel,
+    ) -> None:
+        if qp.k != chain.barrier.dim or qp.m != system.block_dim:
+            raise ConfigError(
+                expected(
+                    "qp", f"{chain.barrier.dim} rows and {system.block_dim} inputs", (qp.k, qp.m)
+                )
+            )
+        self.system, self.nominal, self.chain, self.qp, self.model = (
+            system,
+            nominal,
+            chain,
+            qp,
+            model,
+        )
+
+    def reset(self, t0: float, x0: torch.Tensor) -> None:
+        self.chain.window = -1
+
+    def __call__(self, t, x):
+        u_nom = self.nominal(t, x)
+        R, m, dh = x.shape[0], self.system.block_dim, self.chain.barrier.dim
+        k = self.chain.schedule.index(t)
+        h1 = self.chain.barrier(x[..., :m])
+        if k < 0:  # before the first window: no constraint
+            zeros = torch.zeros(R, dh, dtype=x.dtype, device=x.device)
+            return u_nom, {
+                "u_nom": u_nom,
+                "h": h1,
+                "slack": zeros,
+                "infeasible": torch.zeros(R, dtype=torch.bool, device=x.device),
+                "cap_active": zeros.bool(),
+                "eta": torch.zeros_like(u_nom),
+                "gain_violated": zeros.bool(),
+            }
+        if k != self.chain.window:
+            self.chain.start_window(k, t, x)
+        f, g = self.system.f_and_g(x)
+        mu, eta = self.model(x)
+        A, b, h1 = self.chain.constraint(t, x, f, g, mu, eta)
+        res = self.qp(A, b, u_nom)
+        return res.u, {
+            "u_nom": u_nom,
+            "h": h1,
+            "slack": res.slack,
+            "infeasible": res.infeasible,
+            "cap_active": self.chain.cap_active(t),
+            "eta": torch.zeros_like(u_nom) if eta is None else eta,
+            "gain_violated": self.chain.gain_violated,
+        }

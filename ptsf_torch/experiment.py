@@ -1,0 +1,321 @@
+"""The Monte Carlo experiment as plain Python (Hydra only builds the objects, see train.py).
+
+data per run -> batched GP fit -> error bound -> every controller on the same runs ->
+metrics.json, rollouts.npz, figures, console table
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .controllers import (
+    ControllerSpec,
+    GPModel,
+    NominalController,
+    OracleModel,
+    SafetyFilterController,
+    ZeroModel,
+)
+from .io import atomic_savez, atomic_write_json
+from .learning.bound import ErrorBound
+from .learning.data import InputMap, TrainingData
+from .learning.gp import MultiOutputGP
+from .metrics import rollout_summary
+from .safety.barriers import Barrier
+from .safety.blowup import WindowSchedule
+from .safety.chain import BarrierChain
+from .safety.filter import SafetyQP
+from .safety.gains import GainPolicy
+from .simulate import Rollout, rollout
+from .systems import ControlAffineSystem, Plant
+
+__all__ = ["MonteCarloSetup", "gp_quality", "run_controllers", "write_results", "summary_table"]
+
+log = logging.getLogger("ptsf_torch")
+
+
+@dataclass
+class MonteCarloSetup:
+    """Everything one Monte Carlo study needs, as library objects."""
+
+    system: ControlAffineSystem
+    d_true: Callable[
+        [torch.Tensor], torch.Tensor
+    ]  # per-run unknown dynamics, (R, ..., mn) -> (R, ..., m)
+    reference: object
+    nominal: Callable[[float, torch.Tensor], torch.Tensor]
+    barrier: Barrier
+    schedule: WindowSchedule
+    gains: GainPolicy
+    qp_kwargs: dict
+    x0: torch.Tensor
+    dt: float
+    horizon: float
+    method: str = "rk4"
+    kappa: float = 0.5
+    gp: MultiOutputGP | None = None
+    bound: ErrorBound | None = None
+    input_map: InputMap | None = None
+    tol: float = 1e-3
+    progress: bool = True
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def controller(self, spec: ControllerSpec):
+        if not spec.filter:
+            return NominalController(self.nominal)
+        if spec.model == "gp":
+            if self.gp is None:
+                raise ValueError("controller model 'gp' needs a trained GP")
+            model = GPModel(self.gp, self.bound, self.input_map)
+        elif spec.model == "oracle":
+            model = OracleModel(self.d_true)
+        else:
+            model = ZeroModel()
+        chain = BarrierChain(
+            self.barrier,
+            self.system.order,
+            self.system.block_dim,
+            self.schedule,
+            self.gains,
+            self.dt,
+            self.kappa,
+        )
+        qp = SafetyQP(
+            self.system.block_dim,
+            self.barrier.dim,
+            dtype=self.x0.dtype,
+            device=self.x0.device,
+            **self.qp_kwargs,
+        )
+        return SafetyFilterController(self.system, self.nominal, chain, qp, model)
+
+
+def run_controllers(setup: MonteCarloSetup, specs: dict[str, ControllerSpec]) -> dict[str, Rollout]:
+    """Simulate every controller on the same runs (same x0, same per-run d)."""
+    plant = Plant(setup.system, setup.d_true)
+    out = {}
+    for name, spec in specs.items():
+        ctrl = setup.controller(spec)
+        start = time.perf_counter()
+        out[name] = rollout(
+            plant,
+            ctrl,
+            setup.x0,
+            setup.horizon,
+            setup.dt,
+            setup.method,
+            progress=setup.progress,
+            desc=name,
+        )
+        setup.timings[f"rollout_{name}"] = time.perf_counter() - start
+        log.info(
+            "%s: %d runs x %d steps in %.1f s",
+            name,
+            setup.x0.shape[0],
+            out[name].u.shape[1],
+            setup.timings[f"rollout_{name}"],
+        )
+    return out
+
+
+def gp_quality(
+    gp: MultiOutputGP,
+    bound: ErrorBound,
+    d_true: Callable,
+    input_map: InputMap,
+    test_points: int,
+    generator: torch.Generator,
+) -> dict[str, object]:
+    """Held-out RMSE per output and bound coverage on uniform test points of the input box that
+    are not training points; coverage = fraction of (run, point) with |d_j - mu_j| <= eta_j for
+    all j, to be compared with 1 - m delta (Theorem 1)."""
+    data: TrainingData = gp.data
+    box = data.box
+    u = torch.rand(gp.runs, test_points, box.shape[0], generator=generator, dtype=box.dtype).to(
+        box.device
+    )
+    x = box[:, 0] + u * (box[:, 1] - box[:, 0])
+    if input_map.kind == "x1":
+        states = torch.cat(
+            [
+                x,
+                torch.zeros(
+                    *x.shape[:-1],
+                    input_map.state_dim - input_map.block_dim,
+                    dtype=x.dtype,
+                    device=x.device,
+                ),
+            ],
+            -1,
+        )
+    else:
+        states = x
+    with torch.no_grad():
+        mean, var = gp.posterior(x)
+        eta = bound.eta(var.sqrt())
+        err = (d_true(states) - mean).abs()
+    covered = (err <= eta).all(-1)
+    m = gp.num_outputs
+    return {
+        "test_points_per_run": test_points,
+        "test_rmse": err.pow(2).mean((0, 1)).sqrt().tolist(),
+        "bound_coverage": float(covered.double().mean()),
+        "bound_coverage_per_output": (err <= eta).double().mean((0, 1)).tolist(),
+        "required_coverage": 1 - m * bound.delta,
+        "bound_coverage_ok": bool(float(covered.double().mean()) >= 1 - m * bound.delta),
+        "mean_eta": eta.mean((0, 1)).tolist(),
+        "max_abs_error": err.amax((0, 1)).tolist(),
+        "bound": bound.report(),
+        "hyperparameters_mean": {
+            k: np.asarray(v).reshape(gp.runs, m, -1).mean((0, 2)).tolist()
+            for k, v in gp.hyperparameters().items()
+        },
+    }
+
+
+def _trajectory_gp(setup: MonteCarloSetup, ro: Rollout) -> dict[str, torch.Tensor]:
+    """|d - mu| and eta along a rollout ``(R, T, m)``."""
+    x = ro.x[:, :-1]
+    with torch.no_grad():
+        mean, var = setup.gp.posterior(setup.input_map(x))
+        eta = setup.bound.eta(var.sqrt())
+        err = (setup.d_true(x) - mean).abs()
+    return {"err": err, "eta": eta}
+
+
+def write_results(
+    setup: MonteCarloSetup,
+    rollouts: dict[str, Rollout],
+    out_dir: Path,
+    meta: dict,
+    gp_report: dict | None,
+    save_arrays: bool = True,
+    figures: bool = True,
+    formats=("png", "pdf"),
+    plot_runs: int = 100,
+) -> dict:
+    out_dir = Path(out_dir)
+    m = setup.system.block_dim
+    t = next(iter(rollouts.values())).t
+    q_ref = setup.reference.derivative(t).to(setup.x0)
+    metrics: dict[str, object] = {**meta, "tol": setup.tol, "controllers": {}}
+    arrays: dict[str, np.ndarray] = {"t": t.cpu().numpy(), "q_ref": q_ref.cpu().numpy()}
+    hs = {}
+    traj_gp = None
+    for name, ro in rollouts.items():
+        with torch.no_grad():
+            h = setup.barrier(ro.x[..., :m])
+        hs[name] = h
+        metrics["controllers"][name] = rollout_summary(ro, h, q_ref, m, setup.schedule, setup.tol)
+        if save_arrays:
+            arrays.update(ro.to_numpy(prefix=f"{name}/"))
+            arrays[f"{name}/h_all"] = h.cpu().numpy()
+        if name == "ptsgpc" and setup.gp is not None:
+            traj_gp = _trajectory_gp(setup, ro)
+    if gp_report is not None:
+        metrics["gp"] = gp_report
+        if traj_gp is not None:
+            covered = (traj_gp["err"] <= traj_gp["eta"]).all(-1)
+            metrics["gp"]["trajectory_bound_coverage"] = float(covered.double().mean())
+            if save_arrays:
+                arrays["ptsgpc/gp_abs_error"] = traj_gp["err"].cpu().numpy()
+                arrays["ptsgpc/gp_eta"] = traj_gp["eta"].cpu().numpy()
+    metrics["timings_s"] = dict(setup.timings)
+    metrics["barrier_names"] = setup.barrier.names
+    metrics["windows"] = setup.schedule.windows
+    if save_arrays:
+        atomic_savez(out_dir / "rollouts.npz", **arrays)
+    if figures:
+        start = time.perf_counter()
+        metrics["figures"] = _figures(
+            setup, rollouts, hs, traj_gp, q_ref, out_dir, formats, plot_runs
+        )
+        setup.timings["plotting"] = time.perf_counter() - start
+        metrics["timings_s"] = dict(setup.timings)
+    atomic_write_json(out_dir / "metrics.json", metrics)
+    return metrics
+
+
+def _figures(setup, rollouts, hs, traj_gp, q_ref, out_dir, formats, plot_runs) -> list[str]:
+    from . import plots
+
+    m = setup.system.block_dim
+    t = next(iter(rollouts.values())).t.cpu().numpy()
+    shown = [n for n in ("ptsc", "ptsgpc") if n in rollouts] or list(rollouts)
+    paths = []
+    if m == 2:
+        fig = plots.joint_space_figure(
+            q_ref.cpu().numpy(),
+            {n: rollouts[n].x[:plot_runs, :, :m].cpu().numpy() for n in shown},
+            plot_runs,
+        )
+        paths += plots.save_figure(fig, out_dir, "joint_space", formats)
+    fig = plots.barrier_figure(
+        t,
+        {n: hs[n][:plot_runs].cpu().numpy() for n in shown},
+        setup.barrier.names,
+        setup.schedule.windows,
+    )
+    paths += plots.save_figure(fig, out_dir, "barriers", formats)
+    if traj_gp is not None:
+        fig = plots.gp_error_figure(
+            t[:-1],
+            traj_gp["err"][:plot_runs].cpu().numpy(),
+            traj_gp["eta"][:plot_runs].cpu().numpy(),
+        )
+        paths += plots.save_figure(fig, out_dir, "gp_error_bound", formats)
+    name = "ptsgpc" if "ptsgpc" in rollouts else shown[-1]
+    fig = plots.control_figure(
+        t[:-1], rollouts[name].u[:plot_runs].cpu().numpy(), f"{name.upper()} control inputs"
+    )
+    paths += plots.save_figure(fig, out_dir, "control_inputs", formats)
+    return [Path(p).name for p in paths]
+
+
+def summary_table(metrics: dict) -> str:
+    """Console table: controller x window PTSf rates plus headline figures."""
+    ctrls = metrics["controllers"]
+    windows = metrics["windows"]
+    head = (
+        ["controller"]
+        + [f"PTSf w{k + 1} [{a:g},{a + b:g})" for k, (a, b) in enumerate(windows)]
+        + ["min h (after w1)", "RMSE", "infeas. steps", "max|u|"]
+    )
+    rows = []
+    for name, c in ctrls.items():
+        rates = ["n/a" if r is None else f"{r:.2f}" for r in c["ptsf_rate"]]
+        rows.append(
+            [name]
+            + rates
+            + [
+                f"{min(c['min_h']):.3g}",
+                f"{c['tracking_rmse']:.3f}",
+                str(c["qp_infeasible_steps"]),
+                f"{c['max_abs_u']:.1f}",
+            ]
+        )
+    widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
+    fmt = lambda r: "  ".join(s.rjust(w) for s, w in zip(r, widths))  # noqa: E731
+    lines = [fmt(head), "  ".join("-" * w for w in widths)] + [fmt(r) for r in rows]
+    if "gp" in metrics:
+        g = metrics["gp"]
+        lines.append(
+            f"GP: test RMSE {', '.join(f'{v:.3g}' for v in g['test_rmse'])}; bound coverage "
+            f"{g['bound_coverage']:.4f} (required >= {g['required_coverage']:.2f})"
+        )
+    return "\n".join(lines)
+
+
+def seeded(seed: int, stream: int) -> torch.Generator:
+    """Independent generator per purpose (offsets, x0, data noise, ...) derived from the seed."""
+    return torch.Generator().manual_seed(int(seed) * 1_000_003 + stream)
+
+
+__all__ += ["seeded"]

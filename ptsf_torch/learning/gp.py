@@ -1,0 +1,386 @@
+"""Batched exact GPs for the unknown dynamics: one GP per output component d_j and per Monte
+Carlo run, as a single GPyTorch model with ``batch_shape = (R, m)`` (zero prior mean).
+
+Posterior (paper eqs. 3-4), per run and output j, with K_j the Gram matrix of the N training
+inputs X, sigma_n^2 the noise variance and y_j the targets:
+
+    mu_j(x)      = k_j(x)^T (K_j + sigma_n^2 I)^-1 y_j                          (3)
+    sigma_j^2(x) = k_j(x, x) - k_j(x)^T (K_j + sigma_n^2 I)^-1 k_j(x)            (4)
+
+GPyTorch does the modelling and the marginal-likelihood fit; the control loop evaluates (3)-(4)
+with an explicit Cholesky factorisation (never GPyTorch's CG/Lanczos path, see settings) cached
+per hyperparameter state:
+
+- ``variance_mode="exact"``: v = L^-1 k(x) by a triangular solve per call;
+- ``variance_mode="cached"``: the dense inverse factor W = L^-1 is precomputed once and v = W k(x)
+  is one matrix product (same math, faster for many queries; agreement tested);
+- runs/outputs whose inputs and hyperparameters coincide share one factorisation (the paper's
+  fixed hyperparameters on a shared grid need one 900 x 900 Cholesky for all runs).
+
+The cache is keyed by the version counters of the hyperparameters and by whether autograd is on,
+so it never goes stale after an optimiser step and carries gradients when fine-tuning.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import gpytorch
+import torch
+from tqdm.auto import tqdm
+
+from .._validation import check_finite
+from ..exceptions import ConfigError, ShapeError, ValueRangeError, expected
+from ..settings import GP_JITTER, GP_MAX_CHOLESKY_SIZE, GP_NOISE_LOWER_BOUND
+from .data import TrainingData
+from .kernels import KERNELS, kernel_matrix, make_gpytorch_kernel
+
+__all__ = ["MultiOutputGP"]
+
+_FORMAT = "ptsf_torch.gp/1"
+
+
+class _BatchExactGP(gpytorch.models.ExactGP):
+    def __init__(self, train_x, train_y, likelihood, kernel, batch_shape):
+        super().__init__(train_x, train_y, likelihood)
+        self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch_shape)
+        self.covar_module = kernel
+
+    def forward(self, x):
+        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+def _positive(name: str, value, allow_none: bool = False):
+    if value is None and allow_none:
+        return None
+    t = torch.as_tensor(value, dtype=torch.float64)
+    if not torch.isfinite(t).all() or not (t > 0).all():
+        raise ValueRangeError(expected(name, "positive number(s)", value))
+    return t
+
+
+class MultiOutputGP(torch.nn.Module):
+    """m independent exact GPs for each of R runs, trained and evaluated as one batched model.
+
+    Args:
+        data: training set (inputs ``(1 or R, N, d_in)``, targets ``(R, N, m)``).
+        kernel: one of ``rbf``, ``matern32``, ``matern52``, ``rq``.
+        lengthscale: initial/fixed lengthscale, a scalar or ``d_in`` values (ARD).
+        signal_std: sigma_f (outputscale = sigma_f^2).
+        noise_std: GP noise std; ``None`` uses the data's known noise std per output.
+        ard: one lengthscale per input dimension.
+        learn_noise: optimise the noise in :meth:`fit` (else fixed).
+        rq_alpha: shape parameter of the rq kernel.
+        variance_mode: ``"exact"`` or ``"cached"`` (see module docstring).
+    """
+
+    def __init__(
+        self,
+        data: TrainingData,
+        kernel: str = "rbf",
+        lengthscale: float | Sequence[float] = 0.4,
+        signal_std: float = 1.0,
+        noise_std: float | Sequence[float] | None = None,
+        ard: bool = False,
+        learn_noise: bool = False,
+        rq_alpha: float = 1.0,
+        variance_mode: str = "exact",
+    ) -> None:
+        super().__init__()
+        if kernel not in KERNELS:
+            raise ConfigError(expected("kernel.name", f"one of {list(KERNELS)}", kernel))
+        if variance_mode not in ("exact", "cached"):
+            raise ConfigError(expected("gp.variance_mode", "'exact' or 'cached'", variance_mode))
+        ls = _positive("kernel.lengthscale", lengthscale)
+        _positive("kernel.signal_std", signal_std)
+        _positive("gp.noise_std", noise_std, allow_none=True)
+        _positive("kernel.rq_alpha", rq_alpha)
+        self.data = data
+        self.kernel_name = kernel
+        self.ard = bool(ard)
+        self.learn_noise = bool(learn_noise)
+        self.variance_mode = variance_mode
+        R, N, m = data.targets.shape
+        d = data.inputs.shape[-1]
+        self.runs, self.num_outputs, self.input_dim = R, m, d
+        if ls.numel() not in (1, d) or (ls.numel() == d and d > 1 and not ard):
+            raise ShapeError(
+                expected("kernel.lengthscale", f"a scalar or {d} values with ard=true", lengthscale)
+            )
+        dtype, device = data.targets.dtype, data.targets.device
+        batch = torch.Size([R, m])
+        train_x = data.inputs.unsqueeze(1).expand(R, m, N, d)
+        train_y = data.targets.permute(0, 2, 1).contiguous()
+        likelihood = gpytorch.likelihoods.GaussianLikelihood(
+            batch_shape=batch,
+            noise_constraint=gpytorch.constraints.GreaterThan(GP_NOISE_LOWER_BOUND),
+        )
+        covar = make_gpytorch_kernel(kernel, batch, d if ard else None)
+        self.model = _BatchExactGP(train_x, train_y, likelihood, covar, batch).to(
+            dtype=dtype, device=device
+        )
+        self.likelihood = self.model.likelihood
+        with torch.no_grad():
+            base = self.model.covar_module.base_kernel
+            base.lengthscale = ls.to(dtype=dtype, device=device).expand(*base.lengthscale.shape)
+            self.model.covar_module.outputscale = torch.full(
+                batch, float(signal_std) ** 2, dtype=dtype, device=device
+            )
+            noise = (
+                data.noise_std
+                if noise_std is None
+                else torch.as_tensor(noise_std, dtype=dtype, device=device)
+            )
+            noise_var = (noise.to(dtype=dtype, device=device) ** 2).clamp_min(
+                GP_NOISE_LOWER_BOUND * 1.001
+            )
+            self.likelihood.noise = noise_var.expand(m).expand(R, m).unsqueeze(-1).clone()
+            if kernel == "rq":
+                base.alpha = torch.full_like(base.alpha, float(rq_alpha))
+        self.likelihood.raw_noise.requires_grad_(self.learn_noise)
+        self._cache = None
+        self._cache_key = None
+
+    # ----------------------------------------------------------------------------- parameters
+    @property
+    def lengthscale(self) -> torch.Tensor:
+        """``(R, m, 1, d or 1)``."""
+        return self.model.covar_module.base_kernel.lengthscale
+
+    @property
+    def outputscale(self) -> torch.Tensor:
+        """sigma_f^2 ``(R, m)``."""
+        return self.model.covar_module.outputscale
+
+    @property
+    def noise(self) -> torch.Tensor:
+        """Noise variance ``(R, m)``."""
+        return self.likelihood.noise.squeeze(-1)
+
+    @property
+    def rq_alpha(self) -> torch.Tensor | None:
+        return (
+            self.model.covar_module.base_kernel.alpha.squeeze(-1).squeeze(-1)
+            if self.kernel_name == "rq"
+            else None
+        )
+
+    def hyperparameters(self) -> dict[str, list]:
+        out = {
+            "lengthscale": self.lengthscale.detach().squeeze(-2).cpu().tolist(),
+            "signal_std": self.outputscale.detach().sqrt().cpu().tolist(),
+            "noise_std": self.noise.detach().sqrt().cpu().tolist(),
+        }
+        if self.rq_alpha is not None:
+            out["rq_alpha"] = self.rq_alpha.detach().cpu().tolist()
+        return out
+
+    # ------------------------------------------------------------------------------------ fit
+    def fit(
+        self,
+        iterations: int = 100,
+        lr: float = 0.05,
+        optimizer: str = "adam",
+        progress: bool = True,
+    ) -> list[float]:
+        """Maximise the exact marginal likelihood of every (run, output) GP jointly (the loss is
+        the sum over the batch, so each GP's gradient is its own). Returns the loss per step
+        (negative log marginal likelihood per data point, summed over the batch)."""
+        if not (isinstance(iterations, int) and iterations >= 0):
+            raise ValueRangeError(expected("gp.iterations", "an integer >= 0", iterations))
+        _positive("gp.lr", lr)
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        if optimizer == "adam":
+            opt = torch.optim.Adam(params, lr=lr)
+        elif optimizer == "lbfgs":
+            opt = torch.optim.LBFGS(params, lr=lr, max_iter=20, line_search_fn="strong_wolfe")
+        else:
+            raise ConfigError(expected("gp.optimizer", "'adam' or 'lbfgs'", optimizer))
+        mll = gpytorch.mlls.ExactMarginalLogLikelihood(self.likelihood, self.model)
+        self.model.train()
+        losses: list[float] = []
+        bar = tqdm(
+            range(iterations), desc="GP marginal likelihood", disable=not progress, leave=False
+        )
+        with gpytorch.settings.max_cholesky_size(GP_MAX_CHOLESKY_SIZE):
+            for _ in bar:
+
+                def closure():
+                    opt.zero_grad()
+                    out = self.model(*self.model.train_inputs)
+                    loss = -mll(out, self.model.train_targets).sum()
+                    loss.backward()
+                    return loss
+
+                loss = opt.step(closure)
+                losses.append(float(loss))
+                bar.set_postfix(loss=f"{losses[-1]:.4g}")
+        self.model.eval()
+        self._cache = None
+        return losses
+
+    # ------------------------------------------------------------------------------ posterior
+    def _hyper_key(self):
+        versions = tuple(p._version for p in self.model.parameters())
+        return versions, torch.is_grad_enabled()
+
+    def _shared(self) -> bool:
+        """One factorisation serves all runs and outputs (shared inputs, equal hyperparameters)."""
+        if not self.data.shared_inputs:
+            return False
+        tensors = [self.lengthscale, self.outputscale, self.noise]
+        if self.rq_alpha is not None:
+            tensors.append(self.rq_alpha)
+        return all(bool((t == t.reshape(-1)[0]).all()) for t in tensors)
+
+    def _hyper_tensors(self, shared: bool):
+        ls, os_, noise, alpha = self.lengthscale, self.outputscale, self.noise, self.rq_alpha
+        if shared:
+            ls, os_, noise = ls[:1, :1], os_[:1, :1], noise[:1, :1]
+            alpha = None if alpha is None else alpha[:1, :1]
+        return ls, os_, noise, alpha
+
+    def posterior_cache(self) -> dict[str, torch.Tensor]:
+        """Cholesky factor, alpha = (K + sigma_n^2 I)^-1 y and (cached mode) W = L^-1."""
+        key = self._hyper_key()
+        if self._cache is not None and self._cache_key == key:
+            return self._cache
+        shared = self._shared()
+        ls, os_, noise, alpha = self._hyper_tensors(shared)
+        X = self.data.inputs.unsqueeze(1)  # (Ri, 1, N, d)
+        K = kernel_matrix(self.kernel_name, X, X, ls, os_, alpha)  # (Rk, mk, N, N)
+        N = K.shape[-1]
+        eye = torch.eye(N, dtype=K.dtype, device=K.device)
+        K = K + (noise.unsqueeze(-1).unsqueeze(-1) + GP_JITTER) * eye
+        L = torch.linalg.cholesky(K)
+        y = self.data.targets.permute(0, 2, 1).unsqueeze(-1)  # (R, m, N, 1)
+        coef = torch.cholesky_solve(y, L).squeeze(-1)  # (R, m, N)
+        cache = {
+            "L": L,
+            "alpha": coef,
+            "ls": ls,
+            "outputscale": os_,
+            "rq_alpha": alpha,
+            "X": X,
+            "shared": shared,
+        }
+        if self.variance_mode == "cached":
+            cache["W"] = torch.linalg.solve_triangular(L, eye.expand_as(L), upper=False)
+        self._cache, self._cache_key = cache, key
+        return cache
+
+    def invalidate(self) -> None:
+        """Drop the posterior cache (it is also rebuilt automatically on hyperparameter change)."""
+        self._cache = None
+
+    def posterior(
+        self, x: torch.Tensor, return_var: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Mean and variance of eqs. (3)-(4) at ``x (R, ..., d_in)`` -> ``(R, ..., m)`` each.
+
+        ``x``'s leading dimension is the run (each run has its own GP); it may be 1 to broadcast.
+        Differentiable w.r.t. ``x`` and the hyperparameters.
+        """
+        if x.ndim < 2 or x.shape[-1] != self.input_dim or x.shape[0] not in (1, self.runs):
+            raise ShapeError(
+                expected(
+                    "x", f"a tensor of shape ({self.runs}, ..., {self.input_dim})", tuple(x.shape)
+                )
+            )
+        c = self.posterior_cache()
+        R = self.runs
+        x = x.expand(R, *x.shape[1:])
+        inner = x.shape[1:-1]
+        xq = x.reshape(R, 1, -1, self.input_dim)  # (R, 1, Q, d)
+        ks = kernel_matrix(
+            self.kernel_name, xq, c["X"], c["ls"], c["outputscale"], c["rq_alpha"]
+        )  # (R, mk, Q, N)
+        ks_full = ks.expand(R, self.num_outputs, *ks.shape[2:])
+        mean = torch.einsum("rjqn,rjn->rqj", ks_full, c["alpha"]).reshape(
+            R, *inner, self.num_outputs
+        )
+        if not return_var:
+            return mean, None
+        prior = c["outputscale"].unsqueeze(-1)  # (Rk, mk, 1): stationary kernels have k(x, x) = s^2
+        # Factor batch (Rk, mk) is (1, mk) for shared inputs: fold the runs and queries into the
+        # columns of one matrix product / triangular solve instead of R small ones.
+        Rk, mk, Q, N = c["L"].shape[0], ks.shape[1], ks.shape[2], ks.shape[3]
+        if Rk == 1:
+            cols = ks.permute(1, 3, 0, 2).reshape(mk, N, R * Q)  # (mk, N, R*Q)
+            if "W" in c:
+                v = c["W"][0] @ cols
+            else:
+                v = torch.linalg.solve_triangular(c["L"][0], cols, upper=False)
+            v = v.reshape(mk, N, R, Q).permute(2, 0, 3, 1)  # (R, mk, Q, N)
+        elif "W" in c:
+            v = ks @ c["W"].transpose(-1, -2)
+        else:
+            v = torch.linalg.solve_triangular(c["L"], ks.transpose(-1, -2), upper=False).transpose(
+                -1, -2
+            )
+        var = (prior - v.pow(2).sum(-1)).clamp_min(0.0)  # (R, mk, Q)
+        var = var.transpose(1, 2).expand(R, var.shape[2], self.num_outputs)
+        var = var.reshape(R, *inner, self.num_outputs)
+        return mean, var
+
+    def gpytorch_posterior(
+        self, x: torch.Tensor, fast_pred_var: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reference path through GPyTorch's own prediction (under exact Cholesky settings);
+        ``fast_pred_var`` switches on LOVE. ``x (R, Q, d_in)`` -> ``(R, Q, m)`` each."""
+        self.model.eval()
+        xq = x.unsqueeze(1).expand(x.shape[0], self.num_outputs, *x.shape[1:])
+        with (
+            gpytorch.settings.max_cholesky_size(GP_MAX_CHOLESKY_SIZE),
+            gpytorch.settings.fast_pred_var(fast_pred_var),
+        ):
+            out = self.model(xq)
+            mean, var = out.mean, out.variance
+        return mean.transpose(1, 2), var.transpose(1, 2)
+
+    # ---------------------------------------------------------------------------- persistence
+    def state(self) -> dict:
+        return {
+            "format": _FORMAT,
+            "kernel": self.kernel_name,
+            "ard": self.ard,
+            "learn_noise": self.learn_noise,
+            "variance_mode": self.variance_mode,
+            "inputs": self.data.inputs.detach().cpu(),
+            "targets": self.data.targets.detach().cpu(),
+            "noise_std": self.data.noise_std.detach().cpu(),
+            "box": self.data.box.detach().cpu(),
+            "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+        }
+
+    def save(self, path: str | Path) -> None:
+        from ..io import atomic_torch_save
+
+        atomic_torch_save(self.state(), path)
+
+    @classmethod
+    def load(cls, path: str | Path, device: str | torch.device = "cpu") -> MultiOutputGP:
+        """Load a saved model; never executes code (``weights_only=True``)."""
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(state, dict) or state.get("format") != _FORMAT:
+            raise ConfigError(expected("path", f"a {_FORMAT} checkpoint", str(path)))
+        data = TrainingData(
+            state["inputs"].to(device),
+            state["targets"].to(device),
+            state["noise_std"].to(device),
+            state["box"].to(device),
+        )
+        gp = cls(
+            data,
+            kernel=state["kernel"],
+            ard=state["ard"],
+            learn_noise=state["learn_noise"],
+            variance_mode=state["variance_mode"],
+        )
+        gp.model.load_state_dict({k: v.to(device) for k, v in state["model"].items()})
+        gp.model.eval()
+        return gp
+
+    def check_inputs(self, x: torch.Tensor) -> None:
+        check_finite("x", x)

@@ -1,0 +1,23 @@
+"""Prescribed-time safety: blow-up windows, barriers, autograd chain, gains and the QP filter."""
+
+from .barriers import Barrier, JointBoxBarrier, LinearBarrier, TaskSpaceBarrier, paper_joint_barrier
+from .blowup import WindowSchedule, cap_time, dphi, phi
+from .chain import BarrierChain
+from .filter import QPResult, SafetyQP
+from .gains import GainPolicy
+
+__all__ = [
+    "Barrier",
+    "JointBoxBarrier",
+    "LinearBarrier",
+    "TaskSpaceBarrier",
+    "paper_joint_barrier",
+    "WindowSchedule",
+    "cap_time",
+    "dphi",
+    "phi",
+    "BarrierChain",
+    "QPResult",
+    "SafetyQP",
+    "GainPolicy",
+]

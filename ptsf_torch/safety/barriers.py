@@ -1,0 +1,176 @@
+"""Barrier functions h(x_1): R^m -> R^{d_h} (paper eq. 9, Remark 1: d_h >= 1 constraints).
+
+A barrier only defines h (and optionally an analytic Jacobian); the chain h_1 .. h_{n+1} is
+derived by autograd in safety.chain. Shapes: ``x1 (..., m)`` -> ``h (..., d_h)``; Jacobian
+``(..., d_h, m)``.
+
+The paper's safe set (section IV): the whole arm in the first quadrant, in joint space
+
+    h^(1) = q1,  h^(2) = -q1 + pi/2,  h^(3) = q1 + q2,  h^(4) = -q1 - q2 + pi/2.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+
+import torch
+from torch.func import jacfwd, vmap
+
+from ..exceptions import ConfigError, ShapeError, expected
+from ..settings import DEFAULT_DTYPE
+
+__all__ = ["Barrier", "LinearBarrier", "JointBoxBarrier", "TaskSpaceBarrier", "paper_joint_barrier"]
+
+
+class Barrier(ABC):
+    """Base class: ``__call__(x1) -> h (..., d_h)``; ``jacobian`` defaults to forward-mode AD."""
+
+    #: names of the d_h constraints (for metrics and plots)
+    names: list[str]
+
+    def __init__(self, input_dim: int, names: Sequence[str], robot=None) -> None:
+        self.input_dim = int(input_dim)
+        self.names = list(names)
+        if robot is not None and getattr(robot, "block_dim", self.input_dim) != self.input_dim:
+            raise ConfigError(
+                expected(
+                    "barrier",
+                    f"a barrier on {robot.block_dim} joint coordinates (the robot's dof)",
+                    f"a barrier on {self.input_dim}",
+                )
+            )
+
+    @property
+    def dim(self) -> int:
+        return len(self.names)
+
+    @abstractmethod
+    def __call__(self, x1: torch.Tensor) -> torch.Tensor:
+        """h(x_1) ``(..., d_h)``."""
+
+    def jacobian(self, x1: torch.Tensor) -> torch.Tensor:
+        """dh/dx_1 ``(..., d_h, m)`` (autograd default; override when analytic)."""
+        flat = x1.reshape(-1, self.input_dim)
+        J = vmap(jacfwd(self.__call__))(flat)
+        return J.reshape(*x1.shape[:-1], self.dim, self.input_dim)
+
+
+class LinearBarrier(Barrier):
+    """h(x_1) = N x_1 + o with ``normals N (d_h, m)`` and ``offsets o (d_h,)``."""
+
+    def __init__(
+        self,
+        normals: Sequence[Sequence[float]],
+        offsets: Sequence[float],
+        names: Sequence[str] | None = None,
+        robot=None,
+        dtype: torch.dtype = DEFAULT_DTYPE,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        N = torch.as_tensor(normals, dtype=dtype, device=device)
+        o = torch.as_tensor(offsets, dtype=dtype, device=device)
+        if N.ndim != 2 or o.shape != (N.shape[0],):
+            raise ShapeError(
+                expected(
+                    "barrier.normals/offsets",
+                    "(d_h, m) and (d_h,)",
+                    (tuple(N.shape), tuple(o.shape)),
+                )
+            )
+        names = names or [f"h{i + 1}" for i in range(N.shape[0])]
+        if len(names) != N.shape[0]:
+            raise ShapeError(expected("barrier.names", f"{N.shape[0]} names", list(names)))
+        super().__init__(N.shape[1], names, robot)
+        self.normals, self.offsets = N, o
+
+    def __call__(self, x1):
+        return x1 @ self.normals.to(x1).T + self.offsets.to(x1)
+
+    def jacobian(self, x1):
+        return self.normals.to(x1).expand(*x1.shape[:-1], *self.normals.shape)
+
+
+def paper_joint_barrier(robot=None, dtype=DEFAULT_DTYPE, device="cpu") -> LinearBarrier:
+    """The paper's four joint-space half-planes (arm in the first quadrant)."""
+    half_pi = math.pi / 2
+    return LinearBarrier(
+        [[1.0, 0.0], [-1.0, 0.0], [1.0, 1.0], [-1.0, -1.0]],
+        [0.0, half_pi, 0.0, half_pi],
+        ["q1>=0", "q1<=pi/2", "q1+q2>=0", "q1+q2<=pi/2"],
+        robot=robot,
+        dtype=dtype,
+        device=device,
+    )
+
+
+class JointBoxBarrier(LinearBarrier):
+    """Joint limits lower <= q <= upper as 2m half-spaces [q - lower, upper - q]."""
+
+    def __init__(
+        self,
+        lower: Sequence[float],
+        upper: Sequence[float],
+        robot=None,
+        dtype=DEFAULT_DTYPE,
+        device="cpu",
+    ):
+        lo = torch.as_tensor(lower, dtype=dtype)
+        hi = torch.as_tensor(upper, dtype=dtype)
+        if lo.shape != hi.shape or lo.ndim != 1 or not (hi > lo).all():
+            raise ShapeError(
+                expected(
+                    "barrier.lower/upper", "equal-length lists with lower < upper", (lower, upper)
+                )
+            )
+        m = lo.shape[0]
+        eye = torch.eye(m, dtype=dtype)
+        names = [f"q{i + 1}>={float(lo[i]):.3g}" for i in range(m)] + [
+            f"q{i + 1}<={float(hi[i]):.3g}" for i in range(m)
+        ]
+        super().__init__(torch.cat([eye, -eye]), torch.cat([-lo, hi]), names, robot, dtype, device)
+
+
+class TaskSpaceBarrier(Barrier):
+    """Half-planes on forward-kinematics points: for every chosen frame point p_k(q) and plane
+    (n_l, o_l): h = n_l . p_k(q) + o_l >= 0; optionally circular obstacles (c, r):
+    h = ||p_k(q) - c||^2 - r^2 >= 0. The robot provides ``frame_positions(q) (..., K, 3)``.
+
+    Default: the paper's safe set in task space, elbow and tip inside the first quadrant.
+    """
+
+    def __init__(
+        self,
+        robot,
+        points: Sequence[int] = (1, 2),
+        planes: Sequence[Sequence[float]] = ((1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0)),
+        circles: Sequence[Sequence[float]] = (),
+        dtype=DEFAULT_DTYPE,
+        device="cpu",
+    ) -> None:
+        if robot is None:
+            raise ConfigError(expected("barrier.robot", "a robot with frame_positions", None))
+        self.robot = robot
+        self.points = [int(p) for p in points]
+        self.planes = torch.as_tensor(planes, dtype=dtype, device=device).reshape(-1, 4)
+        self.circles = torch.as_tensor(circles, dtype=dtype, device=device).reshape(-1, 4)
+        names = [f"p{p}:plane{l}" for p in self.points for l in range(self.planes.shape[0])]
+        names += [f"p{p}:circle{c}" for p in self.points for c in range(self.circles.shape[0])]
+        if not names:
+            raise ConfigError(
+                expected("barrier.planes/circles", "at least one constraint", (planes, circles))
+            )
+        super().__init__(robot.block_dim, names, robot)
+
+    def __call__(self, x1):
+        pts = self.robot.frame_positions(x1)[..., self.points, :]  # (..., P, 3)
+        out = []
+        if self.planes.shape[0]:
+            n, o = self.planes[:, :3].to(x1), self.planes[:, 3].to(x1)
+            out.append((pts @ n.T + o).flatten(-2))  # point-major
+        if self.circles.shape[0]:
+            c, r = self.circles[:, :3].to(x1), self.circles[:, 3].to(x1)
+            d2 = (pts.unsqueeze(-2) - c).pow(2).sum(-1) - r**2  # (..., P, C)
+            out.append(d2.flatten(-2))
+        return torch.cat(out, dim=-1)

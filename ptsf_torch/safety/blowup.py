@@ -1,0 +1,120 @@
+"""Blow-up function (paper eq. 8) and the schedule of prescribed-time windows.
+
+On a window (t0, T_pre), with s = t - t0 in [0, T_pre):
+
+    phi(t)  = (T^2 + alpha (s^2 - s T)^2) / (T + t0 - t)^2 = (T / (T - s))^2 + alpha s^2      (8)
+    dphi/dt = 2 T^2 / (T - s)^3 + 2 alpha s
+
+phi(t0) = 1, phi is increasing and grows without bound as s -> T.
+
+**Cap.** With the control sampled and held over a step dt, a barrier rate c * phi above ~1/dt
+makes the loop diverge. ptsf_torch therefore *freezes* the blow-up at the first time s_cap where
+c_max * phi(s) reaches kappa / dt or c_max * dphi(s) reaches (kappa / dt)^2 (c_max: the largest
+chain gain of that barrier; kappa = settings.PHI_RATE_KAPPA by default):
+
+    phi_capped(t) = phi(t0 + min(s, s_cap))
+
+This is a continuous function of t whose exact derivative is dphi on s < s_cap and 0 after, so
+the barrier chain (built by autograd through time) stays consistent. Past s_cap the filter is an
+ordinary time-invariant high-order CBF with the frozen gain. Within a window, ``cap_active``
+records where the freeze is in force.
+
+**Windows.** A schedule [(t0_1, T_1), (t0_2, T_2), ...] of non-overlapping windows
+(t0_{k+1} >= t0_k + T_k; the paper's [(0, 1), (1, 3)] touch at t = 1). At time t the active window is the
+last one with t0_k <= t; gains are re-chosen at each window start (safety.gains). After the last
+window's end phi stays frozen (its cap is always reached before T). Before the first window there
+is no safety constraint (the filter passes u_nom through and says so in its diagnostics).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from ..exceptions import ConfigError, ValueRangeError, expected
+from ..settings import PHI_RATE_KAPPA
+
+__all__ = ["phi", "dphi", "WindowSchedule", "cap_time"]
+
+
+def phi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
+    """phi at elapsed window time ``s`` (any shape), eq. (8); valid for 0 <= s < T."""
+    return (T / (T - s)) ** 2 + alpha * s**2
+
+
+def dphi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
+    """Exact time derivative of eq. (8)."""
+    return 2 * T**2 / (T - s) ** 3 + 2 * alpha * s
+
+
+def cap_time(
+    T: float,
+    alpha: float,
+    c_max: torch.Tensor,
+    dt: float,
+    kappa: float = PHI_RATE_KAPPA,
+    iters: int = 80,
+) -> torch.Tensor:
+    """Elapsed time s_cap ``(shape of c_max)`` at which c_max * phi = kappa/dt or
+    c_max * dphi = (kappa/dt)^2, whichever comes first (bisection; both are increasing in s)."""
+    rate = kappa / dt
+    lo = torch.zeros_like(c_max)
+    hi = torch.full_like(c_max, T)
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        over = (c_max * phi(mid, T, alpha) >= rate) | (c_max * dphi(mid, T, alpha) >= rate**2)
+        hi = torch.where(over, mid, hi)
+        lo = torch.where(over, lo, mid)
+    return lo
+
+
+class WindowSchedule:
+    """Prescribed-time windows ``[(t0, T_pre), ...]`` sharing one ``alpha >= 0``."""
+
+    def __init__(self, windows: Sequence[Sequence[float]], alpha: float = 400.0) -> None:
+        try:
+            pairs = [(float(a), float(b)) for a, b in windows]
+        except (TypeError, ValueError) as err:
+            raise ConfigError(
+                expected("safety.windows", "a list of [t0, T_pre] pairs", windows)
+            ) from err
+        if not pairs:
+            raise ConfigError(expected("safety.windows", "at least one [t0, T_pre] pair", windows))
+        for k, (t0, T) in enumerate(pairs):
+            if not T > 0:
+                raise ValueRangeError(expected(f"safety.windows[{k}].T_pre", "a number > 0", T))
+            if t0 < 0:
+                raise ValueRangeError(expected(f"safety.windows[{k}].t0", "a number >= 0", t0))
+            if k and not t0 >= pairs[k - 1][0] + pairs[k - 1][1] - 1e-12:
+                raise ValueRangeError(
+                    expected(
+                        f"safety.windows[{k}].t0",
+                        f"non-overlapping windows: t0 >= previous t0 + T_pre = {pairs[k - 1][0] + pairs[k - 1][1]}",
+                        t0,
+                    )
+                )
+        if not (isinstance(alpha, (int, float)) and alpha >= 0):
+            raise ValueRangeError(expected("safety.alpha", "a number >= 0", alpha))
+        self.windows = pairs
+        self.alpha = float(alpha)
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def index(self, t: float) -> int:
+        """Active window at time ``t`` (-1 before the first)."""
+        k = -1
+        for i, (t0, _) in enumerate(self.windows):
+            if t >= t0 - 1e-12:
+                k = i
+        return k
+
+    def phi(self, k: int, t: torch.Tensor, s_cap: torch.Tensor | None = None) -> torch.Tensor:
+        """phi of window ``k`` at times ``t`` (tensor), frozen at elapsed time ``s_cap``
+        (broadcast with t). Differentiable in t (the chain takes time derivatives by autograd)."""
+        t0, T = self.windows[k]
+        s = t - t0
+        if s_cap is not None:
+            s = torch.minimum(s, s_cap)
+        return phi(s, T, self.alpha)

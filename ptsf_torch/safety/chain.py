@@ -1,0 +1,157 @@
+"""The barrier chain (paper eqs. 9-11, 14), built by autograd for any order n.
+
+With phi(t) the (capped) blow-up of the active window and gains c_i:
+
+    h_1(x)       = h(x_1)                                                            (9)
+    h_{i+1}(t,x) = dh_i/dt + c_i phi(t) h_i,                                         (10)
+    dh_i/dt      = sum_{j<=i} dh_i/dx_j x_{j+1} + dh_i/dt|_partial                    (11)
+
+dh_i/dt along the chain x_j' = x_{j+1} is one forward-mode directional derivative (``torch.func.jvp``)
+of h_i in the direction (dt = 1, dx = [x_2, ..., x_n, 0]); nesting gives any order. The last link
+(eq. 14) is affine in u and tightened by the GP error bound:
+
+    h*_{n+1} = L h_n + c_n phi h_n + J (f(x) + g(x) u + mu(x)) - sum_j |J_{:, j}| eta_j(x) >= 0
+    =>  A(t, x) u >= b(t, x),   A = J g,   b = -(L h_n + c_n phi h_n + J (f + mu) - |J| eta)
+
+where L h_n is the jvp of h_n in the direction (1, [x_2, ..., x_n, 0]) and J = dh_n/dx_n. By
+induction h_n is affine in x_n with coefficient dh/dx_1, so J = dh/dx_1 (x_1) for every n >= 2
+(for n = 1, h_1 = h and J = dh/dx_1 too); ``Barrier.jacobian`` supplies it (autograd by default).
+
+Shapes: ``t`` float, ``x (R, m*n)``, ``f, mu, eta (R, m)``, ``g (R, m, m)`` -> ``A (R, d_h, m)``,
+``b (R, d_h)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch.func import jvp
+
+from ..exceptions import ConfigError, expected
+from ..settings import PHI_RATE_KAPPA
+from .barriers import Barrier
+from .blowup import WindowSchedule, cap_time
+from .gains import GainPolicy
+
+__all__ = ["BarrierChain"]
+
+
+class BarrierChain:
+    """Chain of a barrier for a system of order ``n`` and block size ``m``; holds the gains and
+    the phi cap of the active window (set by :meth:`start_window`)."""
+
+    def __init__(
+        self,
+        barrier: Barrier,
+        order: int,
+        block_dim: int,
+        schedule: WindowSchedule,
+        gains: GainPolicy,
+        dt: float,
+        kappa: float = PHI_RATE_KAPPA,
+    ) -> None:
+        if barrier.input_dim != block_dim:
+            raise ConfigError(
+                expected("barrier", f"a barrier on {block_dim} coordinates", barrier.input_dim)
+            )
+        if not kappa > 0:
+            raise ConfigError(expected("safety.kappa", "a number > 0", kappa))
+        self.barrier = barrier
+        self.n, self.m = order, block_dim
+        self.schedule = schedule
+        self.policy = gains
+        self.dt = float(dt)
+        self.kappa = float(kappa)
+        self.window = -1
+        self.gains: list[torch.Tensor] = []  # c_1 .. c_n, each (R, d_h)
+        self.s_cap: torch.Tensor | None = None
+        self.gain_violated: torch.Tensor | None = None
+
+    # ----------------------------------------------------------------------------- links
+    def _shift(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([x[..., self.m :], torch.zeros_like(x[..., : self.m])], dim=-1)
+
+    def _phi(self, t: torch.Tensor) -> torch.Tensor:
+        return self.schedule.phi(self.window, t, self.s_cap)
+
+    def links(self, count: int) -> list[Callable[[torch.Tensor, torch.Tensor], torch.Tensor]]:
+        """Functions h_1 .. h_count of (t (R, 1), x (R, m*n)) -> (R, d_h), eq. (9)-(10)."""
+        m = self.m
+        fns: list[Callable] = [lambda t, x: self.barrier(x[..., :m])]
+        for i in range(count - 1):
+            prev, c = fns[i], self.gains[i]
+
+            def nxt(t, x, prev=prev, c=c):
+                h, dh = jvp(prev, (t, x), (torch.ones_like(t), self._shift(x)))
+                return dh + c * self._phi(t) * h
+
+            fns.append(nxt)
+        return fns
+
+    def time_derivative(
+        self, fn, t: torch.Tensor, x: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(h, dh/dt along x_j' = x_{j+1}) for a link ``fn``, eq. (11)."""
+        return jvp(fn, (t, x), (torch.ones_like(t), self._shift(x)))
+
+    # ---------------------------------------------------------------------------- window
+    def start_window(self, k: int, t: float, x: torch.Tensor) -> None:
+        """Choose c_1..c_{n-1} at the start of window ``k`` from the state ``x (R, m*n)`` (Theorem
+        1) and set the phi cap for the window."""
+        R = x.shape[0]
+        self.window = k
+        self.s_cap = None  # phi(t0) = 1 regardless of the cap
+        tt = torch.full((R, 1), float(t), dtype=x.dtype, device=x.device)
+        like = torch.zeros(R, self.barrier.dim, dtype=x.dtype, device=x.device)
+        self.gains = []
+        violated = torch.zeros_like(like, dtype=torch.bool)
+        with torch.no_grad():
+            for i in range(self.n - 1):
+                fn = self.links(i + 1)[i]
+                h, dh = self.time_derivative(fn, tt, x)
+                c, bad = self.policy.choose(i, h, dh)
+                self.gains.append(c)
+                violated |= bad
+        self.gains.append(self.policy.last(like))
+        self.gain_violated = violated
+        c_max = torch.stack(self.gains).amax(0)
+        _, T = self.schedule.windows[k]
+        self.s_cap = cap_time(T, self.schedule.alpha, c_max, self.dt, self.kappa)
+
+    def cap_active(self, t: float) -> torch.Tensor:
+        """``(R, d_h)``: the blow-up is frozen at time ``t``."""
+        t0, _ = self.schedule.windows[self.window]
+        return (t - t0) >= self.s_cap
+
+    # ------------------------------------------------------------------------ constraint
+    def constraint(
+        self,
+        t: float,
+        x: torch.Tensor,
+        f: torch.Tensor,
+        g: torch.Tensor,
+        mu: torch.Tensor | None = None,
+        eta: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``A (R, d_h, m)``, ``b (R, d_h)`` of A u >= b (eq. 14) and ``h_1 (R, d_h)``."""
+        if self.window < 0:
+            raise ConfigError(expected("window", "start_window() before constraint()", self.window))
+        R = x.shape[0]
+        tt = torch.full((R, 1), float(t), dtype=x.dtype, device=x.device)
+        fns = self.links(self.n)
+        h_n, Lh = self.time_derivative(fns[-1], tt, x)
+        J = self.barrier.jacobian(x[..., : self.m])  # (R, d_h, m) = dh_n/dx_n
+        drift = f if mu is None else f + mu
+        known = Lh + self.gains[-1] * self._phi(tt) * h_n + (J @ drift.unsqueeze(-1)).squeeze(-1)
+        if eta is not None:
+            known = known - (J.abs() @ eta.unsqueeze(-1)).squeeze(-1)
+        A = J @ g
+        h1 = self.barrier(x[..., : self.m]) if self.n > 1 else h_n
+        return A, -known, h1
+
+    def values(self, t: float, x: torch.Tensor) -> list[torch.Tensor]:
+        """[h_1, ..., h_n] ``(R, d_h)`` each at time ``t``."""
+        R = x.shape[0]
+        tt = torch.full((R, 1), float(t), dtype=x.dtype, device=x.device)
+        return [fn(tt, x) for fn in self.links(self.n)]

@@ -1,0 +1,83 @@
+"""Gains of the barrier chain (paper Theorem 1).
+
+For i < n the gains must satisfy c_i > max{0, -dh_i(t0) / h_i(t0)} at each window start t0; they
+are chosen from the current state, per run and per barrier, as
+
+    c_i = min(ceiling, max(floor, (1 + margin) * max{0, -dh_i(t0)/h_i(t0)} + margin))
+
+(h_i(t0) = 0 with dh_i(t0) < 0 has no finite admissible gain: the ceiling is used and the run is
+flagged ``gain_capped``). c_n > 0 is a constant from the configuration.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from ..exceptions import ValueRangeError, expected
+from ..settings import GAIN_CEILING, GAIN_FLOOR, GAIN_MARGIN
+
+__all__ = ["GainPolicy"]
+
+
+@dataclass
+class GainPolicy:
+    """How chain gains are chosen. ``c_last``: c_n (scalar or one per barrier). ``fixed``: if
+    given, c_1..c_{n-1} are these constants instead of the Theorem 1 rule (the theorem's
+    condition is then only checked and reported)."""
+
+    c_last: float | Sequence[float] = 1.0
+    floor: float = GAIN_FLOOR
+    margin: float = GAIN_MARGIN
+    ceiling: float = GAIN_CEILING
+    fixed: Sequence[float] | None = None
+
+    def __post_init__(self) -> None:
+        c = torch.as_tensor(self.c_last, dtype=torch.float64)
+        if not (c > 0).all():
+            raise ValueRangeError(expected("safety.gains.c_last", "numbers > 0", self.c_last))
+        if not self.floor > 0:
+            raise ValueRangeError(expected("safety.gains.floor", "a number > 0", self.floor))
+        if not self.margin > 0:
+            raise ValueRangeError(
+                expected("safety.gains.margin", "a number > 0 (strict inequality)", self.margin)
+            )
+        if not self.ceiling >= self.floor:
+            raise ValueRangeError(
+                expected("safety.gains.ceiling", f"a number >= floor = {self.floor}", self.ceiling)
+            )
+        if (
+            self.fixed is not None
+            and not (torch.as_tensor(self.fixed, dtype=torch.float64) > 0).all()
+        ):
+            raise ValueRangeError(expected("safety.gains.fixed", "numbers > 0", self.fixed))
+
+    def choose(
+        self, i: int, h: torch.Tensor, dh: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gain c_{i+1} ``(R, d_h)`` from h_i(t0), dh_i(t0) ``(R, d_h)``, and whether the
+        theorem's condition is violated (capped) for each entry."""
+        bound = torch.where(
+            h != 0,
+            -dh / torch.where(h != 0, h, torch.ones_like(h)),
+            torch.where(dh < 0, torch.inf, 0.0),
+        )
+        bound = bound.clamp_min(0.0)
+        if self.fixed is not None:
+            c = torch.as_tensor(self.fixed, dtype=h.dtype, device=h.device)
+            c = (c[i] if c.ndim else c).expand_as(h).clone()
+        else:
+            c = torch.clamp(
+                (1 + self.margin) * bound + self.margin, min=self.floor, max=self.ceiling
+            )
+        violated = ~(c > bound)
+        return c, violated
+
+    def last(self, like: torch.Tensor) -> torch.Tensor:
+        return (
+            torch.as_tensor(self.c_last, dtype=like.dtype, device=like.device)
+            .expand_as(like)
+            .clone()
+        )

@@ -1,0 +1,83 @@
+"""Numerical constants of ptsf_torch, in one place, each with the reason for its value.
+
+Nothing else in the package hard-codes a tolerance, jitter or cap; configs may override the ones
+that are user-facing (they are the defaults of the corresponding constructor arguments).
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = [
+    "DEFAULT_DTYPE",
+    "GP_JITTER",
+    "GP_NOISE_LOWER_BOUND",
+    "GP_MAX_CHOLESKY_SIZE",
+    "QP_SLACK_WEIGHT",
+    "QP_ACTIVE_TOL",
+    "QP_FEASIBILITY_TOL",
+    "QP_MULTIPLIER_TOL",
+    "PHI_RATE_KAPPA",
+    "GAIN_MARGIN",
+    "GAIN_FLOOR",
+    "GAIN_CEILING",
+    "BARRIER_TOL",
+    "LIPSCHITZ_SAFETY_FACTOR",
+    "LIPSCHITZ_SAMPLES",
+]
+
+#: GP, bound, barrier chain and QP math run in float64: the Gram matrix of 900 points with
+#: noise variance 1e-4 has condition numbers near 1e6..1e8, too many for float32.
+DEFAULT_DTYPE = torch.float64
+
+#: Added to the Gram matrix diagonal on top of the noise variance before the Cholesky
+#: factorisation; small against the smallest noise variance we allow (1e-8) so the posterior is
+#: unchanged to ~1e-10 relative, large enough to absorb round-off asymmetry.
+GP_JITTER = 1e-10
+
+#: Lower bound of the learnable GP noise *variance*. GPyTorch's default GreaterThan(1e-4) would
+#: pin the paper's noise std 0.01 (variance 1e-4) to the constraint boundary.
+GP_NOISE_LOWER_BOUND = 1e-8
+
+#: GPyTorch switches from Cholesky to CG/Lanczos above ``max_cholesky_size`` (default 800), which
+#: gave predictive variances off by up to ~400x at N = 900. Every GPyTorch call in ptsf_torch runs
+#: under this setting, large enough that exact Cholesky is always used.
+GP_MAX_CHOLESKY_SIZE = 1_000_000
+
+#: Weight rho of the quadratic slack penalty rho * ||s||^2 in the QP. The slack is only used when
+#: the hard problem is infeasible (see safety.filter); rho trades violation against distance to
+#: u_nom in that case: 1e6 makes violation 1e6 times more expensive than deviation.
+QP_SLACK_WEIGHT = 1e6
+
+#: A (row-normalised) constraint with residual below this is treated as active when polishing
+#: the solver's answer on the exact KKT system.
+QP_ACTIVE_TOL = 1e-5
+
+#: Residual (row-normalised, in input units) below which a constraint counts as satisfied; larger
+#: violations of the hard problem mark the step infeasible.
+QP_FEASIBILITY_TOL = 1e-7
+
+#: Lagrange multipliers above -this are accepted as non-negative in the KKT check of the polish.
+QP_MULTIPLIER_TOL = 1e-9
+
+#: The sampled (zero-order hold) loop diverges when a barrier rate c * phi(t) exceeds ~1/dt. The
+#: blow-up is frozen once c * phi >= kappa / dt or c * dphi >= (kappa / dt)^2; kappa = 0.5 kept the
+#: paper's loop stable at dt = 1 ms (ecosystem notes) while changing phi only close to T_pre.
+PHI_RATE_KAPPA = 0.5
+
+#: Theorem 1 needs c_i > max{0, -dh_i(t0)/h_i(t0)}; the gain is chosen as
+#: max(floor, (1 + margin) * that bound + margin), with a strict margin so ">" holds.
+GAIN_MARGIN = 0.1
+GAIN_FLOOR = 1.0
+#: Gains are capped: -dh/h is unbounded as h(t0) -> 0. A capped gain is recorded.
+GAIN_CEILING = 1e3
+
+#: Barrier values above -BARRIER_TOL count as safe in the PTSf metrics (the integrator and the
+#: sampled control make exact h >= 0 unattainable at the boundary).
+BARRIER_TOL = 1e-3
+
+#: L_d (Lipschitz constant of the unknown d) is estimated from the posterior mean gradient on
+#: LIPSCHITZ_SAMPLES points of the input box, times this safety factor (Lederer et al. 2019
+#: approximate it from data; a factor > 1 guards against under-sampling).
+LIPSCHITZ_SAFETY_FACTOR = 2.0
+LIPSCHITZ_SAMPLES = 1024

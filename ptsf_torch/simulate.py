@@ -1,0 +1,176 @@
+"""Batched fixed-step rollouts of R Monte Carlo runs at once.
+
+The control is computed once per step from the sampled state and held over the step (zero-order
+hold, control period = dt), then the true plant x' = F(x, u) (known model + unknown d) is
+integrated with classical RK4 (or explicit Euler):
+
+    k1 = F(x, u), k2 = F(x + dt/2 k1, u), k3 = F(x + dt/2 k2, u), k4 = F(x + dt k3, u)
+    x+ = x + dt/6 (k1 + 2 k2 + 2 k3 + k4)
+
+All runs advance together as one tensor program; the only Python loop is over time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import torch
+from tqdm.auto import tqdm
+
+from ._validation import check_last_dim, check_positive
+from .exceptions import ConfigError, SimulationError, expected
+
+__all__ = ["Controller", "Rollout", "rollout", "initial_states", "integrator_step"]
+
+
+class Controller(Protocol):
+    """``u, info = controller(t, x)`` with ``x (R, m*n)``, ``u (R, m)`` and ``info`` a dict of
+    per-run diagnostics ``(R, ...)`` (``"u_nom"`` among them for filters). ``reset`` is called
+    once before the first step."""
+
+    def reset(self, t0: float, x0: torch.Tensor) -> None: ...
+
+    def __call__(
+        self, t: float, x: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]: ...
+
+
+@dataclass
+class Rollout:
+    """Recorded trajectories. ``t (T+1,)``, ``x (R, T+1, m*n)``, ``u (R, T, m)``; ``info[k]
+    (R, T, ...)`` holds the controller's diagnostics at the start of each step."""
+
+    t: torch.Tensor
+    x: torch.Tensor
+    u: torch.Tensor
+    info: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    @property
+    def runs(self) -> int:
+        return self.x.shape[0]
+
+    def to_numpy(self, prefix: str = "") -> dict[str, object]:
+        arrays = {f"{prefix}t": self.t, f"{prefix}x": self.x, f"{prefix}u": self.u}
+        arrays.update({f"{prefix}{k}": v for k, v in self.info.items()})
+        return {k: v.detach().cpu().numpy() for k, v in arrays.items()}
+
+
+def integrator_step(
+    dynamics: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    x: torch.Tensor,
+    u: torch.Tensor,
+    dt: float,
+    method: str = "rk4",
+) -> torch.Tensor:
+    """One step of ``x' = dynamics(x, u)`` with ``u`` held constant; ``x (..., mn)``."""
+    if method == "rk4":
+        k1 = dynamics(x, u)
+        k2 = dynamics(x + 0.5 * dt * k1, u)
+        k3 = dynamics(x + 0.5 * dt * k2, u)
+        k4 = dynamics(x + dt * k3, u)
+        return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    if method == "euler":
+        return x + dt * dynamics(x, u)
+    raise ConfigError(expected("sim.method", "'rk4' or 'euler'", method))
+
+
+def _check_finite(name: str, value: torch.Tensor, t: float, what: str) -> None:
+    finite = torch.isfinite(value.reshape(value.shape[0], -1)).all(dim=1)
+    if not bool(finite.all()):
+        runs = (~finite).nonzero().flatten().tolist()
+        raise SimulationError(
+            f"non-finite {what} '{name}' in run {runs[0]} at t = {t:.6g} s "
+            f"({len(runs)} run(s) affected: {runs[:10]})"
+        )
+
+
+def rollout(
+    plant: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    controller: Controller,
+    x0: torch.Tensor,
+    horizon: float,
+    dt: float,
+    method: str = "rk4",
+    t0: float = 0.0,
+    progress: bool = False,
+    desc: str = "rollout",
+    keep_graph: bool = False,
+) -> Rollout:
+    """Simulate ``R`` runs from ``x0 (R, m*n)`` for ``horizon`` seconds with step ``dt``.
+
+    ``plant(x, u)`` is the true state derivative. Raises :class:`SimulationError` naming the run
+    index, time and quantity as soon as a state, input or diagnostic becomes non-finite.
+    ``keep_graph`` keeps autograd history through time (differentiable rollouts).
+    """
+    check_positive("sim.dt", dt)
+    check_positive("sim.horizon", horizon)
+    if x0.ndim != 2:
+        raise ConfigError(expected("x0", "a tensor of shape (R, m*n)", tuple(x0.shape)))
+    steps = int(round(horizon / dt))
+    if steps < 1:
+        raise ConfigError(expected("sim.horizon", f">= dt = {dt}", horizon))
+    R, nx = x0.shape
+    t_grid = t0 + dt * torch.arange(steps + 1, dtype=x0.dtype, device=x0.device)
+    xs = [x0] if keep_graph else None
+    x_rec = None if keep_graph else torch.empty(R, steps + 1, nx, dtype=x0.dtype, device=x0.device)
+    if x_rec is not None:
+        x_rec[:, 0] = x0
+    u_rec: list[torch.Tensor] | torch.Tensor | None = None
+    info_rec: dict[str, torch.Tensor] = {}
+    x = x0
+    controller.reset(t0, x0)
+    grad_ctx = torch.enable_grad() if keep_graph else torch.no_grad()
+    with grad_ctx:
+        for k in tqdm(range(steps), desc=desc, disable=not progress, leave=False, mininterval=0.5):
+            t = t0 + k * dt
+            u, info = controller(t, x)
+            _check_finite("u", u, t, "control input")
+            if keep_graph:
+                u_rec = [] if u_rec is None else u_rec
+                u_rec.append(u)
+                for name, value in info.items():
+                    info_rec.setdefault(name, []).append(value)  # type: ignore[arg-type]
+            else:
+                if u_rec is None:
+                    u_rec = torch.empty(R, steps, u.shape[-1], dtype=u.dtype, device=u.device)
+                    for name, value in info.items():
+                        info_rec[name] = torch.empty(
+                            R, steps, *value.shape[1:], dtype=value.dtype, device=value.device
+                        )
+                u_rec[:, k] = u
+                for name, value in info.items():
+                    info_rec[name][:, k] = value
+            x = integrator_step(plant, x, u, dt, method)
+            _check_finite("x", x, t + dt, "state")
+            if keep_graph:
+                xs.append(x)
+            else:
+                x_rec[:, k + 1] = x
+    if keep_graph:
+        x_rec = torch.stack(xs, dim=1)
+        u_rec = torch.stack(u_rec, dim=1)
+        info_rec = {k: torch.stack(v, dim=1) for k, v in info_rec.items()}
+    return Rollout(t=t_grid, x=x_rec, u=u_rec, info=info_rec)
+
+
+def initial_states(
+    q_ref0: torch.Tensor,
+    runs: int,
+    order: int,
+    spread: float,
+    generator: torch.Generator | None = None,
+    randomize: bool = True,
+) -> torch.Tensor:
+    """Initial states ``(runs, m*order)``: q(0) ~ U[q_d(0) - spread, q_d(0)] per joint (paper:
+    spread 1) or exactly q_d(0) when ``randomize`` is false; all higher blocks zero."""
+    check_last_dim("q_ref0", q_ref0, q_ref0.shape[-1])
+    m = q_ref0.shape[-1]
+    q = q_ref0.expand(runs, m).clone()
+    if randomize:
+        if spread < 0:
+            raise ConfigError(expected("initial_state.spread", "a number >= 0", spread))
+        q = q - spread * torch.rand(runs, m, generator=generator, dtype=q.dtype).to(q.device)
+    rest = torch.zeros(runs, m * (order - 1), dtype=q.dtype, device=q.device)
+    return torch.cat([q, rest], dim=-1)
