@@ -68,7 +68,7 @@ safety:
     c_last: 1.0      # c_n > 0
     floor: 1.0       # c_i >= floor (i < n), chosen per window from the state (Theorem 1)
     margin: 0.1
-    ceiling: 1000.0
+    ceiling: null     # null: kappa / dt
     fixed: null      # or a list of constant c_1..c_{n-1}
 
 qp:

@@ -136,6 +136,7 @@ class SafetyFilterController:
 
     def reset(self, t0: float, x0: torch.Tensor) -> None:
         self.chain.window = -1
+        self.qp.reset()
 
     def __call__(self, t, x):
         u_nom = self.nominal(t, x)

@@ -70,7 +70,9 @@ PHI_RATE_KAPPA = 0.5
 GAIN_MARGIN = 0.1
 GAIN_FLOOR = 1.0
 #: Gains are capped: -dh/h is unbounded as h(t0) -> 0. A capped gain is recorded.
-GAIN_CEILING = 1e3
+GAIN_CEILING = (
+    None  # None: kappa / dt (a larger c makes c * phi(t0) exceed the sampled-loop rate cap)
+)
 
 #: Barrier values above -BARRIER_TOL count as safe in the PTSf metrics (the integrator and the
 #: sampled control make exact h >= 0 unattainable at the boundary).

@@ -17,8 +17,9 @@ per hyperparameter state:
 - runs/outputs whose inputs and hyperparameters coincide share one factorisation (the paper's
   fixed hyperparameters on a shared grid need one 900 x 900 Cholesky for all runs).
 
-The cache is keyed by the version counters of the hyperparameters and by whether autograd is on,
-so it never goes stale after an optimiser step and carries gradients when fine-tuning.
+The cache is keyed by the version counters and the values of the hyperparameters and by whether
+autograd is on, so it never goes stale after an optimiser step or a GPyTorch setter and carries
+gradients when fine-tuning.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from .._validation import check_finite
 from ..exceptions import ConfigError, ShapeError, ValueRangeError, expected
 from ..settings import GP_JITTER, GP_MAX_CHOLESKY_SIZE, GP_NOISE_LOWER_BOUND
 from .data import TrainingData
-from .kernels import KERNELS, kernel_matrix, make_gpytorch_kernel
+from .kernels import KERNELS, kernel_from_sqdist, kernel_matrix, make_gpytorch_kernel
 
 __all__ = ["MultiOutputGP"]
 
@@ -49,6 +50,12 @@ class _BatchExactGP(gpytorch.models.ExactGP):
 
     def forward(self, x):
         return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+def _same_values(a: tuple, b: tuple) -> bool:
+    return len(a) == len(b) and all(
+        x.shape == y.shape and x.device == y.device and torch.equal(x, y) for x, y in zip(a, b)
+    )
 
 
 def _positive(name: str, value, allow_none: bool = False):
@@ -141,6 +148,7 @@ class MultiOutputGP(torch.nn.Module):
         self.likelihood.raw_noise.requires_grad_(self.learn_noise)
         self._cache = None
         self._cache_key = None
+        self._gpytorch_values = None
 
     # ----------------------------------------------------------------------------- parameters
     @property
@@ -214,7 +222,7 @@ class MultiOutputGP(torch.nn.Module):
                     return loss
 
                 loss = opt.step(closure)
-                losses.append(float(loss))
+                losses.append(float(loss.detach()))
                 bar.set_postfix(loss=f"{losses[-1]:.4g}")
         self.model.eval()
         self._cache = None
@@ -222,8 +230,19 @@ class MultiOutputGP(torch.nn.Module):
 
     # ------------------------------------------------------------------------------ posterior
     def _hyper_key(self):
-        versions = tuple(p._version for p in self.model.parameters())
-        return versions, torch.is_grad_enabled()
+        # Version counters alone miss GPyTorch's setters (``kernel.lengthscale = ...`` writes via
+        # ``.data.copy_``, which does not bump ``_version``), so the values are compared too.
+        params = tuple(self.model.parameters())
+        versions = tuple(p._version for p in params)
+        values = tuple(p.detach().clone() for p in params)
+        return versions, torch.is_grad_enabled(), values
+
+    def _cache_valid(self, key) -> bool:
+        if self._cache is None or self._cache_key is None:
+            return False
+        old_versions, old_grad, old_values = self._cache_key
+        versions, grad, values = key
+        return old_versions == versions and old_grad == grad and _same_values(old_values, values)
 
     def _shared(self) -> bool:
         """One factorisation serves all runs and outputs (shared inputs, equal hyperparameters)."""
@@ -244,7 +263,7 @@ class MultiOutputGP(torch.nn.Module):
     def posterior_cache(self) -> dict[str, torch.Tensor]:
         """Cholesky factor, alpha = (K + sigma_n^2 I)^-1 y and (cached mode) W = L^-1."""
         key = self._hyper_key()
-        if self._cache is not None and self._cache_key == key:
+        if self._cache_valid(key):
             return self._cache
         shared = self._shared()
         ls, os_, noise, alpha = self._hyper_tensors(shared)
@@ -265,6 +284,9 @@ class MultiOutputGP(torch.nn.Module):
             "X": X,
             "shared": shared,
         }
+        if shared:
+            Xs = X.reshape(-1, X.shape[-1]) / ls.reshape(-1)
+            cache["X_scaled"], cache["X_sqnorm"] = Xs, Xs.pow(2).sum(-1)
         if self.variance_mode == "cached":
             cache["W"] = torch.linalg.solve_triangular(L, eye.expand_as(L), upper=False)
         self._cache, self._cache_key = cache, key
@@ -293,9 +315,18 @@ class MultiOutputGP(torch.nn.Module):
         x = x.expand(R, *x.shape[1:])
         inner = x.shape[1:-1]
         xq = x.reshape(R, 1, -1, self.input_dim)  # (R, 1, Q, d)
-        ks = kernel_matrix(
-            self.kernel_name, xq, c["X"], c["ls"], c["outputscale"], c["rq_alpha"]
-        )  # (R, mk, Q, N)
+        if c["shared"]:
+            # one factorisation for all runs: squared distances of all R*Q queries as one GEMM
+            ls = c["ls"].reshape(-1)
+            a = xq.reshape(-1, self.input_dim) / ls
+            sq = a.pow(2).sum(-1, keepdim=True) + c["X_sqnorm"] - 2 * a @ c["X_scaled"].T
+            alpha_rq = None if c["rq_alpha"] is None else c["rq_alpha"].reshape(())
+            ks = kernel_from_sqdist(self.kernel_name, sq, c["outputscale"].reshape(()), alpha_rq)
+            ks = ks.reshape(R, 1, xq.shape[2], -1)
+        else:
+            ks = kernel_matrix(
+                self.kernel_name, xq, c["X"], c["ls"], c["outputscale"], c["rq_alpha"]
+            )  # (R, mk, Q, N)
         ks_full = ks.expand(R, self.num_outputs, *ks.shape[2:])
         mean = torch.einsum("rjqn,rjn->rqj", ks_full, c["alpha"]).reshape(
             R, *inner, self.num_outputs
@@ -329,6 +360,12 @@ class MultiOutputGP(torch.nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Reference path through GPyTorch's own prediction (under exact Cholesky settings);
         ``fast_pred_var`` switches on LOVE. ``x (R, Q, d_in)`` -> ``(R, Q, m)`` each."""
+        # GPyTorch keeps its prediction cache (train covariance solve, LOVE factors) across
+        # hyperparameter changes made in eval mode; drop it when the values changed.
+        values = tuple(p.detach().clone() for p in self.model.parameters())
+        if self._gpytorch_values is None or not _same_values(self._gpytorch_values, values):
+            self.model.train()
+            self._gpytorch_values = values
         self.model.eval()
         xq = x.unsqueeze(1).expand(x.shape[0], self.num_outputs, *x.shape[1:])
         with (

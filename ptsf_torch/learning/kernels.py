@@ -22,7 +22,13 @@ import torch
 
 from ..exceptions import ConfigError, expected
 
-__all__ = ["KERNELS", "make_gpytorch_kernel", "kernel_matrix", "lipschitz_constant"]
+__all__ = [
+    "KERNELS",
+    "make_gpytorch_kernel",
+    "kernel_matrix",
+    "kernel_from_sqdist",
+    "lipschitz_constant",
+]
 
 KERNELS = ("rbf", "matern32", "matern52", "rq")
 
@@ -66,20 +72,34 @@ def kernel_matrix(
         + b.pow(2).sum(-1).unsqueeze(-2)
         - 2 * a @ b.transpose(-1, -2)
     )
+    return kernel_from_sqdist(
+        name,
+        sq,
+        outputscale.unsqueeze(-1).unsqueeze(-1),
+        None if rq_alpha is None else rq_alpha.unsqueeze(-1).unsqueeze(-1),
+    )
+
+
+def kernel_from_sqdist(
+    name: str, sq: torch.Tensor, outputscale: torch.Tensor, rq_alpha: torch.Tensor | None = None
+) -> torch.Tensor:
+    """k as a function of the squared scaled distance ``sq`` (any shape, broadcast with
+    ``outputscale`` and ``rq_alpha``)."""
     sq = sq.clamp_min(0.0)
-    s2 = outputscale.unsqueeze(-1).unsqueeze(-1)
     if name == "rbf":
-        return s2 * torch.exp(-0.5 * sq)
+        return outputscale * torch.exp(-0.5 * sq)
     if name == "rq":
-        alpha = rq_alpha.unsqueeze(-1).unsqueeze(-1)
-        return s2 * (1 + sq / (2 * alpha)).pow(-alpha)
+        return outputscale * (1 + sq / (2 * rq_alpha)).pow(-rq_alpha)
     # Matern: sqrt is not differentiable at 0; the tiny floor keeps gradients finite there.
     r = (sq + 1e-30).sqrt()
     if name == "matern32":
         z = math.sqrt(3) * r
-        return s2 * (1 + z) * torch.exp(-z)
-    z = math.sqrt(5) * r
-    return s2 * (1 + z + z**2 / 3) * torch.exp(-z)
+        return outputscale * (1 + z) * torch.exp(-z)
+    if name == "matern52":
+        z = math.sqrt(5) * r
+        return outputscale * (1 + z + z**2 / 3) * torch.exp(-z)
+    _check(name)
+    raise AssertionError
 
 
 def lipschitz_constant(

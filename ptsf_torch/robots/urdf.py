@@ -62,6 +62,9 @@ class URDFArm(Manipulator):
     deepest frame).
     """
 
+    #: pytorch-kinematics writes in place: not composable with torch.func transforms
+    functorch = False
+
     def __init__(
         self,
         urdf: str | Path,
@@ -94,9 +97,12 @@ class URDFArm(Manipulator):
             return names
 
         self._joint_frames = torch.tensor([frame_index[joints[n].child] for n in joint_names])
-        self._joint_axes = torch.stack(
+        axes = torch.stack(
             [torch.tensor(joints[n].axis or [1.0, 0.0, 0.0], dtype=dtype) for n in joint_names]
-        ).to(self.device)
+        )
+        # unit axes, as pytorch-kinematics uses them for the joint rotations
+        self._joint_axes = (axes / axes.norm(dim=-1, keepdim=True)).to(self.device)
+        self._exact_offsets(model, parent_joint, dtype)
         self._revolute = torch.tensor(
             [joints[n].type in ("revolute", "continuous") for n in joint_names], device=self.device
         )
@@ -137,6 +143,30 @@ class URDFArm(Manipulator):
             torch.as_tensor(lower, dtype=dtype, device=self.device),
             torch.as_tensor(upper, dtype=dtype, device=self.device),
         )
+
+    def _exact_offsets(self, model, parent_joint, dtype) -> None:
+        """pytorch-kinematics builds joint origins and axes in float32 (its URDF converter hard-codes
+        it), so ``.to(float64)`` alone leaves e.g. a 0.8 m offset at 0.800000012 m. Rebuild the
+        chain's static frame offsets (link origin @ joint origin) and axes from the URDF in
+        ``dtype``."""
+
+        def origin_matrix(origin) -> torch.Tensor:
+            T = torch.eye(4, dtype=dtype)
+            if origin is not None:
+                T[:3, :3] = _rpy_matrix(origin.rpy or [0.0, 0.0, 0.0], dtype)
+                T[:3, 3] = torch.tensor(origin.xyz or [0.0, 0.0, 0.0], dtype=dtype)
+            return T
+
+        chain = self.chain
+        offsets = chain._static_offsets.clone()
+        for idx, name in chain.idx_to_frame.items():
+            link = model.link_map[name]
+            joint = parent_joint.get(name)
+            offsets[idx] = origin_matrix(getattr(link, "origin", None)) @ origin_matrix(
+                None if joint is None else joint.origin
+            )
+        chain._static_offsets = offsets.to(device=self.device)
+        chain.axes = self._joint_axes.clone()
 
     @staticmethod
     def _read(urdf: str | Path) -> str:
@@ -189,7 +219,9 @@ class URDFArm(Manipulator):
         dqf = dq.expand(*batch, self.dof).reshape(-1, self.dof)
         outer_grad = torch.is_grad_enabled() and (q.requires_grad or dq.requires_grad)
         with torch.enable_grad():
-            qv = qf if qf.requires_grad else qf.detach().requires_grad_(True)
+            # Under no_grad a view of a tensor that requires grad reports requires_grad=True but is
+            # not in any graph: differentiate a detached copy unless the caller wants gradients.
+            qv = qf if outer_grad and qf.requires_grad else qf.detach().requires_grad_(True)
             M, G = self._mass_and_gravity(qv)
             Mdq = (M @ dqf.unsqueeze(-1)).squeeze(-1)
             # d/dq (dq^T M dq) and (dM/dt) dq = (d(M dq)/dq) dq by a double vector-Jacobian product.

@@ -25,10 +25,17 @@ __all__ = ["Barrier", "LinearBarrier", "JointBoxBarrier", "TaskSpaceBarrier", "p
 
 
 class Barrier(ABC):
-    """Base class: ``__call__(x1) -> h (..., d_h)``; ``jacobian`` defaults to forward-mode AD."""
+    """Base class: ``__call__(x1) -> h (..., d_h)``; ``jacobian`` defaults to autograd.
+
+    ``functorch = True`` declares h composable with ``torch.func`` transforms (pure out-of-place
+    torch ops); the chain then uses fast forward-mode AD. Barriers built on code that is not
+    (pytorch-kinematics forward kinematics writes in place) set it to False and the chain falls
+    back to reverse-mode double-backward products, which work with any autograd code.
+    """
 
     #: names of the d_h constraints (for metrics and plots)
     names: list[str]
+    functorch: bool = True
 
     def __init__(self, input_dim: int, names: Sequence[str], robot=None) -> None:
         self.input_dim = int(input_dim)
@@ -53,8 +60,34 @@ class Barrier(ABC):
     def jacobian(self, x1: torch.Tensor) -> torch.Tensor:
         """dh/dx_1 ``(..., d_h, m)`` (autograd default; override when analytic)."""
         flat = x1.reshape(-1, self.input_dim)
-        J = vmap(jacfwd(self.__call__))(flat)
+        if self.functorch:
+            J = vmap(jacfwd(self.__call__))(flat)
+        else:
+            with torch.enable_grad():
+                xg = flat if flat.requires_grad else flat.detach().requires_grad_(True)
+                h = self(xg)
+                create = torch.is_grad_enabled() and x1.requires_grad
+                rows = [
+                    torch.autograd.grad(h[:, k].sum(), xg, retain_graph=True, create_graph=True)[0]
+                    for k in range(self.dim)
+                ]
+                J = torch.stack(rows, dim=1)
+                if not create and not x1.requires_grad:
+                    J = J.detach()
         return J.reshape(*x1.shape[:-1], self.dim, self.input_dim)
+
+    def curvature(self, x1: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """v^T (d^2 h / dx_1^2) v per output ``(..., d_h)`` for ``x1, v (..., m)`` (the second
+        directional derivative; autograd default)."""
+
+        def jv(q):
+            return (self.jacobian(q) @ v.unsqueeze(-1)).squeeze(-1)
+
+        if self.functorch:
+            return torch.func.jvp(jv, (x1,), (v,))[1]
+        from .chain import _autograd_jvp
+
+        return _autograd_jvp(jv, (x1,), (v,))[1]
 
 
 class LinearBarrier(Barrier):
@@ -90,6 +123,9 @@ class LinearBarrier(Barrier):
 
     def jacobian(self, x1):
         return self.normals.to(x1).expand(*x1.shape[:-1], *self.normals.shape)
+
+    def curvature(self, x1, v):
+        return torch.zeros(*x1.shape[:-1], self.dim, dtype=x1.dtype, device=x1.device)
 
 
 def paper_joint_barrier(robot=None, dtype=DEFAULT_DTYPE, device="cpu") -> LinearBarrier:
@@ -162,6 +198,7 @@ class TaskSpaceBarrier(Barrier):
                 expected("barrier.planes/circles", "at least one constraint", (planes, circles))
             )
         super().__init__(robot.block_dim, names, robot)
+        self.functorch = bool(getattr(robot, "functorch", True))
 
     def __call__(self, x1):
         pts = self.robot.frame_positions(x1)[..., self.points, :]  # (..., P, 3)

@@ -13,7 +13,16 @@ of h_i in the direction (dt = 1, dx = [x_2, ..., x_n, 0]); nesting gives any ord
     h*_{n+1} = L h_n + c_n phi h_n + J (f(x) + g(x) u + mu(x)) - sum_j |J_{:, j}| eta_j(x) >= 0
     =>  A(t, x) u >= b(t, x),   A = J g,   b = -(L h_n + c_n phi h_n + J (f + mu) - |J| eta)
 
-where L h_n is the jvp of h_n in the direction (1, [x_2, ..., x_n, 0]) and J = dh_n/dx_n. By
+where L h_n is the jvp of h_n in the direction (1, [x_2, ..., x_n, 0]) and J = dh_n/dx_n.
+
+For n = 2 (every manipulator) a fast path evaluates the same link in closed form from the
+barrier's value h, Jacobian J and curvature dq^T (d^2 h) dq (analytic for linear barriers,
+autograd otherwise) and the explicit phi, dphi of the capped blow-up:
+
+    h_2 = J dq + c_1 phi h,    L h_2 = dq^T (d^2 h) dq + c_1 dphi h + c_1 phi J dq
+
+It agrees with the generic nested-jvp path to round-off (tested); ``fast=False`` forces the
+generic path. By
 induction h_n is affine in x_n with coefficient dh/dx_1, so J = dh/dx_1 (x_1) for every n >= 2
 (for n = 1, h_1 = h and J = dh/dx_1 too); ``Barrier.jacobian`` supplies it (autograd by default).
 
@@ -29,9 +38,26 @@ import torch
 from torch.func import jvp
 
 from ..exceptions import ConfigError, expected
+
+
+def _autograd_jvp(fn, primals, tangents):
+    """(fn(*primals), J tangents) by two reverse-mode passes (J^T w, then d/dw . tangent); works
+    for any autograd-differentiable fn and nests (create_graph) for higher orders."""
+    with torch.enable_grad():
+        inputs = [p if p.requires_grad else p.detach().requires_grad_(True) for p in primals]
+        out = fn(*inputs)
+        w = torch.zeros_like(out, requires_grad=True)
+        grads = torch.autograd.grad(
+            out, inputs, grad_outputs=w, create_graph=True, allow_unused=True
+        )
+        terms = [(g * v).sum() for g, v in zip(grads, tangents) if g is not None]
+        (jv,) = torch.autograd.grad(sum(terms), w, create_graph=True)
+    return out, jv
+
+
 from ..settings import PHI_RATE_KAPPA
 from .barriers import Barrier
-from .blowup import WindowSchedule, cap_time
+from .blowup import WindowSchedule, cap_time, dphi, phi
 from .gains import GainPolicy
 
 __all__ = ["BarrierChain"]
@@ -50,6 +76,7 @@ class BarrierChain:
         gains: GainPolicy,
         dt: float,
         kappa: float = PHI_RATE_KAPPA,
+        fast: bool = True,
     ) -> None:
         if barrier.input_dim != block_dim:
             raise ConfigError(
@@ -63,6 +90,8 @@ class BarrierChain:
         self.policy = gains
         self.dt = float(dt)
         self.kappa = float(kappa)
+        self._jvp = jvp if barrier.functorch else _autograd_jvp
+        self.fast = bool(fast)
         self.window = -1
         self.gains: list[torch.Tensor] = []  # c_1 .. c_n, each (R, d_h)
         self.s_cap: torch.Tensor | None = None
@@ -83,7 +112,7 @@ class BarrierChain:
             prev, c = fns[i], self.gains[i]
 
             def nxt(t, x, prev=prev, c=c):
-                h, dh = jvp(prev, (t, x), (torch.ones_like(t), self._shift(x)))
+                h, dh = self._jvp(prev, (t, x), (torch.ones_like(t), self._shift(x)))
                 return dh + c * self._phi(t) * h
 
             fns.append(nxt)
@@ -93,7 +122,7 @@ class BarrierChain:
         self, fn, t: torch.Tensor, x: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(h, dh/dt along x_j' = x_{j+1}) for a link ``fn``, eq. (11)."""
-        return jvp(fn, (t, x), (torch.ones_like(t), self._shift(x)))
+        return self._jvp(fn, (t, x), (torch.ones_like(t), self._shift(x)))
 
     # ---------------------------------------------------------------------------- window
     def start_window(self, k: int, t: float, x: torch.Tensor) -> None:
@@ -110,7 +139,7 @@ class BarrierChain:
             for i in range(self.n - 1):
                 fn = self.links(i + 1)[i]
                 h, dh = self.time_derivative(fn, tt, x)
-                c, bad = self.policy.choose(i, h, dh)
+                c, bad = self.policy.choose(i, h, dh, self.kappa / self.dt)
                 self.gains.append(c)
                 violated |= bad
         self.gains.append(self.policy.last(like))
@@ -138,17 +167,41 @@ class BarrierChain:
         if self.window < 0:
             raise ConfigError(expected("window", "start_window() before constraint()", self.window))
         R = x.shape[0]
-        tt = torch.full((R, 1), float(t), dtype=x.dtype, device=x.device)
-        fns = self.links(self.n)
-        h_n, Lh = self.time_derivative(fns[-1], tt, x)
-        J = self.barrier.jacobian(x[..., : self.m])  # (R, d_h, m) = dh_n/dx_n
+        q = x[..., : self.m]
+        if self.fast and self.n == 2:
+            dq = x[..., self.m :]
+            h1 = self.barrier(q)
+            J = self.barrier.jacobian(q)
+            Jdq = (J @ dq.unsqueeze(-1)).squeeze(-1)
+            p, dp = self._phi_explicit(t)
+            c1, c2 = self.gains
+            h_n = Jdq + c1 * p * h1
+            Lh = self.barrier.curvature(q, dq) + c1 * dp * h1 + c1 * p * Jdq
+            cp = c2 * p
+        else:
+            tt = torch.full((R, 1), float(t), dtype=x.dtype, device=x.device)
+            h_n, Lh = self.time_derivative(self.links(self.n)[-1], tt, x)
+            J = self.barrier.jacobian(q)  # (R, d_h, m) = dh_n/dx_n
+            h1 = self.barrier(q) if self.n > 1 else h_n
+            cp = self.gains[-1] * self._phi(tt)
         drift = f if mu is None else f + mu
-        known = Lh + self.gains[-1] * self._phi(tt) * h_n + (J @ drift.unsqueeze(-1)).squeeze(-1)
+        known = Lh + cp * h_n + (J @ drift.unsqueeze(-1)).squeeze(-1)
         if eta is not None:
             known = known - (J.abs() @ eta.unsqueeze(-1)).squeeze(-1)
         A = J @ g
-        h1 = self.barrier(x[..., : self.m]) if self.n > 1 else h_n
         return A, -known, h1
+
+    def _phi_explicit(self, t: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """Capped phi and its exact derivative ``(R, d_h)`` at time ``t`` (0 once frozen)."""
+        t0, T = self.schedule.windows[self.window]
+        like = self.gains[0]
+        s = torch.tensor(t - t0, dtype=like.dtype, device=like.device)
+        if self.s_cap is None:
+            return phi(s, T, self.schedule.alpha), dphi(s, T, self.schedule.alpha)
+        s_eff = torch.minimum(s, self.s_cap)
+        frozen = s >= self.s_cap
+        dp = torch.where(frozen, torch.zeros_like(s_eff), dphi(s_eff, T, self.schedule.alpha))
+        return phi(s_eff, T, self.schedule.alpha), dp
 
     def values(self, t: float, x: torch.Tensor) -> list[torch.Tensor]:
         """[h_1, ..., h_n] ``(R, d_h)`` each at time ``t``."""

@@ -21,6 +21,12 @@ Gradients (``gradient="polish"``, default) flow through the polish formula, whic
 implicit-function derivative of (13) for the identified active set; ``gradient="layer"`` uses the
 cvxpylayers backward of the relaxed problem instead.
 
+**Warm start** (default): consecutive control steps have the same active set almost always. The
+previous step's active set is tried first (plus two active-set corrections); problems that pass
+the KKT check are solved exactly without calling the solver (the KKT conditions are sufficient
+for this convex QP, so this changes no answer); the rest go through the layer as above. Call
+:meth:`reset` between independent batches (controllers do so at every rollout start).
+
 Shapes: ``A (..., k, m)``, ``b (..., k)``, ``u_nom (..., m)``; batch dims are flattened only here.
 """
 
@@ -71,6 +77,7 @@ class SafetyQP:
         slack_weight: float = QP_SLACK_WEIGHT,
         polish: bool = True,
         gradient: str = "polish",
+        warm_start: bool = True,
         dtype: torch.dtype = torch.float64,
         device: str | torch.device = "cpu",
     ) -> None:
@@ -85,6 +92,8 @@ class SafetyQP:
         m, k = int(num_inputs), int(num_constraints)
         self.m, self.k = m, k
         self.solver, self.polish, self.gradient = solver, polish, gradient
+        self.warm_start = bool(warm_start) and polish
+        self._last_mask: torch.Tensor | None = None
         self.dtype, self.device = dtype, torch.device(device)
 
         def bound(name, value, sign):
@@ -145,52 +154,121 @@ class SafetyQP:
         u_nom = u_nom.expand(*batch, m).reshape(-1, m)
         scale = A.norm(dim=-1).clamp_min(1e-12)
         An, bn = A / scale.unsqueeze(-1), b / scale
+        G, h = self._stack(An, bn)
+        B, rows = G.shape[0], G.shape[1]
         if self.gradient == "layer":
-            u_s, s = self.layer(An, bn, u_nom)
+            u_s, _ = self.layer(An, bn, u_nom)
+            u_s = self._clip(u_s.to(A.dtype))
+            violation = (bn - (An @ u_s.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
+            ok = violation.amax(-1) <= QP_FEASIBILITY_TOL * (1 + bn.abs().amax(-1))
+            u, active = u_s, violation > -QP_ACTIVE_TOL
         else:
             with torch.no_grad():
-                u_s, s = self.layer(An.detach(), bn.detach(), u_nom.detach())
-        u_s = u_s.to(A.dtype)
-        violation = (bn - (An @ u_s.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
-        if self.polish:
-            u, ok, active = self._polish(An, bn, u_nom, u_s)
-        else:
-            ok = violation.amax(-1) <= QP_FEASIBILITY_TOL
-            u, active = u_s, (violation > -QP_ACTIVE_TOL)
-        u = torch.where(ok.unsqueeze(-1), u, u_s)
+                Gd, hd, ud = G.detach(), h.detach(), u_nom.detach()
+                ok = torch.zeros(B, dtype=torch.bool, device=G.device)
+                mask = torch.zeros(B, rows, dtype=torch.bool, device=G.device)
+                if (
+                    self.warm_start
+                    and self._last_mask is not None
+                    and self._last_mask.shape == (B, rows)
+                ):
+                    # previous step's active set, certified by the KKT check (sufficient for a convex QP)
+                    mask, ok = self._active_set(Gd, hd, ud, self._last_mask.clone(), iterations=2)
+                u_s = torch.zeros_like(ud)
+                todo = (~ok).nonzero().flatten()
+                if todo.numel():
+                    sol, _ = self.layer(An.detach()[todo], bn.detach()[todo], ud[todo])
+                    sol = self._clip(sol.to(A.dtype))
+                    u_s[todo] = sol
+                    if self.polish:
+                        start = (
+                            (Gd[todo] @ sol.unsqueeze(-1)).squeeze(-1) - hd[todo]
+                        ) <= QP_ACTIVE_TOL * (1 + hd[todo].abs())
+                        m_t, ok_t = self._active_set(
+                            Gd[todo], hd[todo], ud[todo], start, iterations=rows + 1
+                        )
+                        mask[todo], ok[todo] = m_t, ok_t
+                    else:
+                        viol = (
+                            bn.detach()[todo] - (An.detach()[todo] @ sol.unsqueeze(-1)).squeeze(-1)
+                        ).clamp_min(0.0)
+                        ok[todo] = viol.amax(-1) <= QP_FEASIBILITY_TOL * (
+                            1 + bn.detach()[todo].abs().amax(-1)
+                        )
+                        mask[todo] = viol > -QP_ACTIVE_TOL
+                self._last_mask = torch.where(ok.unsqueeze(-1), mask, torch.zeros_like(mask))
+            if self.polish:
+                u_p, _ = self._project(G, h, u_nom, mask)
+                u = torch.where(ok.unsqueeze(-1), u_p, u_s)
+            else:
+                u = u_s
+            active = mask
+        violation = (bn - (An @ u.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
         slack = torch.where(ok.unsqueeze(-1), torch.zeros_like(violation), violation * scale)
-        infeasible = ~ok
         shape = tuple(batch)
         return QPResult(
             u=u.reshape(*shape, m),
             slack=slack.reshape(*shape, k),
-            infeasible=infeasible.reshape(shape),
+            infeasible=(~ok).reshape(shape),
             active=active[..., :k].reshape(*shape, k),
             polished=ok.reshape(shape),
         )
 
-    def _polish(self, An, bn, u_nom, u_s):
-        """Exact KKT solve on the active set of the relaxed solution ``u_s (B, m)``; returns
-        (u, ok (B,), active (B, k + box rows))."""
+    def reset(self) -> None:
+        """Forget the warm-start active set (call at the start of a rollout)."""
+        self._last_mask = None
+
+    def _clip(self, u: torch.Tensor) -> torch.Tensor:
+        """The interior-point answer may overshoot a hard bound by ~1e-7: clip to the box."""
+        if self.u_min is not None:
+            u = torch.maximum(u, self.u_min.to(u))
+        if self.u_max is not None:
+            u = torch.minimum(u, self.u_max.to(u))
+        return u
+
+    def _stack(self, An: torch.Tensor, bn: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """G (B, k + box rows, m), h: barrier rows followed by the input-bound rows."""
+        if self._G_box is None:
+            return An, bn
         B = An.shape[0]
-        if self._G_box is not None:
-            G = torch.cat([An, self._G_box.to(An).expand(B, *self._G_box.shape)], dim=1)
-            h = torch.cat([bn, self._h_box.to(An).expand(B, -1)], dim=1)
-        else:
-            G, h = An, bn
-        with torch.no_grad():
-            resid = (G @ u_s.unsqueeze(-1)).squeeze(-1) - h
-            active = resid <= QP_ACTIVE_TOL * (1 + h.abs())
-        mask = active.to(G.dtype)
-        Gm = G * mask.unsqueeze(-1)
-        rhs = mask * (h - (G @ u_nom.unsqueeze(-1)).squeeze(-1))
-        eye = torch.eye(G.shape[1], dtype=G.dtype, device=G.device)
-        K = Gm @ Gm.transpose(-1, -2) + torch.diag_embed(1 - mask) * eye
-        lam = (torch.linalg.pinv(K, hermitian=True) @ rhs.unsqueeze(-1)).squeeze(-1) * mask
+        G = torch.cat([An, self._G_box.to(An).expand(B, *self._G_box.shape)], dim=1)
+        h = torch.cat([bn, self._h_box.to(An).expand(B, -1)], dim=1)
+        return G, h
+
+    @staticmethod
+    def _project(G, h, u_nom, mask):
+        """u = u_nom + G_S^T lambda_S with (G_S G_S^T) lambda_S = h_S - G_S u_nom on ``mask``."""
+        maskf = mask.to(G.dtype)
+        Gm = G * maskf.unsqueeze(-1)
+        rhs = maskf * (h - (G @ u_nom.unsqueeze(-1)).squeeze(-1))
+        K = Gm @ Gm.transpose(-1, -2) + torch.diag_embed(1 - maskf)
+        lam = (torch.linalg.pinv(K, hermitian=True) @ rhs.unsqueeze(-1)).squeeze(-1) * maskf
         u = u_nom + (Gm.transpose(-1, -2) @ lam.unsqueeze(-1)).squeeze(-1)
-        with torch.no_grad():
-            resid_p = (G @ u.unsqueeze(-1)).squeeze(-1) - h
-            ok = (resid_p >= -QP_FEASIBILITY_TOL * (1 + h.abs())).all(-1) & (
-                lam >= -QP_MULTIPLIER_TOL * (1 + lam.abs().amax(-1, keepdim=True))
-            ).all(-1)
-        return u, ok, active
+        return u, lam
+
+    def _active_set(self, G, h, u_nom, mask, iterations: int):
+        """Primal active-set refinement from ``mask (B, rows)``: solve the KKT system on the
+        mask; where a multiplier is negative drop the most negative row, else add the most
+        violated row; stop when every problem passes the KKT check (then its projection is the
+        exact optimum). Returns (mask, ok (B,))."""
+        rows = G.shape[1]
+        tol_f = QP_FEASIBILITY_TOL * (1 + h.abs())
+        ok = torch.zeros(G.shape[0], dtype=torch.bool, device=G.device)
+        for _ in range(iterations):
+            u, lam = self._project(G, h, u_nom, mask)
+            resid = (G @ u.unsqueeze(-1)).squeeze(-1) - h
+            lam_tol = QP_MULTIPLIER_TOL * (1 + lam.abs().amax(-1, keepdim=True))
+            neg = mask & (lam < -lam_tol)
+            viol = ~mask & (resid < -tol_f)
+            ok = ~neg.any(-1) & ~viol.any(-1)
+            if bool(ok.all()):
+                break
+            drop = torch.nn.functional.one_hot(
+                torch.where(neg, lam, torch.inf).argmin(-1), rows
+            ).bool()
+            add = torch.nn.functional.one_hot(
+                torch.where(viol, resid, torch.inf).argmin(-1), rows
+            ).bool()
+            change = torch.where(neg.any(-1, keepdim=True), drop, add) & ~ok.unsqueeze(-1)
+            mask = mask ^ change
+        return mask, ok

@@ -5,8 +5,9 @@ are chosen from the current state, per run and per barrier, as
 
     c_i = min(ceiling, max(floor, (1 + margin) * max{0, -dh_i(t0)/h_i(t0)} + margin))
 
-(h_i(t0) = 0 with dh_i(t0) < 0 has no finite admissible gain: the ceiling is used and the run is
-flagged ``gain_capped``). c_n > 0 is a constant from the configuration.
+(h_i(t0) -> 0 with dh_i(t0) < 0 needs an unbounded gain: the ceiling, by default kappa / dt, the
+largest rate the sampled loop supports, is used and the entry is flagged ``gain_violated``).
+c_n > 0 is a constant from the configuration.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ class GainPolicy:
     c_last: float | Sequence[float] = 1.0
     floor: float = GAIN_FLOOR
     margin: float = GAIN_MARGIN
-    ceiling: float = GAIN_CEILING
+    ceiling: float | None = GAIN_CEILING
     fixed: Sequence[float] | None = None
 
     def __post_init__(self) -> None:
@@ -44,7 +45,7 @@ class GainPolicy:
             raise ValueRangeError(
                 expected("safety.gains.margin", "a number > 0 (strict inequality)", self.margin)
             )
-        if not self.ceiling >= self.floor:
+        if self.ceiling is not None and not self.ceiling >= self.floor:
             raise ValueRangeError(
                 expected("safety.gains.ceiling", f"a number >= floor = {self.floor}", self.ceiling)
             )
@@ -55,10 +56,12 @@ class GainPolicy:
             raise ValueRangeError(expected("safety.gains.fixed", "numbers > 0", self.fixed))
 
     def choose(
-        self, i: int, h: torch.Tensor, dh: torch.Tensor
+        self, i: int, h: torch.Tensor, dh: torch.Tensor, default_ceiling: float
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Gain c_{i+1} ``(R, d_h)`` from h_i(t0), dh_i(t0) ``(R, d_h)``, and whether the
-        theorem's condition is violated (capped) for each entry."""
+        theorem's condition is violated (capped) for each entry. ``default_ceiling`` applies when
+        ``ceiling`` is None (the chain passes kappa / dt)."""
+        ceiling = default_ceiling if self.ceiling is None else self.ceiling
         bound = torch.where(
             h != 0,
             -dh / torch.where(h != 0, h, torch.ones_like(h)),
@@ -70,7 +73,9 @@ class GainPolicy:
             c = (c[i] if c.ndim else c).expand_as(h).clone()
         else:
             c = torch.clamp(
-                (1 + self.margin) * bound + self.margin, min=self.floor, max=self.ceiling
+                (1 + self.margin) * bound + self.margin,
+                min=self.floor,
+                max=max(ceiling, self.floor),
             )
         violated = ~(c > bound)
         return c, violated

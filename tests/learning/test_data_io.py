@@ -1,0 +1,264 @@
+"""Training data construction, argument validation and safe persistence of MultiOutputGP."""
+
+from __future__ import annotations
+
+import math
+import os
+import pickle
+
+import pytest
+import torch
+from learning_helpers import F64, dataset, make_data
+
+from ptsf_torch.exceptions import ConfigError, NonFiniteError, ShapeError, ValueRangeError
+from ptsf_torch.learning import InputMap, MultiOutputGP, TrainingData, make_dataset, paper_box
+from ptsf_torch.uncertainty import SinusoidalUncertainty, sample_offsets
+
+PAPER_D = SinusoidalUncertainty([[5, 0], [0, 5]], [[0, 3], [3, 0]], [0, 30])
+
+
+# ------------------------------------------------------------------------------------ data
+def test_paper_grid_dataset():
+    """900 points on the 30 x 30 grid over [-2 pi, 2 pi]^2, GP input x1 of the 4-D state, noise
+    std 0.01, one offset per Monte Carlo run."""
+    g = torch.Generator().manual_seed(0)
+    offsets = sample_offsets(3, 2, 15.0, g)
+    d = PAPER_D.with_offset(offsets)
+    data = make_dataset(d, 3, InputMap("x1", 2, 4), paper_box(), 900, "grid", 0.01, g)
+    assert data.inputs.shape == (1, 900, 2) and data.targets.shape == (3, 900, 2)
+    assert data.inputs.dtype == data.targets.dtype == F64
+    assert data.shared_inputs and data.runs == 3 and data.num_points == 900
+    axis = torch.linspace(-2 * math.pi, 2 * math.pi, 30, dtype=F64)
+    X = data.inputs[0]
+    for k in range(2):
+        torch.testing.assert_close(torch.unique(X[:, k]), axis, rtol=0, atol=1e-12)
+    assert torch.unique(X, dim=0).shape[0] == 900
+    torch.testing.assert_close(data.box, torch.tensor(paper_box(), dtype=F64))
+    torch.testing.assert_close(data.noise_std, torch.tensor([0.01, 0.01], dtype=F64))
+    # targets = d(x) + noise, d from the paper's closed form plus the run's offset
+    q1, q2 = X[:, 0], X[:, 1]
+    clean = torch.stack(
+        [5 * torch.sin(q1) + 3 * torch.cos(q2), 3 * torch.cos(q1) + 5 * torch.sin(q2) + 30], -1
+    )
+    clean = clean.unsqueeze(0) + offsets[:, None, :]
+    res = data.targets - clean
+    assert res.abs().max() < 6 * 0.01
+    assert 0.009 < float(res.std()) < 0.011
+    assert abs(float(res.mean())) < 0.002
+
+
+def test_input_map_pads_other_blocks_with_zeros():
+    seen = {}
+
+    def d_true(x):
+        seen["x"] = x
+        return x[..., :2] * 2.0
+
+    g = torch.Generator().manual_seed(1)
+    data = make_dataset(d_true, 2, InputMap("x1", 2, 4), [[-1, 1], [-1, 1]], 16, "grid", 0.0, g)
+    assert seen["x"].shape == (2, 16, 4)
+    assert (seen["x"][..., 2:] == 0).all()
+    torch.testing.assert_close(data.targets, 2.0 * data.inputs.expand(2, 16, 2))
+    full = make_dataset(
+        lambda x: x[..., :2] + x[..., 2:],
+        2,
+        InputMap("state", 2, 4),
+        [[-1, 1]] * 4,
+        10,
+        "uniform",
+        0.0,
+        g,
+    )
+    assert full.inputs.shape == (2, 10, 4)
+
+
+def test_uniform_dataset_has_per_run_inputs_in_box():
+    data = dataset("uniform", runs=3, num_points=50)
+    assert data.inputs.shape == (3, 50, 2) and not data.shared_inputs
+    assert not torch.equal(data.inputs[0], data.inputs[1])
+    assert (data.inputs >= -2).all() and (data.inputs <= 2).all()
+
+
+def test_make_dataset_argument_errors():
+    g = torch.Generator().manual_seed(0)
+    imap = InputMap("x1", 2, 4)
+    with pytest.raises(ConfigError, match=r"data\.num_points"):
+        make_dataset(PAPER_D, 1, imap, paper_box(), 901, "grid", 0.01, g)
+    with pytest.raises(ConfigError, match=r"data\.sampling"):
+        make_dataset(PAPER_D, 1, imap, paper_box(), 900, "sobol", 0.01, g)
+    with pytest.raises(ValueRangeError, match=r"data\.noise_std"):
+        make_dataset(PAPER_D, 1, imap, paper_box(), 900, "grid", -0.01, g)
+    with pytest.raises(ShapeError, match=r"data\.box"):
+        make_dataset(PAPER_D, 1, imap, [[-1, 1]], 900, "grid", 0.01, g)
+    with pytest.raises(ConfigError, match=r"data\.input"):
+        InputMap("q", 2, 4)
+
+
+# ------------------------------------------------------------------------------ validation
+def _tensors(runs=2, n=10, d=2, m=2):
+    g = torch.Generator().manual_seed(0)
+    return (
+        torch.rand(1, n, d, generator=g, dtype=F64),
+        torch.randn(runs, n, m, generator=g, dtype=F64),
+        [0.1] * m,
+        [[0.0, 1.0]] * d,
+    )
+
+
+@pytest.mark.parametrize("which", ["inputs", "targets"])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_nonfinite_training_data_raises(which, bad):
+    x, y, s, box = _tensors()
+    (x if which == "inputs" else y)[0, 3, 1] = bad
+    with pytest.raises(NonFiniteError, match=rf"^{which}:"):
+        make_data(x, y, s, box)
+
+
+def test_mismatched_shapes_raise():
+    x, y, s, box = _tensors()
+    with pytest.raises(ShapeError, match=r"^targets:"):
+        make_data(x, y[:, :9], s, box)
+    with pytest.raises(ShapeError, match=r"^inputs:"):
+        make_data(x.expand(3, 10, 2), y, s, box)  # 3 input sets for 2 runs
+    with pytest.raises(ShapeError, match=r"^inputs:"):
+        make_data(x[0], y, s, box)
+    with pytest.raises(ShapeError, match=r"^data\.box"):
+        make_data(x, y, s, [[0.0, 1.0]])
+    with pytest.raises(ShapeError, match=r"^data\.box"):
+        make_data(x, y, s, [[1.0, 0.0], [0.0, 1.0]])
+
+
+def test_wrong_input_dim_at_prediction_raises():
+    gp = MultiOutputGP(make_data(*_tensors()))
+    with pytest.raises(ShapeError, match=r"^x:"):
+        gp.posterior(torch.zeros(2, 5, 3, dtype=F64))
+    with pytest.raises(ShapeError, match=r"^x:"):
+        gp.posterior(torch.zeros(3, 5, 2, dtype=F64))  # 3 runs for a 2-run model
+    with pytest.raises(ShapeError, match=r"^x:"):
+        gp.posterior(torch.zeros(2, dtype=F64))
+    with pytest.raises(NonFiniteError, match=r"^x:"):
+        gp.check_inputs(torch.tensor([[[0.0, float("nan")]]], dtype=F64))
+    mean, var = gp.posterior(torch.zeros(1, 4, 2, dtype=F64))  # leading 1 broadcasts over runs
+    assert mean.shape == var.shape == (2, 4, 2)
+
+
+@pytest.mark.parametrize(
+    "kwargs,name,exc",
+    [
+        (dict(lengthscale=0.0), "kernel.lengthscale", ValueRangeError),
+        (dict(lengthscale=-0.4), "kernel.lengthscale", ValueRangeError),
+        (dict(lengthscale=float("nan")), "kernel.lengthscale", ValueRangeError),
+        (dict(lengthscale=[0.4, -0.1], ard=True), "kernel.lengthscale", ValueRangeError),
+        (dict(lengthscale=[0.4, 0.5]), "kernel.lengthscale", ShapeError),  # 2 values, no ARD
+        (dict(noise_std=0.0), "gp.noise_std", ValueRangeError),
+        (dict(noise_std=-0.01), "gp.noise_std", ValueRangeError),
+        (dict(signal_std=0.0), "kernel.signal_std", ValueRangeError),
+        (dict(kernel="rq", rq_alpha=-1.0), "kernel.rq_alpha", ValueRangeError),
+        (dict(kernel="periodic"), "kernel.name", ConfigError),
+        (dict(variance_mode="love"), "gp.variance_mode", ConfigError),
+    ],
+)
+def test_invalid_hyperparameters_raise(kwargs, name, exc):
+    data = make_data(*_tensors())
+    with pytest.raises(exc, match="^" + name.replace(".", r"\.") + ":"):
+        MultiOutputGP(data, **kwargs)
+
+
+# ----------------------------------------------------------------------------- persistence
+def _custom_gp():
+    """rq, ARD, cached variance, learnt noise, per-run inputs, distinct hyperparameters per
+    (run, output): everything that load() has to restore."""
+    data = dataset("uniform", runs=2, num_points=30, noise=0.05)
+    gp = MultiOutputGP(
+        data,
+        kernel="rq",
+        ard=True,
+        lengthscale=[0.5, 0.9],
+        signal_std=1.3,
+        rq_alpha=2.5,
+        learn_noise=True,
+        variance_mode="cached",
+    )
+    with torch.no_grad():
+        base = gp.model.covar_module.base_kernel
+        base.lengthscale = torch.tensor(
+            [[[[0.5, 0.9]], [[0.6, 1.1]]], [[[0.7, 0.4]], [[1.2, 0.8]]]], dtype=F64
+        )
+        base.alpha = torch.tensor([[[2.5], [0.7]], [[1.5], [4.0]]], dtype=F64)
+        gp.model.covar_module.outputscale = torch.tensor([[1.69, 0.5], [2.0, 0.9]], dtype=F64)
+        gp.likelihood.noise = torch.tensor([[[0.01], [0.02]], [[0.03], [0.04]]], dtype=F64)
+    return gp
+
+
+def test_save_load_round_trip(tmp_path):
+    gp = _custom_gp()
+    path = tmp_path / "sub" / "gp.pt"
+    gp.save(path)
+    assert path.exists()
+    loaded = MultiOutputGP.load(path)
+    xq = -2 + 4 * torch.rand(2, 20, 2, generator=torch.Generator().manual_seed(3), dtype=F64)
+    with torch.no_grad():
+        m0, v0 = gp.posterior(xq)
+        m1, v1 = loaded.posterior(xq)
+    assert torch.equal(m0, m1) and torch.equal(v0, v1)
+    assert loaded.hyperparameters() == gp.hyperparameters()
+    assert (loaded.kernel_name, loaded.ard, loaded.learn_noise, loaded.variance_mode) == (
+        "rq",
+        True,
+        True,
+        "cached",
+    )
+    assert loaded.likelihood.raw_noise.requires_grad
+    for a in ("inputs", "targets", "noise_std", "box"):
+        assert torch.equal(getattr(loaded.data, a), getattr(gp.data, a))
+    # the checkpoint is plain tensors and builtins: loadable with weights_only=True
+    state = torch.load(path, weights_only=True)
+    assert isinstance(state, dict) and state["format"] == "ptsf_torch.gp/1"
+    assert all(isinstance(v, torch.Tensor) for v in state["model"].values())
+
+
+def test_load_rejects_foreign_checkpoint(tmp_path):
+    path = tmp_path / "other.pt"
+    torch.save({"format": "something/else", "model": {}}, path)
+    with pytest.raises(ConfigError, match=r"^path:"):
+        MultiOutputGP.load(path)
+    torch.save([1, 2, 3], path)
+    with pytest.raises(ConfigError, match=r"^path:"):
+        MultiOutputGP.load(path)
+
+
+class _Evil:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")  # raw pickle.dump file
+@pytest.mark.parametrize("writer", ["torch.save", "pickle.dump"])
+def test_load_refuses_malicious_pickle(tmp_path, writer):
+    marker = tmp_path / "pwned"
+    path = tmp_path / "evil.pt"
+    payload = {"format": "ptsf_torch.gp/1", "model": _Evil(marker)}
+    if writer == "torch.save":
+        torch.save(payload, path)
+    else:
+        with open(path, "wb") as fh:
+            pickle.dump(payload, fh)
+    with pytest.raises(pickle.UnpicklingError, match="weights_only"):
+        MultiOutputGP.load(path)
+    assert not marker.exists()
+    # the payload is live: an unsafe load would have run it (proves the check above can fail)
+    if writer == "torch.save":
+        torch.load(path, weights_only=False)
+    else:
+        pickle.loads(path.read_bytes())
+    assert marker.exists()
+
+
+def test_training_data_dataclass_properties():
+    x, y, s, box = _tensors(runs=3)
+    data = make_data(x, y, s, box)
+    assert isinstance(data, TrainingData)
+    assert (data.runs, data.num_points, data.shared_inputs) == (3, 10, True)

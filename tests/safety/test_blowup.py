@@ -1,0 +1,71 @@
+import math
+
+import pytest
+import torch
+
+from ptsf_torch.exceptions import ConfigError, ValueRangeError
+from ptsf_torch.safety import WindowSchedule, cap_time, dphi, phi
+
+T, ALPHA = 1.0, 400.0
+
+
+def test_phi_is_one_at_window_start_and_matches_eq8():
+    s = torch.linspace(0, 0.99, 100, dtype=torch.float64)
+    t0 = 0.7
+    t = t0 + s
+    eq8 = (T**2 + ALPHA * ((t - t0) ** 2 - (t - t0) * T) ** 2) / (T + t0 - t) ** 2
+    assert torch.allclose(phi(s, T, ALPHA), eq8, rtol=1e-12)
+    assert float(phi(torch.tensor(0.0, dtype=torch.float64), T, ALPHA)) == 1.0
+
+
+@pytest.mark.parametrize("alpha", [0.0, 1.0, 400.0])
+def test_phi_increasing_and_unbounded(alpha):
+    s = torch.linspace(0, 0.999, 2000, dtype=torch.float64)
+    p = phi(s, T, alpha)
+    assert (p.diff() > 0).all()
+    assert p[-1] > 1e5
+
+
+def test_dphi_matches_finite_differences():
+    s = torch.linspace(0.01, 0.95, 50, dtype=torch.float64)
+    eps = 1e-6
+    fd = (phi(s + eps, T, ALPHA) - phi(s - eps, T, ALPHA)) / (2 * eps)
+    assert torch.allclose(dphi(s, T, ALPHA), fd, rtol=1e-7)
+
+
+def test_cap_time_hits_the_rate_limit():
+    c = torch.tensor([[1.0, 5.0, 50.0]], dtype=torch.float64)
+    dt, kappa = 1e-3, 0.5
+    s = cap_time(T, ALPHA, c, dt, kappa)
+    rate = kappa / dt
+    p, dp = c * phi(s, T, ALPHA), c * dphi(s, T, ALPHA)
+    # at s_cap one of the two limits is reached (bisection to ~1e-15), neither is exceeded
+    hit = torch.minimum((p - rate).abs() / rate, (dp - rate**2).abs() / rate**2)
+    assert (hit < 1e-6).all()
+    assert (p <= rate * (1 + 1e-9)).all() and (dp <= rate**2 * (1 + 1e-9)).all()
+    assert (s.diff() < 0).all()  # larger gains freeze earlier
+
+
+def test_capped_phi_is_frozen_with_zero_derivative_after_cap():
+    sched = WindowSchedule([(0.0, 1.0)], ALPHA)
+    s_cap = torch.tensor([[0.5]], dtype=torch.float64)
+    t = torch.tensor([[0.3], [0.8]], dtype=torch.float64, requires_grad=True)
+    p = sched.phi(0, t, s_cap)
+    (g,) = torch.autograd.grad(p.sum(), t)
+    assert torch.allclose(p[1], phi(torch.tensor(0.5, dtype=torch.float64), T, ALPHA))
+    assert g[1].item() == 0.0
+    assert math.isclose(g[0].item(), float(dphi(torch.tensor(0.3, dtype=torch.float64), T, ALPHA)), rel_tol=1e-12)
+
+
+def test_window_index_and_validation():
+    sched = WindowSchedule([(0.0, 1.0), (1.0, 3.0)], 400)
+    assert [sched.index(t) for t in (0.0, 0.5, 0.999, 1.0, 2.5, 10.0)] == [0, 0, 0, 1, 1, 1]
+    assert WindowSchedule([(0.5, 1.0)]).index(0.1) == -1
+    with pytest.raises(ValueRangeError, match="T_pre"):
+        WindowSchedule([(0.0, 0.0)])
+    with pytest.raises(ValueRangeError, match="non-overlapping"):
+        WindowSchedule([(0.0, 1.0), (0.5, 1.0)])
+    with pytest.raises(ValueRangeError, match="alpha"):
+        WindowSchedule([(0.0, 1.0)], alpha=-1)
+    with pytest.raises(ConfigError, match="windows"):
+        WindowSchedule([])

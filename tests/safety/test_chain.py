@@ -1,0 +1,221 @@
+"""The autograd barrier chain against hand-derived closed forms and finite differences."""
+
+import math
+
+import pytest
+import torch
+
+from ptsf_torch.robots import TwoLinkArm
+from ptsf_torch.safety import (
+    BarrierChain,
+    GainPolicy,
+    LinearBarrier,
+    WindowSchedule,
+    dphi,
+    paper_joint_barrier,
+    phi,
+)
+from ptsf_torch.safety.barriers import Barrier
+from ptsf_torch.systems import IntegratorChain
+
+D = torch.float64
+ALPHA, T = 400.0, 1.0
+
+
+def _chain(barrier, order, m, gains):
+    chain = BarrierChain(barrier, order, m, WindowSchedule([(0.0, T)], ALPHA), GainPolicy(), dt=1e-3)
+    chain.window = 0
+    chain.gains = gains
+    chain.s_cap = None
+    return chain
+
+
+def test_linear_barriers_second_order_closed_form():
+    """h3 = ddh1 + (c1 dphi + c1 c2 phi^2) h1 + (c1 + c2) phi dh1, tightened by |a| eta."""
+    gen = torch.Generator().manual_seed(0)
+    robot = TwoLinkArm()
+    bar = paper_joint_barrier()
+    R = 5
+    x = torch.randn(R, 4, generator=gen, dtype=D)
+    c1 = 0.5 + torch.rand(R, 4, generator=gen, dtype=D) * 3
+    c2 = 0.5 + torch.rand(R, 4, generator=gen, dtype=D)
+    chain = _chain(bar, 2, 2, [c1, c2])
+    t = 0.37
+    f, g = robot.f_and_g(x)
+    mu = torch.randn(R, 2, generator=gen, dtype=D)
+    eta = torch.rand(R, 2, generator=gen, dtype=D)
+    A, b, h1 = chain.constraint(t, x, f, g, mu, eta)
+    a = bar.normals  # (4, 2)
+    q, dq = x[:, :2], x[:, 2:]
+    s = torch.tensor(t, dtype=D)
+    p, dp = phi(s, T, ALPHA), dphi(s, T, ALPHA)
+    H1 = q @ a.T + bar.offsets
+    dH1 = dq @ a.T
+    A_ref = a @ g  # (R, 4, 2)
+    known = (f + mu) @ a.T - eta @ a.abs().T + (c1 * dp + c1 * c2 * p**2) * H1 + (c1 + c2) * p * dH1
+    assert torch.allclose(A, A_ref, atol=1e-12)
+    assert torch.allclose(b, -known, atol=1e-10)
+    assert torch.allclose(h1, H1)
+
+
+def test_third_order_chain_on_triple_integrator_closed_form():
+    """n = 3, h = a x1 + b0 on x1''' = u (+ mu): closed form with phi, dphi, ddphi."""
+    gen = torch.Generator().manual_seed(1)
+    sys3 = IntegratorChain(3, 1)
+    a, b0 = -1.3, 0.8
+    bar = LinearBarrier([[a]], [b0])
+    R = 4
+    x = torch.randn(R, 3, generator=gen, dtype=D)
+    c1, c2, c3 = (0.5 + torch.rand(R, 1, generator=gen, dtype=D) for _ in range(3))
+    chain = _chain(bar, 3, 1, [c1, c2, c3])
+    t = 0.41
+    f, g = sys3.f_and_g(x)
+    mu = torch.randn(R, 1, generator=gen, dtype=D)
+    eta = torch.rand(R, 1, generator=gen, dtype=D)
+    A, b, _ = chain.constraint(t, x, f, g, mu, eta)
+    s = t
+    p = (T / (T - s)) ** 2 + ALPHA * s**2
+    dp = 2 * T**2 / (T - s) ** 3 + 2 * ALPHA * s
+    ddp = 6 * T**2 / (T - s) ** 4 + 2 * ALPHA
+    x1, x2, x3 = x[:, :1], x[:, 1:2], x[:, 2:3]
+    h1 = a * x1 + b0
+    h2 = a * x2 + c1 * p * h1
+    h3 = a * x3 + c1 * dp * h1 + c1 * p * a * x2 + c2 * p * h2
+    # dh3/dt without the x3' term, then h4 = dh3 + c3 phi h3
+    dh3_known = (
+        c1 * ddp * h1 + 2 * c1 * dp * a * x2 + c1 * p * a * x3
+        + c2 * dp * h2 + c2 * p * (a * x3 + c1 * dp * h1 + c1 * p * a * x2)
+    )
+    known = dh3_known + c3 * p * h3 + a * mu - abs(a) * eta
+    assert torch.allclose(A, torch.full_like(A, a), atol=1e-12)
+    assert torch.allclose(b, -known, rtol=1e-10, atol=1e-8)
+    # the chain values agree too
+    vals = chain.values(t, x)
+    assert torch.allclose(vals[1], h2) and torch.allclose(vals[2], h3, rtol=1e-10)
+
+
+class _Nonlinear(Barrier):
+    def __init__(self):
+        super().__init__(2, ["ellipse", "coupled"])
+
+    def __call__(self, q):
+        return torch.stack([1 - q[..., 0] ** 2 - 0.5 * q[..., 1] ** 2, torch.sin(q[..., 0]) * q[..., 1] + 0.3], -1)
+
+
+def test_nonlinear_barrier_matches_finite_differences():
+    """A u - b equals h*_3(t, x, u) computed by nested central differences along the flow."""
+    gen = torch.Generator().manual_seed(2)
+    robot = TwoLinkArm()
+    bar = _Nonlinear()
+    R = 3
+    x = 0.5 * torch.randn(R, 4, generator=gen, dtype=D)
+    c1 = torch.tensor([[1.5, 2.0]], dtype=D).expand(R, 2)
+    c2 = torch.tensor([[0.7, 1.1]], dtype=D).expand(R, 2)
+    chain = _chain(bar, 2, 2, [c1, c2])
+    t = 0.3
+    f, g = robot.f_and_g(x)
+    mu = torch.randn(R, 2, generator=gen, dtype=D)
+    eta = torch.rand(R, 2, generator=gen, dtype=D)
+    A, b, _ = chain.constraint(t, x, f, g, mu, eta)
+
+    def ph(tt):
+        return (T / (T - tt)) ** 2 + ALPHA * tt**2
+
+    def h2(tt, xx, e=1e-6):
+        q, dq = xx[:, :2], xx[:, 2:]
+        return (bar(q + e * dq) - bar(q - e * dq)) / (2 * e) + c1 * ph(tt) * bar(q)
+
+    J = bar.jacobian(x[:, :2])
+    for u in (torch.zeros(R, 2, dtype=D), torch.randn(R, 2, generator=gen, dtype=D) * 10):
+        acc = f + (g @ u.unsqueeze(-1)).squeeze(-1) + mu
+        xdot = torch.cat([x[:, 2:], acc], -1)
+        e = 1e-4
+        dh2 = (h2(t + e, x + e * xdot) - h2(t - e, x - e * xdot)) / (2 * e)
+        h3 = dh2 + c2 * ph(t) * h2(t, x) - (J.abs() @ eta.unsqueeze(-1)).squeeze(-1)
+        lhs = (A @ u.unsqueeze(-1)).squeeze(-1) - b
+        assert torch.allclose(lhs, h3, rtol=1e-5, atol=1e-4), (lhs, h3)
+
+
+def test_jacobian_autograd_default_matches_finite_differences():
+    bar = _Nonlinear()
+    q = torch.randn(4, 2, dtype=D)
+    J = bar.jacobian(q)
+    e = 1e-6
+    fd = torch.stack([(bar(q + e * ei) - bar(q - e * ei)) / (2 * e) for ei in torch.eye(2, dtype=D)], -1)
+    assert torch.allclose(J, fd, atol=1e-8)
+
+
+def test_constraint_is_affine_in_u_and_adding_a_constant_shifts_b_as_predicted():
+    """Adding delta to a linear barrier's offset adds delta to h1 and
+    (c1 dphi + c1 c2 phi^2) delta to -b (the derivative terms are unchanged)."""
+    robot = TwoLinkArm()
+    x = torch.randn(3, 4, dtype=D)
+    c1 = torch.full((3, 4), 2.0, dtype=D)
+    c2 = torch.full((3, 4), 1.0, dtype=D)
+    base = paper_joint_barrier()
+    delta = 0.25
+    shifted = LinearBarrier(base.normals, base.offsets + delta)
+    f, g = robot.f_and_g(x)
+    t = 0.2
+    A0, b0, _ = _chain(base, 2, 2, [c1, c2]).constraint(t, x, f, g)
+    A1, b1, _ = _chain(shifted, 2, 2, [c1, c2]).constraint(t, x, f, g)
+    s = torch.tensor(t, dtype=D)
+    expected = (c1 * dphi(s, T, ALPHA) + c1 * c2 * phi(s, T, ALPHA) ** 2) * delta
+    assert torch.allclose(A0, A1)
+    assert torch.allclose(b0 - b1, expected, rtol=1e-10)
+
+
+def test_start_window_gains_satisfy_theorem1():
+    robot = TwoLinkArm()
+    bar = paper_joint_barrier()
+    chain = BarrierChain(bar, 2, 2, WindowSchedule([(0.0, 1.0), (1.0, 3.0)], 400), GainPolicy(), dt=1e-3)
+    gen = torch.Generator().manual_seed(3)
+    x = torch.cat([torch.rand(6, 2, generator=gen, dtype=D), torch.randn(6, 2, generator=gen, dtype=D)], -1)
+    chain.start_window(1, 1.0, x)
+    c1, c2 = chain.gains
+    h = bar(x[:, :2])
+    dh = x[:, 2:] @ bar.normals.T
+    bound = (-dh / h).clamp_min(0)
+    ok = ~chain.gain_violated
+    assert (c1[ok] > bound[ok]).all()
+    assert (c1 >= chain.policy.floor).all() and torch.allclose(c2, torch.ones_like(c2))
+    assert (c1 <= chain.kappa / chain.dt + 1e-12).all()
+    # at t0 the capped phi is 1 and h2(t0) = dh1 + c1 h1
+    vals = chain.values(1.0, x)
+    assert torch.allclose(vals[1], dh + c1 * h)
+    assert chain.s_cap.shape == (6, 4) and (chain.s_cap > 0).all()
+
+
+def test_barrier_dimension_mismatch_is_rejected():
+    from ptsf_torch.exceptions import ConfigError
+
+    with pytest.raises(ConfigError, match="barrier"):
+        BarrierChain(paper_joint_barrier(), 2, 3, WindowSchedule([(0.0, 1.0)]), GainPolicy(), 1e-3)
+    with pytest.raises(ConfigError, match="barrier"):
+        LinearBarrier([[1.0, 0.0, 0.0]], [0.0], robot=TwoLinkArm())
+    _ = math
+
+
+@pytest.mark.parametrize("kind", ["linear", "nonlinear", "task_space"])
+@pytest.mark.parametrize("capped", [False, True])
+def test_second_order_fast_path_equals_generic_autograd_chain(kind, capped):
+    from ptsf_torch.safety import TaskSpaceBarrier
+
+    robot = TwoLinkArm()
+    bar = {"linear": paper_joint_barrier(), "nonlinear": _Nonlinear(), "task_space": TaskSpaceBarrier(robot)}[kind]
+    gen = torch.Generator().manual_seed(7)
+    R = 4
+    x = torch.randn(R, 4, generator=gen, dtype=D)
+    c1 = 0.5 + torch.rand(R, bar.dim, generator=gen, dtype=D) * 3
+    c2 = 0.5 + torch.rand(R, bar.dim, generator=gen, dtype=D)
+    f, g = robot.f_and_g(x)
+    mu, eta = torch.randn(R, 2, generator=gen, dtype=D), torch.rand(R, 2, generator=gen, dtype=D)
+    out = []
+    for fast in (True, False):
+        chain = _chain(bar, 2, 2, [c1, c2])
+        chain.fast = fast
+        if capped:  # half of the entries frozen before t, half after
+            chain.s_cap = torch.where(torch.rand(R, bar.dim, generator=torch.Generator().manual_seed(1)) > 0.5, 0.2, 0.6).to(D)
+        out.append(chain.constraint(0.4, x, f, g, mu, eta))
+    for a, b in zip(*out):
+        assert torch.allclose(a, b, rtol=1e-11, atol=1e-9)

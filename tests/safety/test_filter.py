@@ -1,0 +1,155 @@
+"""The QP filter against independent cvxpy solves; feasibility, minimality, slack, gradients."""
+
+import cvxpy as cp
+import numpy as np
+import pytest
+import torch
+
+from ptsf_torch.exceptions import ConfigError, ShapeError
+from ptsf_torch.safety import SafetyQP
+
+D = torch.float64
+
+
+def _reference(A, b, u_nom, u_min=None, u_max=None):
+    """Independent Clarabel solve of min ||u - u_nom||^2 s.t. A u >= b (tight tolerances)."""
+    out, feasible = [], []
+    for i in range(A.shape[0]):
+        u = cp.Variable(A.shape[-1])
+        scale = np.linalg.norm(A[i].numpy(), axis=1)
+        cons = [(A[i].numpy() / scale[:, None]) @ u >= b[i].numpy() / scale]
+        if u_min is not None:
+            cons.append(u >= u_min)
+        if u_max is not None:
+            cons.append(u <= u_max)
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(u - u_nom[i].numpy())), cons)
+        try:
+            prob.solve(solver="CLARABEL", tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11)
+        except cp.error.SolverError:
+            prob.solve(solver="CLARABEL")
+        ok = prob.status == "optimal"
+        feasible.append(ok)
+        out.append(u.value if ok else np.full(A.shape[-1], np.nan))
+    return torch.tensor(np.stack(out)), torch.tensor(feasible)
+
+
+def _problems(seed, B=120, k=4, m=2):
+    gen = torch.Generator().manual_seed(seed)
+    A = torch.randn(B, k, m, generator=gen, dtype=D) * torch.logspace(-1, 2, B, dtype=D)[:, None, None]
+    b = torch.randn(B, k, generator=gen, dtype=D) * torch.logspace(-1, 3, B, dtype=D)[:, None]
+    u_nom = 5 * torch.randn(B, m, generator=gen, dtype=D)
+    return A, b, u_nom
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_agrees_with_independent_cvxpy_solve(seed):
+    A, b, u_nom = _problems(seed)
+    res = SafetyQP(2, 4)(A, b, u_nom)
+    ref, feasible = _reference(A, b, u_nom)
+    assert feasible.sum() > 30 and (~feasible).sum() > 5  # both cases exercised
+    assert torch.equal(res.infeasible, ~feasible)
+    err = (res.u[feasible] - ref[feasible]).abs() / (1 + ref[feasible].abs())
+    assert err.max() < 1e-6
+    # feasible: all constraints hold, slack exactly zero
+    viol = b[feasible] - (A[feasible] @ res.u[feasible].unsqueeze(-1)).squeeze(-1)
+    assert (viol <= 1e-6 * (1 + b[feasible].abs())).all()
+    assert (res.slack[feasible] == 0).all()
+    # infeasible: flagged with positive slack, finite input, never silently zero
+    assert (res.slack[~feasible].amax(-1) > 0).all()
+    assert torch.isfinite(res.u).all()
+    assert (res.u[~feasible].abs().sum(-1) > 0).all()
+
+
+def test_minimal_distance_and_inactive_passthrough():
+    A = torch.tensor([[[1.0, 0.0]], [[1.0, 0.0]]], dtype=D)
+    b = torch.tensor([[2.0], [-5.0]], dtype=D)
+    u_nom = torch.tensor([[0.0, 3.0], [0.0, 3.0]], dtype=D)
+    res = SafetyQP(2, 1)(A, b, u_nom)
+    assert torch.allclose(res.u[0], torch.tensor([2.0, 3.0], dtype=D), atol=1e-12)  # projection
+    assert torch.allclose(res.u[1], u_nom[1], atol=1e-12)  # constraint inactive: u = u_nom
+    assert res.active[0, 0] and not res.active[1, 0]
+
+
+def test_input_bounds_are_hard():
+    A, b, u_nom = _problems(3, B=40)
+    qp = SafetyQP(2, 4, u_min=-20.0, u_max=20.0)
+    res = qp(A, b, u_nom)
+    assert (res.u.abs() <= 20 + 1e-9).all()
+    ref, feasible = _reference(A, b, u_nom, -20.0, 20.0)
+    assert torch.equal(res.infeasible, ~feasible)
+    assert ((res.u[feasible] - ref[feasible]).abs() < 1e-6).all()
+
+
+def test_batched_equals_looped():
+    A, b, u_nom = _problems(4, B=8)
+    qp = SafetyQP(2, 4)
+    full = qp(A, b, u_nom)
+    for i in range(8):
+        one = qp(A[i], b[i], u_nom[i])
+        assert torch.allclose(one.u, full.u[i], atol=1e-10)
+    nested = qp(A.reshape(2, 4, 4, 2), b.reshape(2, 4, 4), u_nom.reshape(2, 4, 2))
+    assert nested.u.shape == (2, 4, 2) and torch.allclose(nested.u.reshape(8, 2), full.u, atol=1e-10)
+
+
+def test_polish_gradients_match_finite_differences_active_and_inactive():
+    gen = torch.Generator().manual_seed(5)
+    A = torch.randn(2, 3, 2, generator=gen, dtype=D)
+    u_nom = torch.randn(2, 2, generator=gen, dtype=D)
+    # first problem: one active row; second: no active row
+    b = torch.stack([
+        (A[0] @ u_nom[0]) + torch.tensor([0.7, -3.0, -3.0], dtype=D),
+        (A[1] @ u_nom[1]) - 3.0,
+    ])
+    qp = SafetyQP(2, 3)
+    res = qp(A, b, u_nom)
+    assert res.active[0].any() and not res.active[1].any()
+
+    def f(A_, b_, u_):
+        return qp(A_, b_, u_).u
+
+    inputs = (A.clone().requires_grad_(), b.clone().requires_grad_(), u_nom.clone().requires_grad_())
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5)
+
+
+def test_layer_gradient_mode_and_validation():
+    A, b, u_nom = _problems(6, B=4)
+    qp = SafetyQP(2, 4, gradient="layer", polish=False)
+    res = qp(A.requires_grad_(), b, u_nom)
+    res.u.sum().backward()
+    assert A.grad is not None and torch.isfinite(A.grad).all()
+    with pytest.raises(ConfigError, match="qp.solver"):
+        SafetyQP(2, 4, solver="nope")
+    with pytest.raises(ShapeError, match="qp inputs"):
+        SafetyQP(2, 4)(A[:, :3], b, u_nom)
+
+
+@pytest.mark.slow
+def test_diffcp_reference_backend_agrees():
+    A, b, u_nom = _problems(7, B=20)
+    a = SafetyQP(2, 4, solver="MOREAU")(A, b, u_nom)
+    c = SafetyQP(2, 4, solver="DIFFCP")(A, b, u_nom)
+    assert torch.equal(a.infeasible, c.infeasible)
+    ok = ~a.infeasible
+    assert ((a.u[ok] - c.u[ok]).abs() < 1e-6 * (1 + a.u[ok].abs())).all()
+
+
+def test_warm_start_changes_no_answer_and_skips_the_solver():
+    A, b, u_nom = _problems(8, B=60)
+    warm, cold = SafetyQP(2, 4), SafetyQP(2, 4, warm_start=False)
+    calls = {"n": 0}
+    layer = warm.layer
+
+    def counting(*args, **kw):
+        calls["n"] += args[0].shape[0]
+        return layer(*args, **kw)
+
+    warm.layer = counting
+    for step in range(5):  # a slowly drifting sequence, like consecutive control steps
+        Ak, bk, uk = A + 1e-3 * step, b + 1e-3 * step, u_nom - 1e-3 * step
+        rw, rc = warm(Ak, bk, uk), cold(Ak, bk, uk)
+        assert torch.equal(rw.infeasible, rc.infeasible)
+        ok = ~rc.infeasible
+        assert torch.allclose(rw.u[ok], rc.u[ok], rtol=1e-10, atol=1e-10)
+    # after the first step only the infeasible problems (plus rare active-set changes) hit the solver
+    infeasible = int(rc.infeasible.sum())
+    assert calls["n"] <= 60 + 4 * (infeasible + 6)
