@@ -10,10 +10,25 @@ from ptsf_torch.train import run
 
 def test_short_end_to_end_run(compose_cfg, tmp_path):
     cfg = compose_cfg(
-        ["+experiment=two_link", "runs=3", "sim.horizon=1.1", "progress=false", "output.formats=[png]", "bound.test_points=200"]
+        [
+            "+experiment=two_link",
+            "runs=3",
+            "sim.horizon=1.1",
+            "progress=false",
+            "output.formats=[png]",
+            "bound.test_points=200",
+        ]
     )
     metrics = run(cfg, tmp_path)
-    for name in ("metrics.json", "rollouts.npz", "gp.pt", "joint_space.png", "barriers.png", "gp_error_bound.png", "control_inputs.png"):
+    for name in (
+        "metrics.json",
+        "rollouts.npz",
+        "gp.pt",
+        "joint_space.png",
+        "barriers.png",
+        "gp_error_bound.png",
+        "control_inputs.png",
+    ):
         assert (tmp_path / name).is_file(), name
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["runs"] == 3 and saved["seed"] == 0 and saved["tol"] == 1e-3

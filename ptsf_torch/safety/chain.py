@@ -38,6 +38,12 @@ import torch
 from torch.func import jvp
 
 from ..exceptions import ConfigError, expected
+from ..settings import PHI_RATE_KAPPA
+from .barriers import Barrier
+from .blowup import WindowSchedule, cap_time, dphi, phi
+from .gains import GainPolicy
+
+__all__ = ["BarrierChain"]
 
 
 def _autograd_jvp(fn, primals, tangents):
@@ -53,14 +59,6 @@ def _autograd_jvp(fn, primals, tangents):
         terms = [(g * v).sum() for g, v in zip(grads, tangents) if g is not None]
         (jv,) = torch.autograd.grad(sum(terms), w, create_graph=True)
     return out, jv
-
-
-from ..settings import PHI_RATE_KAPPA
-from .barriers import Barrier
-from .blowup import WindowSchedule, cap_time, dphi, phi
-from .gains import GainPolicy
-
-__all__ = ["BarrierChain"]
 
 
 class BarrierChain:

@@ -180,9 +180,7 @@ def test_batched_evaluation_matches_elementwise(robot):
             torch.testing.assert_close(V[i, j], robot.potential_energy(qi), **tol)
             torch.testing.assert_close(E[i, j], robot.total_energy(xi), **tol)
             torch.testing.assert_close(P[i, j], robot.frame_positions(qi), **tol)
-            torch.testing.assert_close(
-                tau[i, j], robot.inverse_dynamics(qi, dqi, ddq[i, j]), **tol
-            )
+            torch.testing.assert_close(tau[i, j], robot.inverse_dynamics(qi, dqi, ddq[i, j]), **tol)
             torch.testing.assert_close(dx[i, j], robot.dynamics(xi, u[i, j]), **tol)
 
 

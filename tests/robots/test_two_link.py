@@ -29,7 +29,9 @@ def test_urdf_two_link_equals_analytic_arm():
     q, dq = random_states(2, batch=(32,), seed=21, q_range=math.pi, dq_scale=2.0)
     for a, b in zip(arm.dynamics_terms(q, dq), urdf.dynamics_terms(q, dq)):
         torch.testing.assert_close(b, a, rtol=0, atol=1e-10)
-    torch.testing.assert_close(urdf.potential_energy(q), arm.potential_energy(q), rtol=0, atol=1e-10)
+    torch.testing.assert_close(
+        urdf.potential_energy(q), arm.potential_energy(q), rtol=0, atol=1e-10
+    )
     torch.testing.assert_close(urdf.frame_positions(q), arm.frame_positions(q), rtol=0, atol=1e-10)
     x = torch.cat([q, dq], -1)
     for a, b in zip(arm.f_and_g(x), urdf.f_and_g(x)):

@@ -36,7 +36,9 @@ def test_shape_names_and_batching(barrier):
 def test_jacobian_matches_finite_differences(barrier):
     q = torch.randn(4, 2, dtype=D)
     e = 1e-6
-    fd = torch.stack([(barrier(q + e * v) - barrier(q - e * v)) / (2 * e) for v in torch.eye(2, dtype=D)], -1)
+    fd = torch.stack(
+        [(barrier(q + e * v) - barrier(q - e * v)) / (2 * e) for v in torch.eye(2, dtype=D)], -1
+    )
     assert torch.allclose(barrier.jacobian(q), fd, atol=1e-7)
 
 
@@ -44,7 +46,9 @@ def test_paper_safe_set_membership():
     bar = paper_joint_barrier()
     inside = torch.tensor([0.5, 0.3], dtype=D)
     assert (bar(inside) > 0).all()
-    qd0 = torch.tensor([math.pi * math.cos(-math.pi / 4) + math.pi / 2, math.pi * math.sin(-math.pi / 4)], dtype=D)
+    qd0 = torch.tensor(
+        [math.pi * math.cos(-math.pi / 4) + math.pi / 2, math.pi * math.sin(-math.pi / 4)], dtype=D
+    )
     assert bar(qd0)[1] < 0  # the paper's x(0) is unsafe (q1 > pi/2)
 
 

@@ -54,7 +54,9 @@ def test_capped_phi_is_frozen_with_zero_derivative_after_cap():
     (g,) = torch.autograd.grad(p.sum(), t)
     assert torch.allclose(p[1], phi(torch.tensor(0.5, dtype=torch.float64), T, ALPHA))
     assert g[1].item() == 0.0
-    assert math.isclose(g[0].item(), float(dphi(torch.tensor(0.3, dtype=torch.float64), T, ALPHA)), rel_tol=1e-12)
+    assert math.isclose(
+        g[0].item(), float(dphi(torch.tensor(0.3, dtype=torch.float64), T, ALPHA)), rel_tol=1e-12
+    )
 
 
 def test_window_index_and_validation():

@@ -23,7 +23,9 @@ ALPHA, T = 400.0, 1.0
 
 
 def _chain(barrier, order, m, gains):
-    chain = BarrierChain(barrier, order, m, WindowSchedule([(0.0, T)], ALPHA), GainPolicy(), dt=1e-3)
+    chain = BarrierChain(
+        barrier, order, m, WindowSchedule([(0.0, T)], ALPHA), GainPolicy(), dt=1e-3
+    )
     chain.window = 0
     chain.gains = gains
     chain.s_cap = None
@@ -83,8 +85,11 @@ def test_third_order_chain_on_triple_integrator_closed_form():
     h3 = a * x3 + c1 * dp * h1 + c1 * p * a * x2 + c2 * p * h2
     # dh3/dt without the x3' term, then h4 = dh3 + c3 phi h3
     dh3_known = (
-        c1 * ddp * h1 + 2 * c1 * dp * a * x2 + c1 * p * a * x3
-        + c2 * dp * h2 + c2 * p * (a * x3 + c1 * dp * h1 + c1 * p * a * x2)
+        c1 * ddp * h1
+        + 2 * c1 * dp * a * x2
+        + c1 * p * a * x3
+        + c2 * dp * h2
+        + c2 * p * (a * x3 + c1 * dp * h1 + c1 * p * a * x2)
     )
     known = dh3_known + c3 * p * h3 + a * mu - abs(a) * eta
     assert torch.allclose(A, torch.full_like(A, a), atol=1e-12)
@@ -99,7 +104,9 @@ class _Nonlinear(Barrier):
         super().__init__(2, ["ellipse", "coupled"])
 
     def __call__(self, q):
-        return torch.stack([1 - q[..., 0] ** 2 - 0.5 * q[..., 1] ** 2, torch.sin(q[..., 0]) * q[..., 1] + 0.3], -1)
+        return torch.stack(
+            [1 - q[..., 0] ** 2 - 0.5 * q[..., 1] ** 2, torch.sin(q[..., 0]) * q[..., 1] + 0.3], -1
+        )
 
 
 def test_nonlinear_barrier_matches_finite_differences():
@@ -141,7 +148,9 @@ def test_jacobian_autograd_default_matches_finite_differences():
     q = torch.randn(4, 2, dtype=D)
     J = bar.jacobian(q)
     e = 1e-6
-    fd = torch.stack([(bar(q + e * ei) - bar(q - e * ei)) / (2 * e) for ei in torch.eye(2, dtype=D)], -1)
+    fd = torch.stack(
+        [(bar(q + e * ei) - bar(q - e * ei)) / (2 * e) for ei in torch.eye(2, dtype=D)], -1
+    )
     assert torch.allclose(J, fd, atol=1e-8)
 
 
@@ -166,11 +175,14 @@ def test_constraint_is_affine_in_u_and_adding_a_constant_shifts_b_as_predicted()
 
 
 def test_start_window_gains_satisfy_theorem1():
-    robot = TwoLinkArm()
     bar = paper_joint_barrier()
-    chain = BarrierChain(bar, 2, 2, WindowSchedule([(0.0, 1.0), (1.0, 3.0)], 400), GainPolicy(), dt=1e-3)
+    chain = BarrierChain(
+        bar, 2, 2, WindowSchedule([(0.0, 1.0), (1.0, 3.0)], 400), GainPolicy(), dt=1e-3
+    )
     gen = torch.Generator().manual_seed(3)
-    x = torch.cat([torch.rand(6, 2, generator=gen, dtype=D), torch.randn(6, 2, generator=gen, dtype=D)], -1)
+    x = torch.cat(
+        [torch.rand(6, 2, generator=gen, dtype=D), torch.randn(6, 2, generator=gen, dtype=D)], -1
+    )
     chain.start_window(1, 1.0, x)
     c1, c2 = chain.gains
     h = bar(x[:, :2])
@@ -202,7 +214,11 @@ def test_second_order_fast_path_equals_generic_autograd_chain(kind, capped):
     from ptsf_torch.safety import TaskSpaceBarrier
 
     robot = TwoLinkArm()
-    bar = {"linear": paper_joint_barrier(), "nonlinear": _Nonlinear(), "task_space": TaskSpaceBarrier(robot)}[kind]
+    bar = {
+        "linear": paper_joint_barrier(),
+        "nonlinear": _Nonlinear(),
+        "task_space": TaskSpaceBarrier(robot),
+    }[kind]
     gen = torch.Generator().manual_seed(7)
     R = 4
     x = torch.randn(R, 4, generator=gen, dtype=D)
@@ -215,7 +231,9 @@ def test_second_order_fast_path_equals_generic_autograd_chain(kind, capped):
         chain = _chain(bar, 2, 2, [c1, c2])
         chain.fast = fast
         if capped:  # half of the entries frozen before t, half after
-            chain.s_cap = torch.where(torch.rand(R, bar.dim, generator=torch.Generator().manual_seed(1)) > 0.5, 0.2, 0.6).to(D)
+            chain.s_cap = torch.where(
+                torch.rand(R, bar.dim, generator=torch.Generator().manual_seed(1)) > 0.5, 0.2, 0.6
+            ).to(D)
         out.append(chain.constraint(0.4, x, f, g, mu, eta))
     for a, b in zip(*out):
         assert torch.allclose(a, b, rtol=1e-11, atol=1e-9)

@@ -35,7 +35,10 @@ def _reference(A, b, u_nom, u_min=None, u_max=None):
 
 def _problems(seed, B=120, k=4, m=2):
     gen = torch.Generator().manual_seed(seed)
-    A = torch.randn(B, k, m, generator=gen, dtype=D) * torch.logspace(-1, 2, B, dtype=D)[:, None, None]
+    A = (
+        torch.randn(B, k, m, generator=gen, dtype=D)
+        * torch.logspace(-1, 2, B, dtype=D)[:, None, None]
+    )
     b = torch.randn(B, k, generator=gen, dtype=D) * torch.logspace(-1, 3, B, dtype=D)[:, None]
     u_nom = 5 * torch.randn(B, m, generator=gen, dtype=D)
     return A, b, u_nom
@@ -88,7 +91,9 @@ def test_batched_equals_looped():
         one = qp(A[i], b[i], u_nom[i])
         assert torch.allclose(one.u, full.u[i], atol=1e-10)
     nested = qp(A.reshape(2, 4, 4, 2), b.reshape(2, 4, 4), u_nom.reshape(2, 4, 2))
-    assert nested.u.shape == (2, 4, 2) and torch.allclose(nested.u.reshape(8, 2), full.u, atol=1e-10)
+    assert nested.u.shape == (2, 4, 2) and torch.allclose(
+        nested.u.reshape(8, 2), full.u, atol=1e-10
+    )
 
 
 def test_polish_gradients_match_finite_differences_active_and_inactive():
@@ -96,10 +101,12 @@ def test_polish_gradients_match_finite_differences_active_and_inactive():
     A = torch.randn(2, 3, 2, generator=gen, dtype=D)
     u_nom = torch.randn(2, 2, generator=gen, dtype=D)
     # first problem: one active row; second: no active row
-    b = torch.stack([
-        (A[0] @ u_nom[0]) + torch.tensor([0.7, -3.0, -3.0], dtype=D),
-        (A[1] @ u_nom[1]) - 3.0,
-    ])
+    b = torch.stack(
+        [
+            (A[0] @ u_nom[0]) + torch.tensor([0.7, -3.0, -3.0], dtype=D),
+            (A[1] @ u_nom[1]) - 3.0,
+        ]
+    )
     qp = SafetyQP(2, 3)
     res = qp(A, b, u_nom)
     assert res.active[0].any() and not res.active[1].any()
@@ -107,7 +114,11 @@ def test_polish_gradients_match_finite_differences_active_and_inactive():
     def f(A_, b_, u_):
         return qp(A_, b_, u_).u
 
-    inputs = (A.clone().requires_grad_(), b.clone().requires_grad_(), u_nom.clone().requires_grad_())
+    inputs = (
+        A.clone().requires_grad_(),
+        b.clone().requires_grad_(),
+        u_nom.clone().requires_grad_(),
+    )
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5)
 
 
