@@ -17,6 +17,7 @@ runs: 100            # Monte Carlo runs, simulated together as one batch
 device: cpu          # any torch device, e.g. cuda
 dtype: float64       # float64 recommended for GP, bound, chain and QP math
 progress: true       # progress bars
+skip_finished: true  # skip a job whose output dir holds metrics.json of the same config (re-run sweeps)
 
 sim:
   dt: 0.001          # integration step = control period [s]
@@ -37,6 +38,7 @@ reference:           # q_d,j(t) = amplitude_j sin(frequency_j t + phase_j) + off
 nominal:             # u_nom = Kp (q_d - q) + Kd (dq_d - dq)
   kp: [50.0, 50.0]
   kd: [25.0, 25.0]
+  gains: null        # or one list per state block [[K_1], ..., [K_n]] (any order n; overrides kp/kd)
 
 data:
   num_points: 900    # 30 x 30 grid
@@ -58,7 +60,7 @@ bound:
   delta: 0.01        # in (0, 1/m)
   tau: 1.0e-10
   safety_factor: 2.0 # on the estimated Lipschitz constant of d
-  test_points: 2500  # held-out points per run for RMSE and coverage
+  test_points: 500   # held-out points per run for RMSE and coverage (x runs)
 
 safety:
   windows: [[0.0, 1.0], [1.0, 3.0]]   # [t0, T_pre] per prescribed-time window

@@ -181,13 +181,13 @@ def gp_quality(
 
 
 def _trajectory_gp(setup: MonteCarloSetup, ro: Rollout) -> dict[str, torch.Tensor]:
-    """|d - mu| and eta along a rollout ``(R, T, m)``."""
+    """|d - mu| and eta along a rollout ``(R, T, m)`` (eta as recorded by the controller, the
+    mean re-evaluated: cheap, no variance)."""
     x = ro.x[:, :-1]
     with torch.no_grad():
-        mean, var = setup.gp.posterior(setup.input_map(x))
-        eta = setup.bound.eta(var.sqrt())
+        mean, _ = setup.gp.posterior(setup.input_map(x), return_var=False)
         err = (setup.d_true(x) - mean).abs()
-    return {"err": err, "eta": eta}
+    return {"err": err, "eta": ro.info["eta"]}
 
 
 def write_results(
@@ -257,6 +257,17 @@ def _figures(setup, rollouts, hs, traj_gp, q_ref, out_dir, formats, plot_runs) -
             plot_runs,
         )
         paths += plots.save_figure(fig, out_dir, "joint_space", formats)
+    if callable(getattr(setup.system, "frame_positions", None)):  # a robot: task-space picture
+        stride = max(1, len(t) // 300)
+        ref = plots.robot_frames(setup.system, q_ref, stride)
+        fr = {
+            n: plots.robot_frames(setup.system, rollouts[n].x[:plot_runs, :, :m], stride)
+            for n in shown
+        }
+        planar = float(np.ptp(ref[..., 2])) < 1e-9  # arm in the x-y plane: top view, else x-z
+        geometry = plots.task_space_geometry(setup.barrier)
+        fig = plots.task_space_figure(ref, fr, geometry, (0, 1) if planar else (0, 2), plot_runs)
+        paths += plots.save_figure(fig, out_dir, "task_space", formats)
     fig = plots.barrier_figure(
         t,
         {n: hs[n][:plot_runs].cpu().numpy() for n in shown},

@@ -3,7 +3,8 @@
 1. joint-space trajectories with the safe polygon and the constraint lines (reference, PTSC, PTSGPC);
 2. h_1^(i) over time for PTSC and PTSGPC with Monte Carlo bands (min..max, median);
 3. GP prediction error |d_j - mu_j| against its bound eta_j along the PTSGPC trajectories;
-4. PTSGPC control inputs.
+4. PTSGPC control inputs;
+5. (beyond the paper) the arm in task space with the task-space barriers' planes and obstacles.
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ __all__ = [
     "barrier_figure",
     "gp_error_figure",
     "control_figure",
+    "task_space_figure",
+    "task_space_geometry",
+    "robot_frames",
 ]
 
 
@@ -134,4 +138,113 @@ def control_figure(
         ax.legend(fontsize=8, loc="upper right")
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(title)
+    return fig
+
+
+def task_space_geometry(barrier) -> dict[str, np.ndarray]:
+    """Half-planes ``(P, 4)`` and circles ``(C, 4)`` of the task-space barriers in ``barrier``
+    (a TaskSpaceBarrier, or a StackedBarrier containing some); empty arrays otherwise."""
+    parts = getattr(barrier, "parts", [barrier])
+    planes, circles = [np.zeros((0, 4))], [np.zeros((0, 4))]
+    for part in parts:
+        if hasattr(part, "planes") and hasattr(part, "circles"):
+            planes.append(part.planes.detach().cpu().numpy().reshape(-1, 4))
+            circles.append(part.circles.detach().cpu().numpy().reshape(-1, 4))
+    return {"planes": np.concatenate(planes), "circles": np.concatenate(circles)}
+
+
+def robot_frames(system, q: np.ndarray | object, stride: int = 1) -> np.ndarray:
+    """Frame positions ``(..., T', K, 3)`` of joint trajectories ``q (..., T, m)`` (every
+    ``stride``-th time) from the robot's forward kinematics."""
+    import torch
+
+    q = torch.as_tensor(q)[..., ::stride, :]
+    with torch.no_grad():
+        return system.frame_positions(q).detach().cpu().numpy()
+
+
+def task_space_figure(
+    ref_frames: np.ndarray,
+    frames: dict[str, np.ndarray],
+    geometry: dict[str, np.ndarray] | None = None,
+    axes: tuple[int, int] = (0, 1),
+    max_runs: int = 100,
+    snapshots: int = 4,
+) -> plt.Figure:
+    """Task-space picture: tip paths of every shown controller (thin, one per run), the
+    reference tip path (dashed), the arm of run 0 at ``snapshots`` times (the last controller,
+    dark to light in time), the half-planes (hatched unsafe side) and circular obstacles of the
+    barrier. ``ref_frames (T, K, 3)``, ``frames[name] (R, T, K, 3)``; ``axes`` picks the two
+    Cartesian coordinates shown (x-y for a planar arm in that plane)."""
+    i, j = axes
+    labels = "xyz"
+    colors = {
+        "ptsc": "tab:red",
+        "ptsgpc": "tab:blue",
+        "oracle": "tab:purple",
+        "nominal": "tab:gray",
+    }
+    fig, ax = plt.subplots(figsize=(6, 5.5))
+    pts = [ref_frames.reshape(-1, 3)] + [f.reshape(-1, 3) for f in frames.values()]
+    allp = np.concatenate(pts)
+    lo, hi = allp.min(0), allp.max(0)
+    pad = 0.15 * max(hi[i] - lo[i], hi[j] - lo[j], 1e-3)
+    xlim, ylim = (lo[i] - pad, hi[i] + pad), (lo[j] - pad, hi[j] + pad)
+    geometry = geometry or {"planes": np.zeros((0, 4)), "circles": np.zeros((0, 4))}
+    half_plane_labelled = False
+    for *n, o in geometry["planes"]:
+        n = np.asarray(n)
+        # n . p + o = 0 in the shown plane (the other coordinate at 0)
+        xs = np.linspace(*xlim, 200)
+        ys = np.linspace(*ylim, 200)
+        X, Y = np.meshgrid(xs, ys)
+        val = n[i] * X + n[j] * Y + o
+        if np.ptp(val) > 0:
+            ax.contourf(X, Y, val, levels=[val.min() - 1, 0], colors=["tab:orange"], alpha=0.15)
+            ax.contour(X, Y, val, levels=[0], colors=["tab:orange"], linewidths=1.2)
+            if not half_plane_labelled:
+                ax.plot([], [], color="tab:orange", lw=1.2, label="half-plane boundary")
+                half_plane_labelled = True
+    for k, (cx, cy, cz, r) in enumerate(geometry["circles"]):
+        c = np.array([cx, cy, cz])
+        ax.add_patch(
+            plt.Circle(
+                (c[i], c[j]),
+                r,
+                color="tab:orange",
+                alpha=0.35,
+                lw=0,
+                label="obstacle" if k == 0 else None,
+            )
+        )
+    ax.plot(ref_frames[:, -1, i], ref_frames[:, -1, j], "k--", lw=1.2, label="reference tip")
+    last = None
+    for name, f in frames.items():
+        col = colors.get(name)
+        for r in range(min(max_runs, f.shape[0])):
+            ax.plot(f[r, :, -1, i], f[r, :, -1, j], color=col, lw=0.5, alpha=0.25)
+        ax.plot(f[0, :, -1, i], f[0, :, -1, j], color=col, lw=1.4, label=f"{name.upper()} tip")
+        ax.plot(f[:, 0, -1, i], f[:, 0, -1, j], "o", color=col, ms=2)
+        last = (name, f)
+    if last is not None and snapshots > 0:
+        name, f = last
+        T = f.shape[1]
+        for s, k in enumerate(np.linspace(0, T - 1, snapshots).astype(int)):
+            shade = 0.15 + 0.6 * s / max(snapshots - 1, 1)
+            ax.plot(
+                f[0, k, :, i],
+                f[0, k, :, j],
+                "-o",
+                color=str(shade),
+                lw=2.0,
+                ms=3,
+                label=f"{name.upper()} arm, run 0" if s == 0 else None,
+            )
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_aspect("equal")
+    ax.set_xlabel(f"{labels[i]} [m]")
+    ax.set_ylabel(f"{labels[j]} [m]")
+    ax.set_title("Task space (orange: unsafe)")
+    ax.legend(loc="best", fontsize=7)
     return fig

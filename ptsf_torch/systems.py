@@ -96,7 +96,16 @@ class Plant:
 class IntegratorChain(ControlAffineSystem):
     """Chain of ``n`` integrators with block size ``m``: f = 0, g = gain * I (any order)."""
 
-    def __init__(self, order: int, block_dim: int, input_gain: float = 1.0) -> None:
+    def __init__(
+        self,
+        order: int,
+        block_dim: int,
+        input_gain: float = 1.0,
+        dtype: torch.dtype | None = None,
+        device: str | torch.device | None = None,
+    ) -> None:
+        # dtype/device are accepted so the config pipeline (train.build_setup) can build it like a
+        # robot; f and g take both from the state.
         super().__init__(order, block_dim)
         self.input_gain = float(input_gain)
 

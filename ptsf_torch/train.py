@@ -75,7 +75,16 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
     reference = _instantiate(cfg.reference, "reference", **kw)
     if reference.dim != m:
         raise ConfigError(expected("reference.amplitude", f"{m} values (robot dof)", reference.dim))
-    nominal = LinearFeedbackController(reference, [cfg.nominal.kp, cfg.nominal.kd], **kw)
+    # nominal.gains (one list per state block, any order n) takes precedence over kp/kd (n = 2)
+    gains_cfg = cfg.nominal.get("gains", None)
+    gains = (
+        [cfg.nominal.kp, cfg.nominal.kd] if gains_cfg is None else OmegaConf.to_container(gains_cfg)
+    )
+    if len(gains) != n:
+        raise ConfigError(
+            expected("nominal.gains", f"{n} gain lists (one per state block, order n = {n})", gains)
+        )
+    nominal = LinearFeedbackController(reference, gains, **kw)
     barrier = _instantiate(cfg.barrier, "barrier", robot=robot, **kw)
     schedule = WindowSchedule(OmegaConf.to_container(cfg.safety.windows), cfg.safety.alpha)
     gains = GainPolicy(**OmegaConf.to_container(cfg.safety.gains))
@@ -249,8 +258,108 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
 
 @hydra.main(version_base="1.3", config_path=str(config_dir()), config_name="config")
 def main(cfg: DictConfig) -> None:
-    out_dir = Path(HydraConfig.get().runtime.output_dir)
-    run(cfg, out_dir)
+    """One Hydra job (a single run or one job of a ``-m`` sweep).
+
+    A job whose directory already holds a metrics.json of the same config is skipped when
+    ``skip_finished`` is true (default); a failing job writes error.json (type, message,
+    traceback, overrides) into its directory and re-raises, so the job still counts as failed.
+    """
+    from .io import atomic_write_json
+
+    hc = HydraConfig.get()
+    out_dir = Path(hc.runtime.output_dir)
+    overrides = [str(o) for o in hc.overrides.task]
+    try:
+        job = _job_record(cfg, overrides)
+        if _is_finished(cfg, out_dir, job):
+            return
+        _set_aside_previous(out_dir)
+        if isinstance(cfg.get("seed"), int):  # jobs run in one process share no global RNG state
+            torch.manual_seed(cfg.seed)
+        metrics = run(cfg, out_dir)
+        metrics["job"] = job
+        atomic_write_json(out_dir / "metrics.json", metrics)
+    except Exception as err:
+        _write_error(out_dir, err, overrides)
+        raise
+
+
+# --- sweep helpers of main(): skip_finished, stale results and error.json ---------------------
+# config keys that do not change a job's results (ignored when comparing with a finished job)
+_NOT_RESULT_KEYS = ("skip_finished", "progress")
+
+
+def _job_record(cfg: DictConfig, overrides: list[str]) -> dict:
+    """Overrides and resolved config of this job (JSON-normalised), recorded in metrics.json."""
+    import json
+
+    config = OmegaConf.to_container(cfg, resolve=True)
+    for key in _NOT_RESULT_KEYS:
+        config.pop(key, None)
+    return {"overrides": overrides, "config": json.loads(json.dumps(config))}
+
+
+def _is_finished(cfg: DictConfig, out_dir: Path, job: dict) -> bool:
+    """True (and a log line) if skip_finished is on and out_dir holds this config's metrics.json."""
+    import json
+
+    skip = cfg.get("skip_finished", True)
+    if not isinstance(skip, bool):
+        raise ConfigError(expected("skip_finished", "true or false", skip))
+    path = out_dir / "metrics.json"
+    if not (skip and path.is_file()):
+        return False
+    try:
+        recorded = json.loads(path.read_text()).get("job", {}).get("config")
+    except (OSError, ValueError, AttributeError):
+        return False
+    if recorded != job["config"]:
+        return False
+    log.info(
+        "skip_finished: %s already holds metrics.json of this config; skipping the job "
+        "(skip_finished=false re-runs it)",
+        out_dir,
+    )
+    return True
+
+
+def _set_aside_previous(out_dir: Path) -> None:
+    """Before a job (re-)runs: keep an older metrics.json as metrics.previous.json (never a
+    silent overwrite) and drop error.json of an earlier failed attempt."""
+    old = out_dir / "metrics.json"
+    if old.is_file():
+        log.warning(
+            "%s holds metrics.json of another config (or skip_finished=false): moved to "
+            "metrics.previous.json; the job's other result files are overwritten",
+            out_dir,
+        )
+        old.replace(out_dir / "metrics.previous.json")
+    stale = out_dir / "error.json"
+    if stale.is_file():
+        log.info("removing error.json of an earlier failed attempt in %s", out_dir)
+        stale.unlink()
+
+
+def _write_error(out_dir: Path, err: BaseException, overrides: list[str]) -> None:
+    import datetime
+    import traceback
+
+    from .io import atomic_write_json
+
+    record = {
+        "status": "failed",
+        "error_type": type(err).__name__,
+        "error_module": type(err).__module__,
+        "message": str(err),
+        "traceback": "".join(traceback.format_exception(type(err), err, err.__traceback__)),
+        "overrides": overrides,
+        "time": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+    }
+    try:
+        atomic_write_json(out_dir / "error.json", record)
+        log.error("job failed: %s: %s (details in %s)", record["error_type"], err, out_dir)
+    except OSError as io_err:  # never mask the job's own error
+        log.error("job failed (%s); error.json could not be written: %s", err, io_err)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,8 @@ exactly when one factorisation is shared; otherwise the bound lambda_min >= sigm
 
 L_d,j (the unknown function's Lipschitz constant) cannot be computed from the model; as Lederer
 et al. suggest it is estimated from data: ``safety_factor`` times the largest posterior-mean
-gradient norm over ``samples`` points of the box and the training inputs.
+gradient norm (central differences) over ``samples`` uniform points of the box and the training
+inputs.
 """
 
 from __future__ import annotations
@@ -97,7 +98,11 @@ class ErrorBound:
                 gp.kernel_name, gp.lengthscale, gp.outputscale, gp.rq_alpha
             )  # (R, m)
             L_mu = L_k * math.sqrt(N) * cache["alpha"].norm(dim=-1)
-            if cache["shared"]:
+            if "lambda_min" in cache:
+                inv_norm = torch.full(
+                    (R, mo), 1.0 / cache["lambda_min"], dtype=L_k.dtype, device=L_k.device
+                )
+            elif cache["shared"]:
                 L = cache["L"][0, 0]
                 K = L @ L.T
                 inv_norm = 1.0 / torch.linalg.eigvalsh(K)[0]
@@ -119,17 +124,23 @@ class ErrorBound:
         pts = pts.unsqueeze(0).expand(gp.runs, samples, box.shape[0])
         train = gp.data.inputs.expand(gp.runs, *gp.data.inputs.shape[1:])
         pts = torch.cat([pts, train], dim=1).detach()
-        best = torch.zeros(gp.runs, gp.num_outputs, dtype=box.dtype, device=box.device)
-        with torch.enable_grad():
-            for chunk in pts.split(256, dim=1):  # bounded memory: (R, m, 256, N) kernel rows
-                chunk = chunk.requires_grad_(True)
-                mean, _ = gp.posterior(chunk, return_var=False)
-                for j in range(gp.num_outputs):
-                    (grad,) = torch.autograd.grad(
-                        mean[..., j].sum(), chunk, retain_graph=j + 1 < gp.num_outputs
-                    )
-                    best[:, j] = torch.maximum(best[:, j], grad.norm(dim=-1).amax(dim=-1))
-        norms = best
+        # gradient of the posterior mean by central differences (no autograd graph through the
+        # (R, Q, N) kernel rows: ~10x faster, accurate to ~1e-8 relative for a step of 1e-6 l)
+        step = 1e-6 * float(gp.lengthscale.detach().min())
+        d = box.shape[0]
+        norms = torch.zeros(gp.runs, gp.num_outputs, dtype=box.dtype, device=box.device)
+        with torch.no_grad():
+            for chunk in pts.split(512, dim=1):  # bounded memory: (R, 512, N) kernel rows
+                sq = torch.zeros(
+                    gp.runs, chunk.shape[1], gp.num_outputs, dtype=box.dtype, device=box.device
+                )
+                for i in range(d):
+                    e = torch.zeros(d, dtype=box.dtype, device=box.device)
+                    e[i] = step
+                    up, _ = gp.posterior(chunk + e, return_var=False)
+                    down, _ = gp.posterior(chunk - e, return_var=False)
+                    sq += ((up - down) / (2 * step)) ** 2
+                norms = torch.maximum(norms, sq.sqrt().amax(dim=1))
         return factor * norms.detach()
 
     def eta(self, sigma: torch.Tensor) -> torch.Tensor:

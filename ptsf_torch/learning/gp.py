@@ -15,7 +15,9 @@ per hyperparameter state:
 - ``variance_mode="cached"``: the dense inverse factor W = L^-1 is precomputed once and v = W k(x)
   is one matrix product (same math, faster for many queries; agreement tested);
 - runs/outputs whose inputs and hyperparameters coincide share one factorisation (the paper's
-  fixed hyperparameters on a shared grid need one 900 x 900 Cholesky for all runs).
+  fixed hyperparameters on a shared grid need one 900 x 900 Cholesky for all runs);
+- on a full grid with the rbf kernel and shared hyperparameters the posterior is evaluated by
+  exact Kronecker algebra (learning.kronecker), O(N) instead of O(N^2) per query.
 
 The cache is keyed by the version counters and the values of the hyperparameters and by whether
 autograd is on, so it never goes stale after an optimiser step or a GPyTorch setter and carries
@@ -36,6 +38,7 @@ from ..exceptions import ConfigError, ShapeError, ValueRangeError, expected
 from ..settings import GP_JITTER, GP_MAX_CHOLESKY_SIZE, GP_NOISE_LOWER_BOUND
 from .data import TrainingData
 from .kernels import KERNELS, kernel_from_sqdist, kernel_matrix, make_gpytorch_kernel
+from .kronecker import KroneckerPosterior, grid_axes
 
 __all__ = ["MultiOutputGP"]
 
@@ -80,6 +83,8 @@ class MultiOutputGP(torch.nn.Module):
         learn_noise: optimise the noise in :meth:`fit` (else fixed).
         rq_alpha: shape parameter of the rq kernel.
         variance_mode: ``"exact"`` or ``"cached"`` (see module docstring).
+        structure: ``"auto"`` uses the exact Kronecker posterior (learning.kronecker) for rbf
+            kernels on shared full grids outside autograd; ``"dense"`` always uses Cholesky.
     """
 
     def __init__(
@@ -93,10 +98,14 @@ class MultiOutputGP(torch.nn.Module):
         learn_noise: bool = False,
         rq_alpha: float = 1.0,
         variance_mode: str = "exact",
+        structure: str = "auto",
     ) -> None:
         super().__init__()
         if kernel not in KERNELS:
             raise ConfigError(expected("kernel.name", f"one of {list(KERNELS)}", kernel))
+        if structure not in ("auto", "dense"):
+            raise ConfigError(expected("gp.structure", "'auto' or 'dense'", structure))
+        self.structure = structure
         if variance_mode not in ("exact", "cached"):
             raise ConfigError(expected("gp.variance_mode", "'exact' or 'cached'", variance_mode))
         ls = _positive("kernel.lengthscale", lengthscale)
@@ -251,7 +260,7 @@ class MultiOutputGP(torch.nn.Module):
         tensors = [self.lengthscale, self.outputscale, self.noise]
         if self.rq_alpha is not None:
             tensors.append(self.rq_alpha)
-        return all(bool((t == t.reshape(-1)[0]).all()) for t in tensors)
+        return all(bool((t == t[:1, :1]).all()) for t in tensors)  # equal across (run, output)
 
     def _hyper_tensors(self, shared: bool):
         ls, os_, noise, alpha = self.lengthscale, self.outputscale, self.noise, self.rq_alpha
@@ -268,6 +277,31 @@ class MultiOutputGP(torch.nn.Module):
         shared = self._shared()
         ls, os_, noise, alpha = self._hyper_tensors(shared)
         X = self.data.inputs.unsqueeze(1)  # (Ri, 1, N, d)
+        if (
+            self.structure == "auto"
+            and shared
+            and self.kernel_name == "rbf"
+            and not torch.is_grad_enabled()
+        ):
+            axes = grid_axes(self.data.inputs[0])
+            if axes is not None:
+                kron = KroneckerPosterior(
+                    axes,
+                    ls.reshape(-1).expand(X.shape[-1]),
+                    os_.reshape(()),
+                    noise.reshape(()),
+                    self.data.targets.permute(0, 2, 1),
+                    GP_JITTER,
+                )
+                cache = {
+                    "kron": kron,
+                    "shared": True,
+                    "lambda_min": kron.lambda_min,
+                    "outputscale": os_,
+                    "alpha": kron.alpha.flatten(2),
+                }
+                self._cache, self._cache_key = cache, key
+                return cache
         K = kernel_matrix(self.kernel_name, X, X, ls, os_, alpha)  # (Rk, mk, N, N)
         N = K.shape[-1]
         eye = torch.eye(N, dtype=K.dtype, device=K.device)
@@ -314,6 +348,13 @@ class MultiOutputGP(torch.nn.Module):
         R = self.runs
         x = x.expand(R, *x.shape[1:])
         inner = x.shape[1:-1]
+        if "kron" in c:
+            mean, var = c["kron"](x.reshape(R, -1, self.input_dim), return_var)
+            mean = mean.reshape(R, *inner, self.num_outputs)
+            if var is None:
+                return mean, None
+            var = var.unsqueeze(-1).expand(*var.shape, self.num_outputs)
+            return mean, var.reshape(R, *inner, self.num_outputs)
         xq = x.reshape(R, 1, -1, self.input_dim)  # (R, 1, Q, d)
         if c["shared"]:
             # one factorisation for all runs: squared distances of all R*Q queries as one GEMM

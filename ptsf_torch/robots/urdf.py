@@ -27,7 +27,7 @@ from ..exceptions import ConfigError, expected
 from ..settings import DEFAULT_DTYPE
 from .base import Manipulator
 
-__all__ = ["URDFArm", "asset_path"]
+__all__ = ["URDFArm", "asset_path", "pybullet_data_path", "PYBULLET_DATA_PREFIX"]
 
 _ASSETS = Path(__file__).parent / "assets"
 
@@ -39,6 +39,40 @@ def asset_path(name: str) -> Path:
         available = sorted(p.name for p in _ASSETS.glob("*.urdf"))
         raise ConfigError(expected("robot.urdf", f"one of {available} or a file path", name))
     return path
+
+
+#: ``urdf: "pybullet_data:kuka_iiwa/model.urdf"`` names a file inside the ``pybullet_data`` package
+#: (installed with pybullet; nothing is downloaded).
+PYBULLET_DATA_PREFIX = "pybullet_data:"
+
+
+def pybullet_data_path(relative: str) -> Path:
+    """Path of a file shipped in pybullet's ``pybullet_data`` package (e.g.
+    ``kuka_iiwa/model.urdf``, ``franka_panda/panda.urdf``)."""
+    try:
+        import pybullet_data
+    except ImportError as err:
+        raise ConfigError(
+            expected(
+                "robot.urdf",
+                "pybullet installed for a 'pybullet_data:' path (pip install pybullet)",
+                PYBULLET_DATA_PREFIX + relative,
+            )
+        ) from err
+    path = Path(pybullet_data.getDataPath()) / relative
+    if not path.is_file():
+        raise ConfigError(
+            expected("robot.urdf", "a file inside pybullet_data", PYBULLET_DATA_PREFIX + relative)
+        )
+    return path
+
+
+def _has_inertia(link) -> bool:
+    inertial = link.inertial
+    if inertial is None:
+        return False
+    tensor = inertial.inertia.to_matrix() if inertial.inertia is not None else [[0.0]]
+    return inertial.mass > 0 or any(v != 0 for row in tensor for v in row)
 
 
 def _rpy_matrix(rpy: Sequence[float], dtype) -> torch.Tensor:
@@ -56,7 +90,8 @@ def _rpy_matrix(rpy: Sequence[float], dtype) -> torch.Tensor:
 class URDFArm(Manipulator):
     """Any serial (or tree) arm with revolute/prismatic joints from a URDF string or file.
 
-    ``urdf``: XML string, file path, or the name of a shipped asset. ``gravity``: world-frame
+    ``urdf``: XML string, file path, the name of a shipped asset, or
+    ``pybullet_data:<relative path>`` (a URDF inside pybullet's data package). ``gravity``: world-frame
     gravity vector (3,) (URDF convention (0, 0, -9.81); a planar arm in the x-y plane uses
     (0, -9.81, 0)). ``tip_link``: last frame reported by :meth:`frame_positions` (default: the
     deepest frame).
@@ -106,10 +141,12 @@ class URDFArm(Manipulator):
         self._revolute = torch.tensor(
             [joints[n].type in ("revolute", "continuous") for n in joint_names], device=self.device
         )
-        links = [
-            link for link in model.links if link.inertial is not None and link.inertial.mass > 0
-        ]
-        if not links:
+        # A link counts if it has mass or a rotational inertia: URDF gives mass and inertia tensor
+        # independently, and pybullet (like other rigid-body libraries) keeps the inertia of a
+        # zero-mass link (franka_panda's panda_link8: mass 0, I = 0.1 * eye(3)). Dropping such
+        # links made M differ from pybullet's by 0.2 on the panda (tests/robots/test_iiwa.py).
+        links = [link for link in model.links if _has_inertia(link)]
+        if not any(link.inertial.mass > 0 for link in links):
             raise ConfigError(expected("robot.urdf", "links with <inertial> mass > 0", "none"))
         self._link_frames = torch.tensor([frame_index[link.name] for link in links])
         self._masses = torch.tensor([link.inertial.mass for link in links], dtype=dtype).to(
@@ -173,6 +210,8 @@ class URDFArm(Manipulator):
         text = str(urdf)
         if text.lstrip().startswith("<"):
             return text
+        if text.startswith(PYBULLET_DATA_PREFIX):
+            return pybullet_data_path(text[len(PYBULLET_DATA_PREFIX) :]).read_text()
         path = Path(text)
         if not path.is_file():
             path = asset_path(text)

@@ -21,7 +21,15 @@ from torch.func import jacfwd, vmap
 from ..exceptions import ConfigError, ShapeError, expected
 from ..settings import DEFAULT_DTYPE
 
-__all__ = ["Barrier", "LinearBarrier", "JointBoxBarrier", "TaskSpaceBarrier", "paper_joint_barrier"]
+__all__ = [
+    "Barrier",
+    "LinearBarrier",
+    "JointBoxBarrier",
+    "TaskSpaceBarrier",
+    "StackedBarrier",
+    "joint_limit_barrier",
+    "paper_joint_barrier",
+]
 
 
 class Barrier(ABC):
@@ -87,7 +95,13 @@ class Barrier(ABC):
             return torch.func.jvp(jv, (x1,), (v,))[1]
         from .chain import _autograd_jvp
 
-        return _autograd_jvp(jv, (x1,), (v,))[1]
+        # Reverse mode: nest two directional derivatives of h itself (d/ds of J(x1 + s v) v)
+        # instead of differentiating the row-by-row Jacobian; same value, ~3x faster for the
+        # 6-row task-space barrier of planar3 (one graph for all rows).
+        def dir1(q):
+            return _autograd_jvp(self.__call__, (q,), (v,))[1]
+
+        return _autograd_jvp(dir1, (x1,), (v,))[1]
 
 
 class LinearBarrier(Barrier):
@@ -211,3 +225,54 @@ class TaskSpaceBarrier(Barrier):
             d2 = (pts.unsqueeze(-2) - c).pow(2).sum(-1) - r**2  # (..., P, C)
             out.append(d2.flatten(-2))
         return torch.cat(out, dim=-1)
+
+
+def joint_limit_barrier(
+    robot, margin: float = 0.0, dtype=DEFAULT_DTYPE, device="cpu"
+) -> JointBoxBarrier:
+    """The robot's own joint limits (``robot.joint_limits``, e.g. a URDF's ``<limit>``) shrunk by
+    ``margin`` on each side: lower + margin <= q <= upper - margin."""
+    limits = getattr(robot, "joint_limits", None)
+    if limits is None:
+        raise ConfigError(expected("barrier.robot", "a robot with joint_limits (a URDFArm)", robot))
+    lower, upper = (torch.as_tensor(v, dtype=dtype) for v in limits)
+    return JointBoxBarrier(
+        (lower + margin).tolist(), (upper - margin).tolist(), robot, dtype=dtype, device=device
+    )
+
+
+class StackedBarrier(Barrier):
+    """Several barriers on the same coordinates as one: h = [h_a(x_1), h_b(x_1), ...].
+
+    ``parts``: Barrier instances, or callables ``part(robot=..., dtype=..., device=...)`` that
+    build one (Hydra ``_partial_: true`` nodes, so that parts needing the robot get it).
+    """
+
+    def __init__(self, parts: Sequence, robot=None, dtype=DEFAULT_DTYPE, device="cpu") -> None:
+        built = []
+        for i, part in enumerate(parts):
+            if not isinstance(part, Barrier):
+                if not callable(part):
+                    raise ConfigError(expected(f"barrier.parts[{i}]", "a barrier", part))
+                part = part(robot=robot, dtype=dtype, device=device)
+            built.append(part)
+        if not built or len({b.input_dim for b in built}) != 1:
+            raise ConfigError(
+                expected(
+                    "barrier.parts",
+                    "barriers on the same coordinates",
+                    [b.input_dim for b in built],
+                )
+            )
+        super().__init__(built[0].input_dim, [n for b in built for n in b.names], robot)
+        self.parts = built
+        self.functorch = all(b.functorch for b in built)
+
+    def __call__(self, x1):
+        return torch.cat([b(x1) for b in self.parts], dim=-1)
+
+    def jacobian(self, x1):
+        return torch.cat([b.jacobian(x1) for b in self.parts], dim=-2)
+
+    def curvature(self, x1, v):
+        return torch.cat([b.curvature(x1, v) for b in self.parts], dim=-1)

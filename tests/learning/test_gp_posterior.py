@@ -265,3 +265,27 @@ def test_posterior_variance_between_zero_and_prior(layout, kernel):
     # at training inputs the variance is below the noise variance, far away it is the prior
     assert (var[:, : train.shape[1]] < NOISE**2).all()
     torch.testing.assert_close(var[:, -4:], torch.full_like(var[:, -4:], prior), rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("runs, ard", [(1, False), (3, True)])
+def test_kronecker_grid_path_equals_dense_cholesky(runs, ard):
+    """The exact Kronecker posterior (rbf, full grid) equals the dense Cholesky posterior."""
+    import math
+
+    from ptsf_torch.learning import InputMap, MultiOutputGP, make_dataset, paper_box
+    from ptsf_torch.uncertainty import SinusoidalUncertainty, sample_offsets
+
+    gen = torch.Generator().manual_seed(11)
+    unc = SinusoidalUncertainty([[5, 0], [0, 5]], [[0, 3], [3, 0]], [0, 30])
+    d = unc.with_offset(sample_offsets(runs, 2, 15.0, gen))
+    data = make_dataset(d, runs, InputMap("x1", 2, 4), paper_box(), 900, generator=gen)
+    ls = [0.4, 0.55] if ard else 0.4
+    kron, dense = MultiOutputGP(data, lengthscale=ls, ard=ard), MultiOutputGP(data, lengthscale=ls, ard=ard, structure="dense")
+    x = (torch.rand(runs, 7, 2, generator=gen, dtype=torch.float64) - 0.5) * 4.5 * math.pi
+    with torch.no_grad():
+        assert "kron" in kron.posterior_cache() and "kron" not in dense.posterior_cache()
+        (m1, v1), (m2, v2) = kron.posterior(x), dense.posterior(x)
+    assert torch.allclose(m1, m2, atol=1e-9, rtol=1e-10)
+    assert torch.allclose(v1, v2, atol=1e-11, rtol=1e-8)
+    # under autograd the dense path is used (differentiable w.r.t. hyperparameters)
+    assert "kron" not in kron.posterior_cache()

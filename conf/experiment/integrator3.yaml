@@ -1,0 +1,21 @@
+# @package _global_
+# Beyond the paper: the barrier chain at order n = 3. The paper's experiment (safe set, reference,
+# uncertainty family, GP data, windows) on a chain of three integrators with two-dimensional
+# blocks, x = [x_1, x_2, x_3] in R^6, x_1''' = u + d(x_1) (d: the paper's, now acting on the jerk).
+# The chain h_1 .. h_4 is built by nested autograd (safety/chain.py, generic path): gains c_1, c_2
+# are chosen per window from Theorem 1, c_3 = safety.gains.c_last.
+defaults:
+  - override /robot: null
+
+experiment_name: integrator3
+
+robot:
+  _target_: ptsf_torch.systems.IntegratorChain
+  order: 3
+  block_dim: 2
+
+nominal:             # u_nom = K_1 (q_d - x_1) + K_2 (q_d' - x_2) + K_3 (q_d'' - x_3)
+  gains:             # characteristic polynomial (s + 5)^3 per axis
+    - [125.0, 125.0]
+    - [75.0, 75.0]
+    - [15.0, 15.0]

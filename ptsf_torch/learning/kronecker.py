@@ -1,0 +1,100 @@
+"""Exact GP posterior on a full grid with a product (rbf) kernel, by Kronecker algebra
+(Saatci 2011, "Scalable inference for structured Gaussian process models").
+
+On a grid X = u_1 x ... x u_d (n_i points per axis, N = prod n_i) the squared-exponential kernel
+factorises, K = s^2 K_1 (x) ... (x) K_d with K_i = exp(-(u_i - u_i')^2 / (2 l_i^2)). With the
+eigendecompositions K_i = Q_i diag(lam_i) Q_i^T:
+
+    (K + sigma_n^2 I)^-1 = (Q_1 (x) ... (x) Q_d) diag(1 / (s^2 lam_1 (x) ... (x) lam_d + sigma_n^2)) (.)^T
+
+so, with k(x) = s^2 k_1(x) (x) ... (x) k_d(x) and v_i = Q_i^T k_i(x):
+
+    mu(x)      = s^2 sum_{a..} alpha[a, b, ..] k_1(x)[a] k_2(x)[b] ...          (eq. 3)
+    sigma^2(x) = s^2 - s^4 sum_{a..} D[a, b, ..] v_1[a]^2 v_2[b]^2 ...          (eq. 4)
+
+This is the same posterior as the dense Cholesky path (agreement to ~1e-10 is tested), at
+O(sum n_i^2 + N) per query instead of O(N^2): 300x fewer operations for the paper's 30 x 30 grid.
+It applies when the inputs are a full grid shared by all runs and outputs, the kernel is rbf and
+the hyperparameters are shared; ``MultiOutputGP`` selects it automatically outside autograd.
+"""
+
+from __future__ import annotations
+
+import string
+
+import torch
+
+__all__ = ["grid_axes", "KroneckerPosterior"]
+
+
+def grid_axes(X: torch.Tensor) -> list[torch.Tensor] | None:
+    """The per-axis values if ``X (N, d)`` is a full 'ij'-ordered grid (as ``grid_points``
+    builds it), else None."""
+    axes = [torch.unique(X[:, i]) for i in range(X.shape[1])]
+    if int(torch.prod(torch.tensor([len(a) for a in axes]))) != X.shape[0]:
+        return None
+    full = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, X.shape[1])
+    return axes if torch.equal(full, X) else None
+
+
+class KroneckerPosterior:
+    """Posterior of R x m GPs sharing grid inputs and rbf hyperparameters.
+
+    ``axes``: d tensors (n_i,); ``lengthscale (d,)``; ``outputscale``, ``noise``: scalars;
+    ``targets (R, m, N)``.
+    """
+
+    def __init__(self, axes, lengthscale, outputscale, noise, targets, jitter: float) -> None:
+        self.axes = axes
+        self.ls = lengthscale
+        self.s2 = outputscale
+        self.d = len(axes)
+        self.shape = tuple(len(a) for a in axes)
+        Qs, lams = [], []
+        for u, l in zip(axes, lengthscale):
+            Ki = torch.exp(-0.5 * ((u[:, None] - u[None, :]) / l) ** 2)
+            lam, Q = torch.linalg.eigh(Ki)
+            Qs.append(Q)
+            lams.append(lam.clamp_min(0.0))
+        self.Q = Qs
+        lam_full = self._outer(lams) * outputscale
+        self.D = 1.0 / (lam_full + noise + jitter)  # (n_1, ..., n_d)
+        self.lambda_min = float((lam_full + noise + jitter).min())
+        R, m, _ = targets.shape
+        Y = targets.reshape(R, m, *self.shape)
+        Y = self._modes(Y, [Q.T for Q in Qs])
+        self.alpha = self._modes(self.D * Y, Qs)  # (R, m, n_1, ..., n_d)
+
+    @staticmethod
+    def _outer(vectors: list[torch.Tensor]) -> torch.Tensor:
+        out = vectors[0]
+        for v in vectors[1:]:
+            out = out.unsqueeze(-1) * v
+        return out
+
+    def _modes(self, T: torch.Tensor, mats: list[torch.Tensor]) -> torch.Tensor:
+        """Multiply the last d axes of ``T`` by ``mats[i]`` (n_i, n_i) along axis i."""
+        lead = T.ndim - self.d
+        for i, M in enumerate(mats):
+            T = torch.movedim(torch.movedim(T, lead + i, -1) @ M.T, -1, lead + i)
+        return T
+
+    def _factors(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """k_i(x) ``(R, Q, n_i)`` for queries ``x (R, Q, d)``."""
+        return [
+            torch.exp(-0.5 * ((x[..., i : i + 1] - u) / self.ls[i]) ** 2)
+            for i, u in enumerate(self.axes)
+        ]
+
+    def __call__(self, x: torch.Tensor, return_var: bool = True):
+        """Mean ``(R, Q, m)`` and variance ``(R, Q)`` at ``x (R, Q, d)``."""
+        ks = self._factors(x)
+        letters = string.ascii_lowercase[: self.d]
+        spec = ",".join(f"rq{c}" for c in letters) + f",rj{letters}->rqj"
+        mean = self.s2 * torch.einsum(spec, *ks, self.alpha)
+        if not return_var:
+            return mean, None
+        vs = [(k @ Q).pow(2) for k, Q in zip(ks, self.Q)]
+        spec = ",".join(f"rq{c}" for c in letters) + f",{letters}->rq"
+        quad = torch.einsum(spec, *vs, self.D)
+        return mean, (self.s2 - self.s2**2 * quad).clamp_min(0.0)
