@@ -71,8 +71,10 @@ def _natural(path: Path):
 
 def _job_dirs(root: Path) -> list[Path]:
     found = {p.parent.parent for p in root.rglob(".hydra/overrides.yaml")}
-    found = {d for d in found if d != root and ".submitit" not in d.relative_to(root).parts}
-    return sorted(found, key=lambda d: _natural(d.relative_to(root)))
+    jobs = {d for d in found if d != root and ".submitit" not in d.relative_to(root).parts}
+    if not jobs and root in found:  # a single run's folder: one job, "."
+        return [root]
+    return sorted(jobs, key=lambda d: _natural(d.relative_to(root)))
 
 
 def _load_yaml(path: Path):

@@ -248,6 +248,12 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
         cfg.output.plot_runs,
     )
     metrics["timings_s"]["total"] = time.perf_counter() - start
+    try:
+        import resource
+
+        metrics["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    except ImportError:  # not on Windows
+        pass
     from .io import atomic_write_json
 
     atomic_write_json(out_dir / "metrics.json", metrics)

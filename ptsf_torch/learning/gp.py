@@ -239,19 +239,25 @@ class MultiOutputGP(torch.nn.Module):
 
     # ------------------------------------------------------------------------------ posterior
     def _hyper_key(self):
-        # Version counters alone miss GPyTorch's setters (``kernel.lengthscale = ...`` writes via
-        # ``.data.copy_``, which does not bump ``_version``), so the values are compared too.
+        """Snapshot identifying the hyperparameter state the cache was built for. Version
+        counters alone miss GPyTorch's setters (``kernel.lengthscale = ...`` writes via
+        ``.data.copy_``, which does not bump ``_version``), so the values are kept too."""
         params = tuple(self.model.parameters())
         versions = tuple(p._version for p in params)
         values = tuple(p.detach().clone() for p in params)
         return versions, torch.is_grad_enabled(), values
 
-    def _cache_valid(self, key) -> bool:
+    def _cache_valid(self) -> bool:
+        """Compare the live hyperparameters with the snapshot (no copies on the hot path)."""
         if self._cache is None or self._cache_key is None:
             return False
         old_versions, old_grad, old_values = self._cache_key
-        versions, grad, values = key
-        return old_versions == versions and old_grad == grad and _same_values(old_values, values)
+        params = tuple(self.model.parameters())
+        return (
+            old_grad == torch.is_grad_enabled()
+            and old_versions == tuple(p._version for p in params)
+            and _same_values(old_values, tuple(p.detach() for p in params))
+        )
 
     def _shared(self) -> bool:
         """One factorisation serves all runs and outputs (shared inputs, equal hyperparameters)."""
@@ -271,9 +277,9 @@ class MultiOutputGP(torch.nn.Module):
 
     def posterior_cache(self) -> dict[str, torch.Tensor]:
         """Cholesky factor, alpha = (K + sigma_n^2 I)^-1 y and (cached mode) W = L^-1."""
-        key = self._hyper_key()
-        if self._cache_valid(key):
+        if self._cache_valid():
             return self._cache
+        key = self._hyper_key()
         shared = self._shared()
         ls, os_, noise, alpha = self._hyper_tensors(shared)
         X = self.data.inputs.unsqueeze(1)  # (Ri, 1, N, d)

@@ -80,6 +80,20 @@ class TwoLinkArm(Manipulator):
         )
         return M, C, G
 
+    def f_and_g(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Analytic override: g = M^-1 by the 2 x 2 adjugate (no LAPACK call per control step;
+        small batched factorisations dominate the step time otherwise), f = -g (C + G)."""
+        check_last_dim("x", x, 4)
+        M, C, G = self.dynamics_terms(x[..., :2], x[..., 2:])
+        m11, m12, m22 = M[..., 0, 0], M[..., 0, 1], M[..., 1, 1]
+        det = m11 * m22 - m12 * m12
+        g = (
+            torch.stack([torch.stack([m22, -m12], -1), torch.stack([-m12, m11], -1)], -2)
+            / det[..., None, None]
+        )
+        f = -(g @ (C + G).unsqueeze(-1)).squeeze(-1)
+        return f, g
+
     def coriolis_matrix(self, q: torch.Tensor, dq: torch.Tensor) -> torch.Tensor:
         """Christoffel-form C_matrix ``(..., 2, 2)`` with C_matrix dq = C and dM/dt - 2 C_matrix
         skew-symmetric."""

@@ -280,7 +280,10 @@ def test_kronecker_grid_path_equals_dense_cholesky(runs, ard):
     d = unc.with_offset(sample_offsets(runs, 2, 15.0, gen))
     data = make_dataset(d, runs, InputMap("x1", 2, 4), paper_box(), 900, generator=gen)
     ls = [0.4, 0.55] if ard else 0.4
-    kron, dense = MultiOutputGP(data, lengthscale=ls, ard=ard), MultiOutputGP(data, lengthscale=ls, ard=ard, structure="dense")
+    kron, dense = (
+        MultiOutputGP(data, lengthscale=ls, ard=ard),
+        MultiOutputGP(data, lengthscale=ls, ard=ard, structure="dense"),
+    )
     x = (torch.rand(runs, 7, 2, generator=gen, dtype=torch.float64) - 0.5) * 4.5 * math.pi
     with torch.no_grad():
         assert "kron" in kron.posterior_cache() and "kron" not in dense.posterior_cache()

@@ -1,0 +1,26 @@
+# `python -m ptsf_torch.bench`: performance of the control step, batching, the full experiment
+# and GP training, against a straightforward one-run-at-a-time baseline. Results: bench.json,
+# bench.md and a printed table in the Hydra run directory.
+defaults:
+  - config
+  - _self_
+
+progress: false
+bench:
+  quick: false             # seconds-long smoke mode (tiny sizes); numbers are then meaningless
+  threads: 1               # torch intra-op threads for items 1, 2 and 5 (small tensors: 1 is fastest)
+  latency_steps: 1500      # item 1: control steps of one robot, timed one by one
+  batch_sizes: [1, 10, 100, 1000]
+  throughput_steps: 200    # item 2: steps per batch size
+  full_experiment: true    # item 3: the two-link experiment in a child process
+  experiment_overrides: ["+experiment=two_link", "progress=false"]
+  gp_sizes: [900, 2500, 10000]
+  gp_fit_iterations: 5     # item 4: marginal-likelihood steps timed (per-iteration time reported)
+  baseline_steps: 200      # item 5: baseline control steps measured (then extrapolated)
+  targets:
+    step_median_ms: 1.0
+    step_p99_ms: 2.0
+    experiment_s: 60.0
+    experiment_speedup: 10.0
+    throughput_r1000: 100000.0
+    peak_memory_gib: 4.0

@@ -1,0 +1,400 @@
+"""Benchmark command: ``python -m ptsf_torch.bench`` (config ``conf/bench.yaml``).
+
+Measures on the current machine, in one run:
+
+1. control-step latency of one robot (GP mean + variance with the configured data set, error
+   bound, barrier chain, QP filter): median and p99 over ``latency_steps`` steps of a rollout;
+2. batched throughput of the same step (robot-steps per second) for each of ``batch_sizes``;
+3. wall time, phases and peak memory of the full two-link experiment (a child process);
+4. GP training time and peak memory for each of ``gp_sizes`` (fixed and optimised
+   hyperparameters; child processes);
+5. a straightforward baseline written the way a user would without this project (one run at a
+   time, one cvxpy solve per step, the exact GP posterior recomputed per step with a dense
+   solve), measured on ``baseline_steps`` steps and extrapolated to the full experiment, with
+   the speed-up ratios measured in the same run.
+
+No timing is asserted in the test suite; the smoke test runs ``bench.quick=true``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from .config import config_dir
+from .controllers import ControllerSpec
+from .io import atomic_write_bytes, atomic_write_json
+from .systems import Plant
+
+__all__ = ["main", "control_step_latency", "batched_throughput", "baseline_step"]
+
+
+def _peak_rss_gib() -> float:
+    """Peak resident memory of this process (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def _ptsgpc(cfg: DictConfig, runs: int):
+    from .train import _train_gp, build_setup
+
+    cfg = cfg.copy()
+    OmegaConf.set_struct(cfg, False)
+    cfg.runs = runs
+    setup, _, extra = build_setup(cfg)
+    setup.gp, setup.bound, _ = _train_gp(cfg, setup, extra["dtype"], extra["device"])
+    return setup, setup.controller(ControllerSpec("ptsgpc", True, "gp"))
+
+
+class _Timed:
+    """Controller wrapper recording the wall time of every control step."""
+
+    def __init__(self, ctrl) -> None:
+        self.ctrl, self.times = ctrl, []
+
+    def reset(self, t0, x0):
+        self.ctrl.reset(t0, x0)
+
+    def __call__(self, t, x):
+        start = time.perf_counter()
+        out = self.ctrl(t, x)
+        self.times.append(time.perf_counter() - start)
+        return out
+
+
+def control_step_latency(cfg: DictConfig, steps: int) -> dict:
+    setup, ctrl = _ptsgpc(cfg, 1)
+    timed = _Timed(ctrl)
+    from .simulate import rollout
+
+    rollout(
+        Plant(setup.system, setup.d_true), timed, setup.x0, steps * setup.dt, setup.dt, setup.method
+    )
+    ms = np.asarray(timed.times) * 1e3
+    return {
+        "steps": int(ms.size),
+        "median_ms": float(np.median(ms)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+        "note": "includes the gain/cap computation at each window start (t = 0 and t = 1 s)",
+    }
+
+
+def batched_throughput(cfg: DictConfig, batch_sizes, steps: int) -> list[dict]:
+    from .simulate import rollout
+
+    rows = []
+    for R in batch_sizes:
+        setup, ctrl = _ptsgpc(cfg, int(R))
+        timed = _Timed(ctrl)
+        rollout(
+            Plant(setup.system, setup.d_true),
+            timed,
+            setup.x0,
+            steps * setup.dt,
+            setup.dt,
+            setup.method,
+        )
+        per_step = statistics.median(timed.times[1:]) if len(timed.times) > 1 else timed.times[0]
+        rows.append({"runs": int(R), "step_ms": per_step * 1e3, "robot_steps_per_s": R / per_step})
+    return rows
+
+
+# ------------------------------------------------------------------------------------ baseline
+def baseline_step(cfg: DictConfig, steps: int) -> dict:
+    """A user's straightforward loop: numpy + cvxpy, one run, no batching, no caching.
+
+    Per step: the GP posterior of each output by a dense solve with the N x N Gram matrix, the
+    hand-derived chain of the four linear barriers, a fresh cvxpy solve (Clarabel)."""
+    import cvxpy as cp
+
+    from .learning.bound import ErrorBound
+    from .learning.data import InputMap, make_dataset, paper_box
+
+    setup, _ = _ptsgpc(cfg, 1)
+    robot, bar = setup.system, setup.barrier
+    data = make_dataset(
+        setup.d_true,
+        1,
+        InputMap("x1", 2, 4),
+        paper_box(),
+        cfg.data.num_points,
+        generator=torch.Generator().manual_seed(0),
+    )
+    X = data.inputs[0].numpy()
+    Y = data.targets[0].numpy()
+    ls, sf2, sn2 = 0.4, 1.0, 0.01**2
+    K = sf2 * np.exp(-0.5 * ((X[:, None, :] - X[None, :, :]) ** 2).sum(-1) / ls**2) + sn2 * np.eye(
+        len(X)
+    )
+    sqrt_beta = math.sqrt(ErrorBound.from_gp(setup.gp).beta)
+    normals, offsets = bar.normals.numpy(), bar.offsets.numpy()
+    u = cp.Variable(2)
+    x = setup.x0[0].numpy().copy()
+    kp, kd = np.asarray(cfg.nominal.kp), np.asarray(cfg.nominal.kd)
+    c1, c2, alpha, T = 1.1, 1.0, cfg.safety.alpha, cfg.safety.windows[0][1]
+    times = {"gp": [], "qp": [], "total": []}
+    dt = cfg.sim.dt
+    for k in range(steps):
+        t = k * dt
+        start = time.perf_counter()
+        q, dq = x[:2], x[2:]
+        qd = setup.reference.derivative(t).numpy()
+        dqd = setup.reference.derivative(t, 1).numpy()
+        u_nom = kp * (qd - q) + kd * (dqd - dq)
+        ks = sf2 * np.exp(-0.5 * ((X - q) ** 2).sum(-1) / ls**2)
+        g0 = time.perf_counter()
+        mu = ks @ np.linalg.solve(K, Y)
+        var = sf2 - ks @ np.linalg.solve(K, ks)
+        eta = sqrt_beta * math.sqrt(max(var, 0.0)) + 0.08
+        times["gp"].append(time.perf_counter() - g0)
+        f, g = (v[0].numpy() for v in robot.f_and_g(torch.as_tensor(x).unsqueeze(0)))
+        s = min(t, 0.99 * T)
+        p = (T / (T - s)) ** 2 + alpha * s**2
+        dp = 2 * T**2 / (T - s) ** 3 + 2 * alpha * s
+        h = normals @ q + offsets
+        dh = normals @ dq
+        A = normals @ g
+        b = -(
+            normals @ (f + mu)
+            - np.abs(normals).sum(1) * eta
+            + (c1 * dp + c1 * c2 * p**2) * h
+            + (c1 + c2) * p * dh
+        )
+        q0 = time.perf_counter()
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(u - u_nom)), [A @ u >= b])
+        prob.solve(solver="CLARABEL")
+        u_safe = u.value if u.value is not None else u_nom
+        times["qp"].append(time.perf_counter() - q0)
+        times["total"].append(time.perf_counter() - start)
+        x = x + dt * np.concatenate([dq, f + g @ u_safe + mu])
+    med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
+    return {"steps": steps, "step_ms": med["total"], "gp_ms": med["gp"], "qp_ms": med["qp"]}
+
+
+# --------------------------------------------------------------------------- child processes
+def _gp_training_child(num_points: int, optimize: bool, iterations: int) -> dict:
+    from .learning.data import InputMap, make_dataset
+    from .learning.gp import MultiOutputGP
+    from .uncertainty import SinusoidalUncertainty
+
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    unc = SinusoidalUncertainty([[5, 0], [0, 5]], [[0, 3], [3, 0]], [0, 30])
+    k = round(math.sqrt(num_points))
+    box = [[-2 * math.pi, 2 * math.pi]] * 2
+    data = make_dataset(
+        unc, 1, InputMap("x1", 2, 4), box, k * k, generator=torch.Generator().manual_seed(0)
+    )
+    gp = MultiOutputGP(data)
+    start = time.perf_counter()
+    out = {"num_points": k * k, "optimize": optimize}
+    if optimize:
+        losses = gp.fit(iterations, 0.05, progress=False)
+        out["iterations"] = iterations
+        out["per_iteration_s"] = (time.perf_counter() - start) / max(iterations, 1)
+        out["final_loss"] = losses[-1] if losses else None
+    with torch.no_grad():
+        gp.posterior(torch.zeros(1, 1, 2, dtype=torch.float64))
+        out["seconds"] = time.perf_counter() - start
+        out["structure"] = "kronecker" if "kron" in gp.posterior_cache() else "dense"
+    out["peak_rss_gib"] = _peak_rss_gib()
+    return out
+
+
+def _in_child(fn, *args):
+    with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result()
+
+
+def full_experiment(overrides: list[str]) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "ptsf_torch.train", *overrides, f"hydra.run.dir={tmp}"]
+        start = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        wall = time.perf_counter() - start
+        if proc.returncode != 0:
+            return {"error": proc.stderr[-2000:], "wall_s": wall}
+        metrics = json.loads((Path(tmp) / "metrics.json").read_text())
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return {
+        "wall_s": wall,
+        "phases_s": metrics.get("timings_s", {}),
+        "peak_rss_gib": metrics.get("peak_rss_gib", usage.ru_maxrss / 2**20),
+        "runs": metrics["runs"],
+        "controllers": list(metrics["controllers"]),
+        "ptsf_rate": {k: v["ptsf_rate"] for k, v in metrics["controllers"].items()},
+    }
+
+
+# ----------------------------------------------------------------------------------- report
+def _table(res: dict) -> str:
+    lines = ["| item | measured | target | met |", "|---|---|---|---|"]
+    for row in res["targets"]:
+        met = {True: "yes", False: "no", None: "n/a"}[row["met"]]
+        lines.append(f"| {row['item']} | {row['measured']} | {row['target']} | {met} |")
+    lines += ["", "| runs R | step [ms] | robot-steps/s |", "|---|---|---|"]
+    for row in res["throughput"]:
+        lines.append(f"| {row['runs']} | {row['step_ms']:.3f} | {row['robot_steps_per_s']:,.0f} |")
+    if res.get("gp_training"):
+        lines += [
+            "",
+            "| GP N | hyperparameters | time [s] | per ML step [s] | peak RSS [GiB] | posterior |",
+            "|---|---|---|---|---|---|",
+        ]
+        for row in res["gp_training"]:
+            per = f"{row['per_iteration_s']:.3f}" if "per_iteration_s" in row else "-"
+            kind = "optimised" if row["optimize"] else "fixed"
+            lines.append(
+                f"| {row['num_points']} | {kind} | {row['seconds']:.3f} | {per} | {row['peak_rss_gib']:.2f} | {row['structure']} |"
+            )
+    return "\n".join(lines)
+
+
+def _targets(res: dict, tg: DictConfig) -> list[dict]:
+    lat, thr, exp = res["latency"], res["throughput"], res.get("experiment")
+    r1000 = next((r["robot_steps_per_s"] for r in thr if r["runs"] == 1000), None)
+    rows = [
+        ("control step median (1 robot)", lat["median_ms"], tg.step_median_ms, "ms", True),
+        ("control step p99 (1 robot)", lat["p99_ms"], tg.step_p99_ms, "ms", True),
+        ("robot-steps/s at R = 1000", r1000, tg.throughput_r1000, "/s", False),
+    ]
+    if exp and "wall_s" in exp and "error" not in exp:
+        rows += [
+            ("full experiment wall", exp["wall_s"], tg.experiment_s, "s", True),
+            (
+                "full experiment speed-up vs baseline",
+                res["speedup"]["experiment"],
+                tg.experiment_speedup,
+                "x",
+                False,
+            ),
+            ("full experiment peak memory", exp["peak_rss_gib"], tg.peak_memory_gib, "GiB", True),
+        ]
+    out = []
+    for item, value, target, unit, lower_is_better in rows:
+        if value is None:
+            out.append(
+                {
+                    "item": item,
+                    "measured": "not measured",
+                    "target": f"{target:g} {unit}",
+                    "met": None,
+                }
+            )
+            continue
+        met = value <= target if lower_is_better else value >= target
+        ratio = value / target if lower_is_better else target / value
+        text = f"{value:,.3f} {unit}" + ("" if met else f" ({ratio:.2f}x off)")
+        out.append(
+            {
+                "item": item,
+                "measured": text,
+                "target": f"{'<=' if lower_is_better else '>='} {target:g} {unit}",
+                "met": bool(met),
+            }
+        )
+    return out
+
+
+def run_bench(cfg: DictConfig, out_dir: Path) -> dict:
+    b = cfg.bench
+    quick = bool(b.quick)
+    steps_lat = 30 if quick else int(b.latency_steps)
+    sizes = [1, 4] if quick else list(b.batch_sizes)
+    steps_thr = 10 if quick else int(b.throughput_steps)
+    gp_sizes = [100] if quick else list(b.gp_sizes)
+    base_steps = 5 if quick else int(b.baseline_steps)
+    default_threads = torch.get_num_threads()
+    torch.set_num_threads(int(b.threads) if b.threads else default_threads)
+    res: dict = {
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "cpus": os.cpu_count(),
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+            "dtype": cfg.dtype,
+            "device": cfg.device,
+        },
+        "date": time.strftime("%Y-%m-%d"),
+        "quick": quick,
+    }
+    print("1/5 control-step latency ...", flush=True)
+    res["latency"] = control_step_latency(cfg, steps_lat)
+    print("2/5 batched throughput ...", flush=True)
+    res["throughput"] = batched_throughput(cfg, sizes, steps_thr)
+    print("5/5 baseline ...", flush=True)
+    res["baseline"] = baseline_step(cfg, base_steps)
+    torch.set_num_threads(default_threads)
+    if b.full_experiment:
+        print("3/5 full experiment (child process) ...", flush=True)
+        overrides = list(b.experiment_overrides)
+        if quick:
+            overrides += [
+                "runs=2",
+                "sim.horizon=0.05",
+                "output.figures=false",
+                "bound.test_points=20",
+            ]
+        res["experiment"] = full_experiment(overrides)
+    print("4/5 GP training (child processes) ...", flush=True)
+    res["gp_training"] = [
+        _in_child(_gp_training_child, n, opt, int(b.gp_fit_iterations))
+        for n in gp_sizes
+        for opt in (False, True)
+    ]
+    # baseline extrapolation to the full experiment: runs x steps x filtered controllers
+    runs, steps = 100, int(round(3.0 / cfg.sim.dt))
+    base = res["baseline"]
+    qp_only = base["step_ms"] - base["gp_ms"]  # PTSC and oracle need no GP
+    baseline_exp_s = runs * steps * (base["step_ms"] + 2 * qp_only) / 1e3
+    res["baseline"]["extrapolated_experiment_s"] = baseline_exp_s
+    res["baseline"]["extrapolation"] = (
+        f"{runs} runs x {steps} steps x (PTSGPC step + 2 x filter-only step for PTSC and oracle), "
+        f"from {base_steps} measured steps of one run; GP training and plotting not included"
+    )
+    res["speedup"] = {"control_step": base["step_ms"] / res["latency"]["median_ms"]}
+    exp = res.get("experiment")
+    if exp and "error" not in exp:
+        res["speedup"]["experiment"] = baseline_exp_s / exp["wall_s"]
+    else:
+        res["speedup"]["experiment"] = None
+    res["targets"] = _targets(res, b.targets)
+    res["peak_rss_gib_bench_process"] = _peak_rss_gib()
+    atomic_write_json(out_dir / "bench.json", res)
+    table = _table(res)
+    atomic_write_bytes(out_dir / "bench.md", (table + "\n").encode())
+    print(table)
+    print(
+        f"baseline: {base['step_ms']:.2f} ms/step ({base['gp_ms']:.2f} GP, {base['qp_ms']:.2f} QP); "
+        f"extrapolated experiment {baseline_exp_s:,.0f} s ({res['baseline']['extrapolation']})"
+    )
+    if quick:
+        print("(quick mode: sizes are tiny, the numbers are not meaningful)")
+    print(f"results: {out_dir}")
+    return res
+
+
+@hydra.main(version_base="1.3", config_path=str(config_dir()), config_name="bench")
+def main(cfg: DictConfig) -> None:
+    run_bench(cfg, Path(HydraConfig.get().runtime.output_dir))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,23 @@
+"""Smoke test of the benchmark command in its seconds-long mode (no timing is asserted)."""
+
+import json
+
+from hydra import compose, initialize_config_dir
+
+from ptsf_torch.bench import run_bench
+from ptsf_torch.config import config_dir
+
+
+def test_bench_quick_mode_writes_results(tmp_path):
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+        cfg = compose(
+            config_name="bench", overrides=["bench.quick=true", "bench.full_experiment=false"]
+        )
+    res = run_bench(cfg, tmp_path)
+    saved = json.loads((tmp_path / "bench.json").read_text())
+    assert (tmp_path / "bench.md").is_file()
+    assert saved["latency"]["steps"] == 30 and saved["latency"]["median_ms"] > 0
+    assert [r["runs"] for r in saved["throughput"]] == [1, 4]
+    assert saved["baseline"]["step_ms"] > 0 and saved["speedup"]["control_step"] > 0
+    assert {r["structure"] for r in saved["gp_training"]} <= {"kronecker", "dense"}
+    assert res["targets"] and all("met" in r for r in res["targets"])
