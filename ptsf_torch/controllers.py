@@ -45,12 +45,23 @@ class ControllerSpec:
     name: str
     filter: bool = True
     model: str = "none"
+    #: options of learning.online.OnlineGPModel (budget, every, min_std, target, noise_std,
+    #: seed): the GP model additionally learns online during the rollout (model "gp" only)
+    online: dict | None = None
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise ConfigError(
                 expected(f"controller.{self.name}.model", f"one of {list(MODELS)}", self.model)
             )
+        if self.online is not None:
+            if self.model != "gp":
+                raise ConfigError(
+                    expected(
+                        f"controller.{self.name}.online", "null unless model is 'gp'", self.online
+                    )
+                )
+            self.online = dict(self.online)
         if not self.filter and self.model != "none":
             raise ConfigError(
                 expected(f"controller.{self.name}.model", "'none' without a filter", self.model)
@@ -137,6 +148,8 @@ class SafetyFilterController:
     def reset(self, t0: float, x0: torch.Tensor) -> None:
         self.chain.window = -1
         self.qp.reset()
+        if hasattr(self.model, "reset"):  # e.g. learning.online.OnlineGPModel
+            self.model.reset()
 
     def __call__(self, t, x):
         u_nom = self.nominal(t, x)
@@ -144,6 +157,7 @@ class SafetyFilterController:
         k = self.chain.schedule.index(t)
         h1 = self.chain.barrier(x[..., :m])
         if k < 0:  # before the first window: no constraint
+            self._record(t, x, u_nom)
             zeros = torch.zeros(R, dh, dtype=x.dtype, device=x.device)
             return u_nom, {
                 "u_nom": u_nom,
@@ -160,6 +174,7 @@ class SafetyFilterController:
         mu, eta = self.model(x)
         A, b, h1 = self.chain.constraint(t, x, f, g, mu, eta)
         res = self.qp(A, b, u_nom)
+        self._record(t, x, res.u)
         return res.u, {
             "u_nom": u_nom,
             "h": h1,
@@ -169,3 +184,9 @@ class SafetyFilterController:
             "eta": torch.zeros_like(u_nom) if eta is None else eta,
             "gain_violated": self.chain.gain_violated,
         }
+
+    def _record(self, t: float, x: torch.Tensor, u: torch.Tensor) -> None:
+        """Hand the applied (t, x, u) to a model that learns online (it pairs consecutive
+        steps into measurements)."""
+        if hasattr(self.model, "record"):
+            self.model.record(t, x, u)

@@ -74,6 +74,17 @@ class MonteCarloSetup:
             if self.gp is None:
                 raise ValueError("controller model 'gp' needs a trained GP")
             model = GPModel(self.gp, self.bound, self.input_map)
+            if spec.online is not None:  # beyond the paper: online data (learning/online.py)
+                from .learning.online import OnlineGPModel
+
+                model = OnlineGPModel(
+                    self.gp,
+                    self.bound,
+                    self.input_map,
+                    self.system,
+                    d_true=self.d_true,
+                    **spec.online,
+                )
         elif spec.model == "oracle":
             model = OracleModel(self.d_true)
         else:

@@ -282,6 +282,11 @@ def main(cfg: DictConfig) -> None:
         _set_aside_previous(out_dir)
         if isinstance(cfg.get("seed"), int):  # jobs run in one process share no global RNG state
             torch.manual_seed(cfg.seed)
+        if cfg.get("finetune") is not None and cfg.finetune.get("enabled", False):
+            from .finetune import run_finetune
+
+            run_finetune(cfg, out_dir)
+            return
         metrics = run(cfg, out_dir)
         metrics["job"] = job
         atomic_write_json(out_dir / "metrics.json", metrics)

@@ -3,11 +3,12 @@
 # task-space barriers from forward kinematics (barrier/planar3_task.yaml). Only what differs from
 # config.yaml is set here.
 #
-# The reference sweeps the tip through the obstacle disc during [0, 1.6] s (it starts inside it)
-# and below the floor line after t ~ 2.1 s; x(0) = [q_d(0) - U[0, 0.1]^3, 0] starts with the tip
-# inside the disc in ~80% of the runs (0.1 rad per joint already moves the tip by up to ~0.4 m). Window 1 [0, 1): bring the arm out of the obstacle; window 2 [1, 4) (checked
-# up to the 3 s horizon): keep it out of the obstacle and above the floor while the reference
-# goes through both.
+# The reference q_d(t) = offset + A cos(t) (zero velocity at t = 0) swings the arm from a pose
+# with the tip inside the obstacle disc (for t < ~1.2 s) down to a pose below the floor line
+# (tip from t ~ 2.1 s, elbow and wrist later). x(0) = [q_d(0) - U[0, 0.2]^3, 0] starts with the tip
+# inside the disc in ~98% of the runs. Window 1 [0, 1): bring the arm out of the obstacle (the
+# nominal PD is inside it at t = 1); window 2 [1, 4) (checked up to the 3 s horizon): keep it out
+# of the obstacle and above the floor while the reference goes below the floor.
 defaults:
   - override /robot: planar3
   - override /uncertainty: planar3
@@ -21,17 +22,17 @@ sim:
   horizon: 3.0
 
 initial_state:
-  spread: 0.1
+  spread: 0.2
 
-reference:
-  amplitude: [0.6, 0.6, 0.8]
+reference:           # q_d = [0.6 cos t, 0.5 + 0.1 cos t, -0.1 - 0.3 cos t]
+  amplitude: [0.6, 0.1, 0.3]
   frequency: [1.0, 1.0, 1.0]
-  phase: [1.5707963267948966, 0.0, -1.5707963267948966]
-  offset: [0.0, 0.3, 0.3]
+  phase: [1.5707963267948966, 1.5707963267948966, -1.5707963267948966]
+  offset: [0.0, 0.5, -0.1]
 
 nominal:             # PD per joint, scaled with the joint inertias (no gravity compensation)
-  kp: [120.0, 60.0, 15.0]
-  kd: [25.0, 12.0, 2.0]
+  kp: [300.0, 150.0, 30.0]
+  kd: [40.0, 18.0, 2.5]
 
 data:
   num_points: 729    # 9 x 9 x 9 grid, spacing 0.4 rad (the paper: 0.43 rad for lengthscale 0.4)

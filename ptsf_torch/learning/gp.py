@@ -157,23 +157,74 @@ class MultiOutputGP(torch.nn.Module):
         self.likelihood.raw_noise.requires_grad_(self.learn_noise)
         self._cache = None
         self._cache_key = None
+        self._override: dict[str, torch.Tensor] = {}
+        self._override_version = 0
         self._gpytorch_values = None
 
     # ----------------------------------------------------------------------------- parameters
     @property
     def lengthscale(self) -> torch.Tensor:
         """``(R, m, 1, d or 1)``."""
+        if "lengthscale" in self._override:
+            return self._override["lengthscale"]
         return self.model.covar_module.base_kernel.lengthscale
 
     @property
     def outputscale(self) -> torch.Tensor:
         """sigma_f^2 ``(R, m)``."""
+        if "outputscale" in self._override:
+            return self._override["outputscale"]
         return self.model.covar_module.outputscale
 
     @property
     def noise(self) -> torch.Tensor:
         """Noise variance ``(R, m)``."""
+        if "noise" in self._override:
+            return self._override["noise"]
         return self.likelihood.noise.squeeze(-1)
+
+    def set_hyperparameters(
+        self,
+        lengthscale: torch.Tensor | None = None,
+        outputscale: torch.Tensor | None = None,
+        noise: torch.Tensor | None = None,
+    ) -> None:
+        """Differentiable override of the hyperparameters used by :meth:`posterior` (closed-loop
+        fine-tuning: the tensors may carry autograd history). Shapes broadcast to
+        ``(R, m, 1, d or 1)``, ``(R, m)``, ``(R, m)``; ``None`` keeps the model's value. The
+        posterior cache is rebuilt. :meth:`commit_hyperparameters` writes them into the model."""
+        R, m = self.runs, self.num_outputs
+        shape_ls = self.model.covar_module.base_kernel.lengthscale.shape
+        new = {}
+        for name, value, shape in (
+            ("lengthscale", lengthscale, shape_ls),
+            ("outputscale", outputscale, (R, m)),
+            ("noise", noise, (R, m)),
+        ):
+            if value is not None:
+                if not bool((value.detach() > 0).all()):
+                    raise ValueRangeError(
+                        expected(f"gp.{name}", "positive values", value.detach().tolist())
+                    )
+                new[name] = value.expand(shape)
+        self._override = new
+        self._override_version += 1
+        self._cache = None
+
+    def commit_hyperparameters(self) -> None:
+        """Write the override values into the GPyTorch modules (detached) and clear it."""
+        with torch.no_grad():
+            if "lengthscale" in self._override:
+                self.model.covar_module.base_kernel.lengthscale = (
+                    self._override["lengthscale"].detach().clone()
+                )
+            if "outputscale" in self._override:
+                self.model.covar_module.outputscale = self._override["outputscale"].detach().clone()
+            if "noise" in self._override:
+                self.likelihood.noise = self._override["noise"].detach().unsqueeze(-1).clone()
+        self._override = {}
+        self._override_version += 1
+        self._cache = None
 
     @property
     def rq_alpha(self) -> torch.Tensor | None:
@@ -245,16 +296,17 @@ class MultiOutputGP(torch.nn.Module):
         params = tuple(self.model.parameters())
         versions = tuple(p._version for p in params)
         values = tuple(p.detach().clone() for p in params)
-        return versions, torch.is_grad_enabled(), values
+        return versions, torch.is_grad_enabled(), values, self._override_version
 
     def _cache_valid(self) -> bool:
         """Compare the live hyperparameters with the snapshot (no copies on the hot path)."""
         if self._cache is None or self._cache_key is None:
             return False
-        old_versions, old_grad, old_values = self._cache_key
+        old_versions, old_grad, old_values, old_override = self._cache_key
         params = tuple(self.model.parameters())
         return (
-            old_grad == torch.is_grad_enabled()
+            old_override == self._override_version
+            and old_grad == torch.is_grad_enabled()
             and old_versions == tuple(p._version for p in params)
             and _same_values(old_values, tuple(p.detach() for p in params))
         )
@@ -266,6 +318,8 @@ class MultiOutputGP(torch.nn.Module):
         tensors = [self.lengthscale, self.outputscale, self.noise]
         if self.rq_alpha is not None:
             tensors.append(self.rq_alpha)
+        if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+            return False  # equal values now, but each entry needs its own gradient
         return all(bool((t == t[:1, :1]).all()) for t in tensors)  # equal across (run, output)
 
     def _hyper_tensors(self, shared: bool):

@@ -142,9 +142,13 @@ class BarrierChain:
                 violated |= bad
         self.gains.append(self.policy.last(like))
         self.gain_violated = violated
-        c_max = torch.stack(self.gains).amax(0)
+        c_max = torch.stack(self.gains).amax(0).detach()
         _, T = self.schedule.windows[k]
-        self.s_cap = cap_time(T, self.schedule.alpha, c_max, self.dt, self.kappa)
+        alpha = self.schedule.alpha
+        alpha = float(alpha.detach()) if isinstance(alpha, torch.Tensor) else alpha
+        self.s_cap = cap_time(
+            T, alpha, c_max, self.dt, self.kappa
+        )  # piecewise constant: no gradient
 
     def cap_active(self, t: float) -> torch.Tensor:
         """``(R, d_h)``: the blow-up is frozen at time ``t``."""
