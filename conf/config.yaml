@@ -23,6 +23,8 @@ sim:
   dt: 0.001          # integration step = control period [s]
   horizon: 3.0       # [s]
   method: rk4        # rk4 | euler
+  batch_size: null   # simulate the runs in chunks of this many (bounded memory); null: one batch
+  on_fault: raise    # raise | isolate: a run turning non-finite stops the study, or is frozen and reported
 
 initial_state:
   randomize: true    # q(0) ~ U[q_d(0) - spread, q_d(0)], zero velocity; false: x(0) = [q_d(0), 0]

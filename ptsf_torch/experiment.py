@@ -6,6 +6,7 @@ metrics.json, rollouts.npz, figures, console table
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -33,7 +34,8 @@ from .safety.blowup import WindowSchedule
 from .safety.chain import BarrierChain
 from .safety.filter import SafetyQP
 from .safety.gains import GainPolicy
-from .simulate import Rollout, rollout
+from .exceptions import ConfigError, expected
+from .simulate import Rollout, concat_rollouts, rollout
 from .systems import ControlAffineSystem, Plant
 
 __all__ = ["MonteCarloSetup", "gp_quality", "run_controllers", "write_results", "summary_table"]
@@ -66,6 +68,31 @@ class MonteCarloSetup:
     tol: float = 1e-3
     progress: bool = True
     timings: dict[str, float] = field(default_factory=dict)
+    #: simulate the runs in chunks of this many (None: all in one batch); see run_controllers
+    batch_size: int | None = None
+    #: simulate.rollout's on_fault: "raise" | "isolate"
+    on_fault: str = "raise"
+
+    def subset(self, index: torch.Tensor) -> MonteCarloSetup:
+        """The same study restricted to the runs ``index``: x0, the per-run d (``d_true.subset``),
+        the GP (``MultiOutputGP.subset``) and its bound. Shares timings with this setup."""
+        sub = getattr(self.d_true, "subset", None)
+        if sub is None:
+            raise ConfigError(
+                expected(
+                    "sim.batch_size",
+                    "null for an uncertainty without a subset(index) method",
+                    self.batch_size,
+                )
+            )
+        return dataclasses.replace(
+            self,
+            d_true=sub(index),
+            x0=self.x0[index.to(self.x0.device)],
+            gp=None if self.gp is None else self.gp.subset(index),
+            bound=None if self.bound is None else self.bound.subset(index),
+            timings=self.timings,
+        )
 
     def controller(self, spec: ControllerSpec):
         if not spec.filter:
@@ -109,23 +136,47 @@ class MonteCarloSetup:
 
 
 def run_controllers(setup: MonteCarloSetup, specs: dict[str, ControllerSpec]) -> dict[str, Rollout]:
-    """Simulate every controller on the same runs (same x0, same per-run d)."""
-    plant = Plant(setup.system, setup.d_true)
+    """Simulate every controller on the same runs (same x0, same per-run d).
+
+    With ``setup.batch_size`` = B the R runs are simulated in consecutive chunks of B runs
+    (runs [0, B), [B, 2B), ...; each chunk has its own controller, GP subset and bound subset)
+    and the rollouts concatenated: bounded working memory for large R. Every run's arithmetic is
+    independent of the others, so on CPU the result is bit-identical to one batch (tested); an
+    online GP model (``controller.online``) draws its measurement noise per chunk, so its
+    results depend on B.
+    """
+    R = setup.x0.shape[0]
+    B = setup.batch_size
+    if B is not None and not (isinstance(B, int) and not isinstance(B, bool) and B >= 1):
+        raise ConfigError(expected("sim.batch_size", "null or an integer >= 1", B))
+    chunks = (
+        [setup]
+        if B is None or B >= R
+        else [setup.subset(torch.arange(i, min(i + B, R))) for i in range(0, R, B)]
+    )
     out = {}
     for name, spec in specs.items():
-        ctrl = setup.controller(spec)
         start = time.perf_counter()
-        out[name] = rollout(
-            plant,
-            ctrl,
-            setup.x0,
-            setup.horizon,
-            setup.dt,
-            setup.method,
-            progress=setup.progress,
-            desc=name,
-        )
+        parts = []
+        for j, part in enumerate(chunks):
+            parts.append(
+                rollout(
+                    Plant(part.system, part.d_true),
+                    part.controller(spec),
+                    part.x0,
+                    part.horizon,
+                    part.dt,
+                    part.method,
+                    progress=part.progress,
+                    desc=name if len(chunks) == 1 else f"{name} [{j + 1}/{len(chunks)}]",
+                    on_fault=part.on_fault,
+                )
+            )
+        out[name] = concat_rollouts(parts)
+        del parts
         setup.timings[f"rollout_{name}"] = time.perf_counter() - start
+        for fault in out[name].faults:
+            log.warning("%s: %s (run frozen, on_fault=isolate)", name, fault)
         log.info(
             "%s: %d runs x %d steps in %.1f s",
             name,

@@ -12,7 +12,8 @@ All runs advance together as one tensor program; the only Python loop is over ti
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -20,9 +21,19 @@ import torch
 from tqdm.auto import tqdm
 
 from ._validation import check_last_dim, check_positive
-from .exceptions import ConfigError, SimulationError, expected
+from .exceptions import ConfigError, ShapeError, SimulationError, expected
 
-__all__ = ["Controller", "Rollout", "rollout", "initial_states", "integrator_step"]
+__all__ = [
+    "Controller",
+    "Fault",
+    "Rollout",
+    "rollout",
+    "concat_rollouts",
+    "initial_states",
+    "integrator_step",
+]
+
+ON_FAULT = ("raise", "isolate")
 
 
 class Controller(Protocol):
@@ -37,15 +48,33 @@ class Controller(Protocol):
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]: ...
 
 
+@dataclass(frozen=True)
+class Fault:
+    """A run that turned non-finite (``on_fault="isolate"``): run index, time [s] and what."""
+
+    run: int
+    time: float
+    what: str
+
+    def __str__(self) -> str:
+        return f"run {self.run} at t = {self.time:.6g} s: {self.what}"
+
+    def as_dict(self) -> dict[str, object]:
+        return {"run": self.run, "time": self.time, "what": self.what}
+
+
 @dataclass
 class Rollout:
     """Recorded trajectories. ``t (T+1,)``, ``x (R, T+1, m*n)``, ``u (R, T, m)``; ``info[k]
-    (R, T, ...)`` holds the controller's diagnostics at the start of each step."""
+    (R, T, ...)`` holds the controller's diagnostics at the start of each step, except the
+    per-run fault record ``info["fault"] (R,)`` bool and ``info["fault_time"] (R,)`` (the time
+    the run was frozen, NaN if never; see :func:`rollout`). ``faults`` lists them readably."""
 
     t: torch.Tensor
     x: torch.Tensor
     u: torch.Tensor
     info: dict[str, torch.Tensor] = field(default_factory=dict)
+    faults: list[Fault] = field(default_factory=list)
 
     @property
     def runs(self) -> int:
@@ -97,13 +126,30 @@ def rollout(
     progress: bool = False,
     desc: str = "rollout",
     keep_graph: bool = False,
+    on_fault: str = "raise",
 ) -> Rollout:
     """Simulate ``R`` runs from ``x0 (R, m*n)`` for ``horizon`` seconds with step ``dt``.
 
-    ``plant(x, u)`` is the true state derivative. Raises :class:`SimulationError` naming the run
-    index, time and quantity as soon as a state, input or diagnostic becomes non-finite.
-    ``keep_graph`` keeps autograd history through time (differentiable rollouts).
+    ``plant(x, u)`` is the true state derivative. ``keep_graph`` keeps autograd history through
+    time (differentiable rollouts). ``on_fault`` decides what a non-finite control input (at the
+    step's time t) or state (at t + dt) of a run does:
+
+    - ``"raise"`` (default): raise :class:`SimulationError` naming the run index, time and
+      quantity as soon as it happens;
+    - ``"isolate"``: freeze that run and go on with the others. From that step on the run's
+      input is recorded and applied as zero and its state stays at its last finite value (the
+      controller still sees the frozen state; its diagnostics for the run are recorded as
+      returned and are not meaningful after the fault). Every operation of a step is per run,
+      so the other runs are unaffected.
+
+    Either way ``info["fault"] (R,)`` (bool) and ``info["fault_time"] (R,)`` (NaN where none)
+    record the frozen runs and ``Rollout.faults`` lists them, sorted by (time, run), with the
+    quantity and the controller's diagnostics that were non-finite (or a ``*failed`` flag set)
+    for the run at that step.
     """
+    if on_fault not in ON_FAULT:
+        raise ConfigError(expected("sim.on_fault", f"one of {list(ON_FAULT)}", on_fault))
+    isolate = on_fault == "isolate"
     check_positive("sim.dt", dt)
     check_positive("sim.horizon", horizon)
     if x0.ndim != 2:
@@ -120,13 +166,19 @@ def rollout(
     u_rec: list[torch.Tensor] | torch.Tensor | None = None
     info_rec: dict[str, torch.Tensor] = {}
     x = x0
+    fault = torch.zeros(R, dtype=torch.bool, device=x0.device)
+    fault_time = torch.full((R,), math.nan, dtype=x0.dtype, device=x0.device)
+    faults: list[Fault] = []
     controller.reset(t0, x0)
     grad_ctx = torch.enable_grad() if keep_graph else torch.no_grad()
     with grad_ctx:
         for k in tqdm(range(steps), desc=desc, disable=not progress, leave=False, mininterval=0.5):
             t = t0 + k * dt
             u, info = controller(t, x)
-            _check_finite("u", u, t, "control input")
+            if isolate:
+                u = _isolate_input(u, info, t, fault, fault_time, faults)
+            else:
+                _check_finite("u", u, t, "control input")
             if keep_graph:
                 u_rec = [] if u_rec is None else u_rec
                 u_rec.append(u)
@@ -142,8 +194,12 @@ def rollout(
                 u_rec[:, k] = u
                 for name, value in info.items():
                     info_rec[name][:, k] = value
-            x = integrator_step(plant, x, u, dt, method)
-            _check_finite("x", x, t + dt, "state")
+            x_next = integrator_step(plant, x, u, dt, method)
+            if isolate:
+                x = _isolate_state(x, x_next, t + dt, fault, fault_time, faults)
+            else:
+                _check_finite("x", x_next, t + dt, "state")
+                x = x_next
             if keep_graph:
                 xs.append(x)
             else:
@@ -152,7 +208,78 @@ def rollout(
         x_rec = torch.stack(xs, dim=1)
         u_rec = torch.stack(u_rec, dim=1)
         info_rec = {k: torch.stack(v, dim=1) for k, v in info_rec.items()}
-    return Rollout(t=t_grid, x=x_rec, u=u_rec, info=info_rec)
+    info_rec["fault"], info_rec["fault_time"] = fault, fault_time
+    faults.sort(key=lambda f: (f.time, f.run))
+    return Rollout(t=t_grid, x=x_rec, u=u_rec, info=info_rec, faults=faults)
+
+
+def _finite_rows(value: torch.Tensor) -> torch.Tensor:
+    """``(R,)``: every entry of the run is finite."""
+    return torch.isfinite(value.detach().reshape(value.shape[0], -1)).all(dim=1)
+
+
+def _isolate_input(u, info, t, fault, fault_time, faults) -> torch.Tensor:
+    """``on_fault="isolate"``: record runs whose input is non-finite (in place on ``fault``,
+    ``fault_time``, ``faults``) and return the input with every faulted run's row set to zero."""
+    new = ~_finite_rows(u) & ~fault
+    if bool(new.any()):
+        R = u.shape[0]
+        for r in new.nonzero().flatten().tolist():
+            causes = []
+            for name, value in info.items():
+                if not (isinstance(value, torch.Tensor) and value.ndim and value.shape[0] == R):
+                    continue
+                if value.dtype == torch.bool:
+                    if name.endswith("failed") and bool(value[r].any()):
+                        causes.append(name)
+                elif not bool(torch.isfinite(value[r].detach()).all()):
+                    causes.append(f"non-finite {name}")
+            what = "non-finite control input 'u'"
+            faults.append(Fault(r, float(t), what + (f" ({', '.join(causes)})" if causes else "")))
+        fault_time[new] = t
+        fault |= new
+    return torch.where(fault.unsqueeze(-1), torch.zeros_like(u), u)
+
+
+def _isolate_state(x, x_next, t, fault, fault_time, faults) -> torch.Tensor:
+    """``on_fault="isolate"``: record runs whose next state is non-finite; faulted runs keep
+    their last (finite) state ``x``."""
+    new = ~_finite_rows(x_next) & ~fault
+    if bool(new.any()):
+        for r in new.nonzero().flatten().tolist():
+            faults.append(Fault(r, float(t), "non-finite state 'x'"))
+        fault_time[new] = t
+        fault |= new
+    if not bool(fault.any()):
+        return x_next
+    return torch.where(fault.unsqueeze(-1), x, x_next)
+
+
+def concat_rollouts(parts: Sequence[Rollout]) -> Rollout:
+    """Rollouts of disjoint run sets on the same time grid as one rollout with the runs in the
+    given order (fault run indices renumbered accordingly)."""
+    if not parts:
+        raise ShapeError(expected("parts", "at least one Rollout", parts))
+    if len(parts) == 1:
+        return parts[0]
+    first = parts[0]
+    for p in parts[1:]:
+        if not torch.equal(p.t, first.t) or p.info.keys() != first.info.keys():
+            raise ShapeError(
+                expected("parts", "rollouts on the same time grid with the same diagnostics", p)
+            )
+    faults, start = [], 0
+    for p in parts:
+        faults += [Fault(f.run + start, f.time, f.what) for f in p.faults]
+        start += p.runs
+    faults.sort(key=lambda f: (f.time, f.run))
+    return Rollout(
+        t=first.t,
+        x=torch.cat([p.x for p in parts]),
+        u=torch.cat([p.u for p in parts]),
+        info={k: torch.cat([p.info[k] for p in parts]) for k in first.info},
+        faults=faults,
+    )
 
 
 def initial_states(

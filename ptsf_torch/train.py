@@ -47,6 +47,11 @@ __all__ = ["build_setup", "run", "main"]
 log = logging.getLogger("ptsf_torch")
 
 
+def _plain(value):
+    """OmegaConf containers -> Python lists/dicts; anything else unchanged."""
+    return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
+
+
 def _instantiate(node, name: str, **kwargs):
     try:
         return instantiate(node, **kwargs)
@@ -102,8 +107,8 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
         raise ConfigError(expected("controllers", "at least one controller", {}))
     qp_kwargs = dict(
         solver=cfg.qp.solver,
-        u_min=cfg.qp.u_min,
-        u_max=cfg.qp.u_max,
+        u_min=_plain(cfg.qp.u_min),
+        u_max=_plain(cfg.qp.u_max),
         slack_weight=cfg.qp.slack_weight,
         polish=cfg.qp.polish,
     )
@@ -140,6 +145,8 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
         input_map=input_map,
         tol=cfg.metrics.tol,
         progress=cfg.progress,
+        batch_size=OmegaConf.select(cfg, "sim.batch_size", default=None),
+        on_fault=OmegaConf.select(cfg, "sim.on_fault", default="raise"),
     )
     return setup, specs, {"offsets": offsets, "dtype": dtype, "device": device}
 
@@ -154,9 +161,7 @@ def _train_gp(cfg: DictConfig, setup: MonteCarloSetup, dtype, device):
         box,
         cfg.data.num_points,
         cfg.data.sampling,
-        OmegaConf.to_container(cfg.data.noise_std)
-        if OmegaConf.is_config(cfg.data.noise_std)
-        else cfg.data.noise_std,
+        _plain(cfg.data.noise_std),
         seeded(cfg.seed, 3),
         dtype,
         device,

@@ -62,6 +62,14 @@ class SinusoidalUncertainty:
             self.S, self.C, self.c, self.state_dim, offset, self.c.dtype, self.c.device
         )
 
+    def subset(self, index) -> SinusoidalUncertainty:
+        """The members of the runs ``index`` (a per-run ``offset (R, m)`` is indexed; a shared
+        ``(m,)`` offset or none is kept): for simulating Monte Carlo runs in chunks."""
+        if self.offset is None or self.offset.ndim < 2:
+            return self
+        idx = torch.as_tensor(index, dtype=torch.long, device=self.offset.device).reshape(-1)
+        return self.with_offset(self.offset[idx])
+
     def nominal(self) -> SinusoidalUncertainty:
         """The family's centre (no offset)."""
         return SinusoidalUncertainty(

@@ -143,6 +143,17 @@ class ErrorBound:
                 norms = torch.maximum(norms, sq.sqrt().amax(dim=1))
         return factor * norms.detach()
 
+    def subset(self, index) -> ErrorBound:
+        """The bound of the runs ``index`` (the per-run ``(R, m)`` fields indexed; beta, delta and
+        tau are shared): the partner of ``MultiOutputGP.subset`` for chunked simulation."""
+        idx = torch.as_tensor(index, dtype=torch.long, device=self.gamma.device).reshape(-1)
+        return ErrorBound(
+            self.beta,
+            *(getattr(self, k)[idx] for k in ("gamma", "L_mu", "L_sigma", "L_d", "L_k")),
+            self.delta,
+            self.tau,
+        )
+
     def eta(self, sigma: torch.Tensor) -> torch.Tensor:
         """eta ``(R, ..., m)`` from the posterior std ``sigma (R, ..., m)`` (eq. 5)."""
         g = self.gamma.to(sigma)

@@ -390,6 +390,47 @@ class MultiOutputGP(torch.nn.Module):
         """Drop the posterior cache (it is also rebuilt automatically on hyperparameter change)."""
         self._cache = None
 
+    def subset(self, index: torch.Tensor | Sequence[int] | slice) -> MultiOutputGP:
+        """The GPs of the runs ``index`` (in that order) as a new model with the same kernel,
+        hyperparameter values (incl. a :meth:`set_hyperparameters` override) and data; used to
+        simulate Monte Carlo runs in chunks (``sim.batch_size``). Detached copy."""
+        idx = torch.arange(self.runs)[index] if isinstance(index, slice) else index
+        idx = torch.as_tensor(idx, dtype=torch.long).reshape(-1)
+        if idx.numel() == 0 or bool((idx < 0).any()) or bool((idx >= self.runs).any()):
+            raise ShapeError(expected("index", f"run indices in [0, {self.runs})", idx.tolist()))
+        dev = self.data.targets.device
+        d = self.data
+        data = TrainingData(
+            d.inputs if d.shared_inputs else d.inputs[idx.to(d.inputs.device)],
+            d.targets[idx.to(dev)],
+            d.noise_std,
+            d.box,
+        )
+        new = type(self)(
+            data,
+            kernel=self.kernel_name,
+            ard=self.ard,
+            learn_noise=self.learn_noise,
+            variance_mode=self.variance_mode,
+            structure=self.structure,
+        )
+        R = self.runs
+        own = self.model.state_dict()
+        state = {}
+        for key, value in new.model.state_dict().items():
+            old = own[key]
+            if old.ndim and old.shape[0] == R and value.shape == (idx.numel(), *old.shape[1:]):
+                state[key] = old[idx.to(old.device)].detach().clone()
+            else:
+                state[key] = old.detach().clone()
+        new.model.load_state_dict(state)
+        new.model.eval()
+        if self._override:
+            new.set_hyperparameters(
+                **{k: v.detach()[idx.to(v.device)].clone() for k, v in self._override.items()}
+            )
+        return new
+
     def posterior(
         self, x: torch.Tensor, return_var: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor | None]:

@@ -58,26 +58,38 @@ class TwoLinkArm(Manipulator):
             raise ValueRangeError(expected("robot.inertias", "numbers >= 0", inertias))
         self.g0 = check_positive("robot.gravity", gravity) if gravity != 0 else 0.0
 
+    def _constants(self) -> tuple[float, ...]:
+        """Lumped parameters as Python floats (the control loop evaluates the model thousands of
+        times; scalar constants avoid a tensor op per parameter per call)."""
+        if getattr(self, "_lumped", None) is None:
+            m1, m2 = (float(v) for v in self.masses)
+            l1 = float(self.lengths[0])
+            r1, r2 = (float(v) for v in self.com)
+            i1, i2 = (float(v) for v in self.inertias)
+            self._lumped = (
+                i1 + i2 + m1 * r1**2 + m2 * (l1**2 + r2**2),  # a1: M11 = a1 + 2 a2 cos q2
+                m2 * l1 * r2,  # a2
+                i2 + m2 * r2**2,  # a3: M12 = a3 + a2 cos q2, M22 = a3
+                (m1 * r1 + m2 * l1) * self.g0,  # gravity coefficients
+                m2 * r2 * self.g0,
+            )
+        return self._lumped
+
     def dynamics_terms(self, q, dq):
         check_last_dim("q", q, 2)
         check_last_dim("dq", dq, 2)
-        m1, m2 = self.masses.to(q)
-        l1, _ = self.lengths.to(q)
-        r1, r2 = self.com.to(q)
-        i1, i2 = self.inertias.to(q)
+        a1, a2, a3, g1, g2 = self._constants()
         q1, q2 = q[..., 0], q[..., 1]
         dq1, dq2 = dq[..., 0], dq[..., 1]
         c2 = torch.cos(q2)
-        m11 = i1 + i2 + m1 * r1**2 + m2 * (l1**2 + r2**2 + 2 * l1 * r2 * c2)
-        m12 = i2 + m2 * (r2**2 + l1 * r2 * c2)
-        m22 = (i2 + m2 * r2**2) * torch.ones_like(c2)
-        M = torch.stack([torch.stack([m11, m12], -1), torch.stack([m12, m22], -1)], -2)
-        h = m2 * l1 * r2 * torch.sin(q2)
-        C = torch.stack([-h * (2 * dq1 * dq2 + dq2**2), h * dq1**2], -1)
-        c12 = torch.cos(q1 + q2)
-        G = self.g0 * torch.stack(
-            [(m1 * r1 + m2 * l1) * torch.cos(q1) + m2 * r2 * c12, m2 * r2 * c12], -1
+        m12 = a3 + a2 * c2
+        M = torch.stack([a1 + 2 * a2 * c2, m12, m12, torch.full_like(c2, a3)], -1).unflatten(
+            -1, (2, 2)
         )
+        h = a2 * torch.sin(q2)
+        C = torch.stack([-h * dq2 * (2 * dq1 + dq2), h * dq1 * dq1], -1)
+        c12 = torch.cos(q1 + q2)
+        G = torch.stack([g1 * torch.cos(q1) + g2 * c12, g2 * c12], -1)
         return M, C, G
 
     def f_and_g(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -86,12 +98,16 @@ class TwoLinkArm(Manipulator):
         check_last_dim("x", x, 4)
         M, C, G = self.dynamics_terms(x[..., :2], x[..., 2:])
         m11, m12, m22 = M[..., 0, 0], M[..., 0, 1], M[..., 1, 1]
-        det = m11 * m22 - m12 * m12
-        g = (
-            torch.stack([torch.stack([m22, -m12], -1), torch.stack([-m12, m11], -1)], -2)
-            / det[..., None, None]
+        inv_det = 1.0 / (m11 * m22 - m12 * m12)
+        g = torch.stack([m22, -m12, -m12, m11], -1).mul(inv_det.unsqueeze(-1)).unflatten(-1, (2, 2))
+        w = C + G
+        f = -torch.stack(
+            [
+                g[..., 0, 0] * w[..., 0] + g[..., 0, 1] * w[..., 1],
+                g[..., 1, 0] * w[..., 0] + g[..., 1, 1] * w[..., 1],
+            ],
+            -1,
         )
-        f = -(g @ (C + G).unsqueeze(-1)).squeeze(-1)
         return f, g
 
     def coriolis_matrix(self, q: torch.Tensor, dq: torch.Tensor) -> torch.Tensor:

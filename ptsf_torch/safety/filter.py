@@ -96,14 +96,16 @@ class SafetyQP:
         self._last_mask: torch.Tensor | None = None
         self.dtype, self.device = dtype, torch.device(device)
 
-        def bound(name, value, sign):
+        def bound(name, value):
             if value is None:
                 return None
-            t = torch.as_tensor(value, dtype=dtype).expand(m).clone()
-            return t
+            t = torch.as_tensor(value, dtype=dtype)
+            if t.ndim > 1 or (t.ndim == 1 and t.numel() != m) or not torch.isfinite(t).all():
+                raise ConfigError(expected(name, f"a number or {m} finite numbers", value))
+            return t.expand(m).clone()
 
-        self.u_min = bound("qp.u_min", u_min, -1)
-        self.u_max = bound("qp.u_max", u_max, 1)
+        self.u_min = bound("qp.u_min", u_min)
+        self.u_max = bound("qp.u_max", u_max)
         if (
             self.u_min is not None
             and self.u_max is not None
