@@ -24,6 +24,7 @@ from .controllers import (
     SafetyFilterController,
     ZeroModel,
 )
+from .exceptions import ConfigError, expected
 from .io import atomic_savez, atomic_write_json
 from .learning.bound import ErrorBound
 from .learning.data import InputMap, TrainingData
@@ -34,7 +35,6 @@ from .safety.blowup import WindowSchedule
 from .safety.chain import BarrierChain
 from .safety.filter import SafetyQP
 from .safety.gains import GainPolicy
-from .exceptions import ConfigError, expected
 from .simulate import Rollout, concat_rollouts, rollout
 from .systems import ControlAffineSystem, Plant
 

@@ -190,8 +190,9 @@ def _evaluate(setup, params, weights, horizon, quality_points, seed) -> dict:
 def run_finetune(cfg: DictConfig, out_dir: Path) -> dict:
     """``python -m ptsf_torch.train +experiment=two_link_finetune``: marginal-likelihood fit,
     fine-tuning on training seeds, evaluation on held-out seeds before and after."""
-    from .train import _train_gp, build_setup
+    from .train import _train_gp, apply_threads, build_setup
 
+    apply_threads(cfg)
     ft = cfg.finetune
     if not (isinstance(ft.epochs, int) and ft.epochs >= 1):
         raise ConfigError(expected("finetune.epochs", "an integer >= 1", ft.epochs))

@@ -45,7 +45,7 @@ def ptsf_metrics(
             rates.append(None)
             viol.append([None] * h.shape[-1])
             min_per_window.append([None] * h.shape[-1])
-            notes.append(f"window {k} starts after the horizon")
+            notes.append(f"window {k + 1} starts after the horizon")
             continue
         i0 = _index(t, t0)
         end = t0 + T
@@ -60,7 +60,7 @@ def ptsf_metrics(
         min_per_window.append(h[:, i0 : i1 + 1].amin((0, 1)).tolist())
         if not end_reached:
             notes.append(
-                f"window {k} ends at t = {end:g} s beyond the horizon {horizon:g} s: its "
+                f"window {k + 1} ends at t = {end:g} s beyond the horizon {horizon:g} s: its "
                 f"{int((~safe0).sum())} initially unsafe run(s) count as not satisfied (Definition 2 "
                 "cannot be checked); initially safe runs are checked over the simulated part"
             )

@@ -47,6 +47,16 @@ __all__ = ["build_setup", "run", "main"]
 log = logging.getLogger("ptsf_torch")
 
 
+def apply_threads(cfg: DictConfig) -> None:
+    """``threads`` (top-level key): torch intra-op threads for this process; null keeps torch's."""
+    if cfg.get("threads") is not None:
+        if not (
+            isinstance(cfg.threads, int) and not isinstance(cfg.threads, bool) and cfg.threads >= 1
+        ):
+            raise ConfigError(expected("threads", "an integer >= 1 or null", cfg.threads))
+        torch.set_num_threads(cfg.threads)
+
+
 def _plain(value):
     """OmegaConf containers -> Python lists/dicts; anything else unchanged."""
     return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
@@ -204,6 +214,7 @@ def _git_revision() -> str | None:
 def run(cfg: DictConfig, out_dir: Path) -> dict:
     """The whole experiment for a composed config; returns the metrics dict."""
     start = time.perf_counter()
+    apply_threads(cfg)
     setup, specs, extra = build_setup(cfg)
     if cfg.bound.delta * setup.system.block_dim >= 1 or cfg.bound.delta <= 0:
         raise ConfigError(

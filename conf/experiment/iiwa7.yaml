@@ -2,18 +2,19 @@
 # Beyond the paper: a 7-DoF KUKA iiwa (robot/iiwa7.yaml, URDF from pybullet_data) with the
 # URDF's joint limits shrunk by 0.25 rad plus task-space barriers (gravity along -z):
 # - wrist (point 5) and flange (point 6) above a table plane z >= 0.3 m;
-# - the flange outside a sphere of radius 0.2 m around (0.57, 0.32, 0.52).
-# The reference q_d(t) = offset + A sin(t + phase) starts with the flange (and, after the
-# initial spread, most runs) inside the sphere and stays inside it until ~1.3 s (window 1
-# [0, 1): get out); then it lowers the flange below the table (t > ~1.4 s) and drives q4 past its
-# shrunk limit -1.84 (t > ~2.5 s) (window 2 [1, 4), checked up to the 3 s horizon: stay safe).
+# - the flange outside a sphere of radius 0.25 m around (0.57, 0.32, 0.52).
+# The reference q_d(t) = offset + A sin(t + phase) starts with the flange inside the sphere (all
+# runs, after the initial spread) and stays inside it until ~1.4 s; the nominal PD is still
+# inside at t = 1 (window 1 [0, 1): get out). Then it lowers the flange below the table
+# (t > ~1.4 s) and drives q4 past its shrunk limit -1.84 (t > ~2.5 s) (window 2 [1, 4), checked
+# up to the 3 s horizon: stay safe).
 defaults:
   - override /robot: iiwa7
   - override /uncertainty: iiwa7
   - override /barrier: null
 
 experiment_name: iiwa7
-runs: 4              # URDFArm (~5 ms per f_and_g), 17 barrier rows, 7 GPs per run
+runs: 3              # URDFArm (~5 ms per f_and_g), 17 barrier rows, 7 fitted GPs per run
 
 barrier:
   _target_: ptsf_torch.safety.StackedBarrier
@@ -30,7 +31,7 @@ barrier:
       _partial_: true
       points: [6]
       planes: []
-      circles: [[0.57, 0.32, 0.52, 0.2]]
+      circles: [[0.57, 0.32, 0.52, 0.25]]
 
 sim:
   dt: 0.002
@@ -45,12 +46,12 @@ reference:           # q_d,j = offset_j + amplitude_j sin(t + phase_j)
   phase: [1.5707963267948966, -1.5707963267948966, 0.0, 1.5707963267948966, 0.0, 1.5707963267948966, 0.0]
   offset: [0.0, 0.95, 0.0, -1.5, 0.0, 0.9, 0.0]
 
-nominal:             # PD per joint, scaled with the joint inertias (no gravity compensation)
-  kp: [400.0, 600.0, 100.0, 120.0, 5.0, 4.0, 0.5]
-  kd: [40.0, 60.0, 10.0, 12.0, 0.4, 0.3, 0.03]
+nominal:             # PD per joint (no gravity compensation): natural frequencies 18-32 rad/s,
+  kp: [600.0, 1000.0, 150.0, 400.0, 10.0, 8.0, 1.0]     # damping ratios 0.7-0.9 with diag M
+  kd: [50.0, 80.0, 12.0, 22.0, 0.6, 0.5, 0.05]
 
 data:                # 7-D input: uniform samples (a grid would need k^7 points) around the task
-  num_points: 400
+  num_points: 300
   sampling: uniform
   box: [[-0.8, 0.8], [0.3, 1.6], [-0.6, 0.6], [-2.2, -0.8], [-0.6, 0.6], [0.2, 1.6], [-0.8, 0.8]]
   # per-joint measurement noise, ~0.2% of each joint's d (the wrist's d is ~1000x smaller than

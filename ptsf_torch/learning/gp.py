@@ -61,6 +61,27 @@ def _same_values(a: tuple, b: tuple) -> bool:
     )
 
 
+#: Queries per call of the folded variance products of MultiOutputGP.posterior (shared
+#: factor). MKL's GEMM / TRSM give one query (row / column) a result that depends on how many
+#: are passed together (size-dependent kernels), which made chunked simulation
+#: (sim.batch_size) differ from one batch at ~1e-16 relative; with every call on exactly this
+#: many queries a query's result was measured independent of its position in the block and of
+#: the other queries (TRSM and row-major GEMM up to 64 queries; column-major W @ B only up to 8).
+_QUERY_BLOCK = 32
+
+
+def _query_blocks(op, rows: torch.Tensor) -> torch.Tensor:
+    """``op`` (maps ``(..., P, N)`` query blocks to ``(..., P)``, each query on its own) applied
+    to ``rows (..., C, N)`` in blocks of exactly _QUERY_BLOCK queries (the last one
+    zero-padded); returns ``(..., C)``."""
+    C = rows.shape[-2]
+    pad = (-C) % _QUERY_BLOCK
+    if pad:
+        rows = torch.cat([rows, rows.new_zeros(*rows.shape[:-2], pad, rows.shape[-1])], dim=-2)
+    out = [op(rows[..., j : j + _QUERY_BLOCK, :]) for j in range(0, C + pad, _QUERY_BLOCK)]
+    return torch.cat(out, dim=-1)[..., :C]
+
+
 def _positive(name: str, value, allow_none: bool = False):
     if value is None and allow_none:
         return None
@@ -458,10 +479,14 @@ class MultiOutputGP(torch.nn.Module):
             return mean, var.reshape(R, *inner, self.num_outputs)
         xq = x.reshape(R, 1, -1, self.input_dim)  # (R, 1, Q, d)
         if c["shared"]:
-            # one factorisation for all runs: squared distances of all R*Q queries as one GEMM
+            # one factorisation for all runs; the cross products run as one bmm over the runs
+            # (not one GEMM over all R*Q rows, whose per-row result depends on the row count in
+            # MKL): each run's arithmetic is independent of the batch (see _query_blocks)
             ls = c["ls"].reshape(-1)
-            a = xq.reshape(-1, self.input_dim) / ls
-            sq = a.pow(2).sum(-1, keepdim=True) + c["X_sqnorm"] - 2 * a @ c["X_scaled"].T
+            a = xq.reshape(R, -1, self.input_dim) / ls
+            Xt = c["X_scaled"].T
+            cross = torch.bmm(a, Xt.expand(R, *Xt.shape))
+            sq = a.pow(2).sum(-1, keepdim=True) + c["X_sqnorm"] - 2 * cross
             alpha_rq = None if c["rq_alpha"] is None else c["rq_alpha"].reshape(())
             ks = kernel_from_sqdist(self.kernel_name, sq, c["outputscale"].reshape(()), alpha_rq)
             ks = ks.reshape(R, 1, xq.shape[2], -1)
@@ -476,23 +501,31 @@ class MultiOutputGP(torch.nn.Module):
         if not return_var:
             return mean, None
         prior = c["outputscale"].unsqueeze(-1)  # (Rk, mk, 1): stationary kernels have k(x, x) = s^2
-        # Factor batch (Rk, mk) is (1, mk) for shared inputs: fold the runs and queries into the
-        # columns of one matrix product / triangular solve instead of R small ones.
-        Rk, mk, Q, N = c["L"].shape[0], ks.shape[1], ks.shape[2], ks.shape[3]
-        if Rk == 1:
-            cols = ks.permute(1, 3, 0, 2).reshape(mk, N, R * Q)  # (mk, N, R*Q)
+        mk, Q, N = ks.shape[1], ks.shape[2], ks.shape[3]
+        if c["shared"]:
+            # One factor (1, 1, N, N) for all runs and outputs: fold the runs and queries into
+            # one matrix product / triangular solve instead of R small ones, in blocks of a
+            # fixed size (_query_blocks) so that no query's result depends on the batch size.
+            rows = ks.permute(1, 0, 2, 3).reshape(mk, R * Q, N)  # (mk, R*Q, N)
             if "W" in c:
-                v = c["W"][0] @ cols
+                Wt = c["W"][0].mT
+                sq = _query_blocks(lambda B: (B @ Wt).pow(2).sum(-1), rows)
             else:
-                v = torch.linalg.solve_triangular(c["L"][0], cols, upper=False)
-            v = v.reshape(mk, N, R, Q).permute(2, 0, 3, 1)  # (R, mk, Q, N)
-        elif "W" in c:
-            v = ks @ c["W"].transpose(-1, -2)
-        else:
-            v = torch.linalg.solve_triangular(c["L"], ks.transpose(-1, -2), upper=False).transpose(
-                -1, -2
-            )
-        var = (prior - v.pow(2).sum(-1)).clamp_min(0.0)  # (R, mk, Q)
+                L0 = c["L"][0]
+                sq = _query_blocks(
+                    lambda B: torch.linalg.solve_triangular(L0, B.mT, upper=False).pow(2).sum(-2),
+                    rows,
+                )
+            vsq = sq.reshape(mk, R, Q).permute(1, 0, 2)  # (R, mk, Q)
+        else:  # a factor per (run, output): batched over the runs, each run on its own
+            if "W" in c:
+                v = ks @ c["W"].transpose(-1, -2)
+            else:
+                v = torch.linalg.solve_triangular(
+                    c["L"], ks.transpose(-1, -2), upper=False
+                ).transpose(-1, -2)
+            vsq = v.pow(2).sum(-1)
+        var = (prior - vsq).clamp_min(0.0)  # (R, mk, Q)
         var = var.transpose(1, 2).expand(R, var.shape[2], self.num_outputs)
         var = var.reshape(R, *inner, self.num_outputs)
         return mean, var

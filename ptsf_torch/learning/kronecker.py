@@ -94,7 +94,12 @@ class KroneckerPosterior:
         mean = self.s2 * torch.einsum(spec, *ks, self.alpha)
         if not return_var:
             return mean, None
-        vs = [(k @ Q).pow(2) for k, Q in zip(ks, self.Q)]
-        spec = ",".join(f"rq{c}" for c in letters) + f",{letters}->rq"
-        quad = torch.einsum(spec, *vs, self.D)
+        # Per-run batched products (bmm over the run dimension) rather than one GEMM over all
+        # R * Q rows: MKL's result for a row depends on the number of rows, and this keeps each
+        # run's arithmetic independent of how many runs are evaluated together (bit-identical
+        # chunked simulation, sim.batch_size).
+        R = x.shape[0]
+        vs = [torch.bmm(k, Q.expand(R, *Q.shape)).pow(2) for k, Q in zip(ks, self.Q)]
+        spec = ",".join(f"rq{c}" for c in letters) + f",r{letters}->rq"
+        quad = torch.einsum(spec, *vs, self.D.expand(R, *self.D.shape))
         return mean, (self.s2 - self.s2**2 * quad).clamp_min(0.0)
