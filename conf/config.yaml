@@ -59,6 +59,7 @@ gp:
   learn_noise: false
   noise_std: null    # null: the known data noise std
   variance_mode: exact   # exact | cached
+  cache_dir: null    # e.g. ~/.cache/ptsf_torch/gp: reuse a GP trained on the same data and config
 
 bound:
   delta: 0.01        # in (0, 1/m)

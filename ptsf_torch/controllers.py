@@ -120,7 +120,8 @@ class SafetyFilterController:
 
     Diagnostics per step: ``u_nom (R, m)``, ``h (R, d_h)`` (h_1 values), ``slack (R, d_h)``,
     ``infeasible (R,)``, ``cap_active (R, d_h)``, ``eta (R, m)`` (zeros without a bound),
-    ``gain_violated (R, d_h)`` (Theorem 1 condition not met by a capped/fixed gain).
+    ``gain_violated (R, d_h)`` (Theorem 1 condition not met by a capped/fixed gain),
+    ``qp_failed (R,)`` (no QP answer: u is NaN for that run, see safety.filter).
     """
 
     def __init__(
@@ -167,6 +168,7 @@ class SafetyFilterController:
                 "cap_active": zeros.bool(),
                 "eta": torch.zeros_like(u_nom),
                 "gain_violated": zeros.bool(),
+                "qp_failed": torch.zeros(R, dtype=torch.bool, device=x.device),
             }
         if k != self.chain.window:
             self.chain.start_window(k, t, x)
@@ -183,6 +185,7 @@ class SafetyFilterController:
             "cap_active": self.chain.cap_active(t),
             "eta": torch.zeros_like(u_nom) if eta is None else eta,
             "gain_violated": self.chain.gain_violated,
+            "qp_failed": res.failed,
         }
 
     def _record(self, t: float, x: torch.Tensor, u: torch.Tensor) -> None:

@@ -362,21 +362,31 @@ def summary_table(metrics: dict) -> str:
         + ["min h (after w1)", "RMSE", "infeas. steps", "max|u|"]
     )
     rows = []
+
+    def num(value, spec: str) -> str:  # None (e.g. every run faulted) prints as n/a
+        return "n/a" if value is None else format(value, spec)
+
+    faulted = []
     for name, c in ctrls.items():
         rates = ["n/a" if r is None else f"{r:.2f}" for r in c["ptsf_rate"]]
+        min_h = [v for v in c["min_h"] if v is not None]
         rows.append(
             [name]
             + rates
             + [
-                f"{min(c['min_h']):.3g}",
-                f"{c['tracking_rmse']:.3f}",
+                num(min(min_h) if min_h else None, ".3g"),
+                num(c["tracking_rmse"], ".3f"),
                 str(c["qp_infeasible_steps"]),
-                f"{c['max_abs_u']:.1f}",
+                num(c["max_abs_u"], ".1f"),
             ]
         )
+        if c.get("faulted_runs"):
+            runs = [f["run"] for f in c["faulted_runs"]]
+            faulted.append(f"{name}: {len(runs)} faulted run(s) {runs[:10]}")
     widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
     fmt = lambda r: "  ".join(s.rjust(w) for s, w in zip(r, widths))  # noqa: E731
     lines = [fmt(head), "  ".join("-" * w for w in widths)] + [fmt(r) for r in rows]
+    lines += faulted
     if "gp" in metrics:
         g = metrics["gp"]
         lines.append(

@@ -245,6 +245,13 @@ def task_space_figure(
     ax.set_aspect("equal")
     ax.set_xlabel(f"{labels[i]} [m]")
     ax.set_ylabel(f"{labels[j]} [m]")
-    ax.set_title("Task space (orange: unsafe)")
+    other = 3 - i - j
+    if float(np.ptp(allp[:, other])) > 1e-9:  # a spatial arm: say that this is a projection
+        ax.set_title(
+            f"Task space, {labels[i]}-{labels[j]} projection (orange: unsafe; spheres as discs)",
+            fontsize=10,
+        )
+    else:
+        ax.set_title("Task space (orange: unsafe)")
     ax.legend(loc="best", fontsize=7)
     return fig

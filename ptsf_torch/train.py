@@ -101,7 +101,7 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
         )
     nominal = LinearFeedbackController(reference, gains, **kw)
     barrier = _instantiate(cfg.barrier, "barrier", robot=robot, **kw)
-    schedule = WindowSchedule(OmegaConf.to_container(cfg.safety.windows), cfg.safety.alpha)
+    schedule = WindowSchedule(_plain(cfg.safety.windows), cfg.safety.alpha)
     gains = GainPolicy(**OmegaConf.to_container(cfg.safety.gains))
     specs = {}
     for name, node in cfg.controllers.items():
@@ -138,6 +138,7 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
         cfg.initial_state.randomize,
     )
     input_map = InputMap(cfg.data.input, m, robot.state_dim)
+    _check_learning_config(cfg, m, input_map.dim)
     setup = MonteCarloSetup(
         system=robot,
         d_true=d_true,
@@ -159,6 +160,57 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
         on_fault=OmegaConf.select(cfg, "sim.on_fault", default="raise"),
     )
     return setup, specs, {"offsets": offsets, "dtype": dtype, "device": device}
+
+
+def _check_learning_config(cfg: DictConfig, m: int, d_in: int) -> None:
+    """The data / kernel / bound checks that need the robot's dof m and the GP input dimension
+    d_in (config.validate_values did types and ranges): cheap, before any GP is trained."""
+    delta = cfg.bound.delta
+    if not 0 < delta < 1 / m:
+        raise ConfigError(
+            expected("bound.delta", f"a number in (0, 1/m) = (0, {1 / m:.4g}) for m = {m}", delta)
+        )
+    if cfg.data.sampling == "grid":
+        k = round(cfg.data.num_points ** (1.0 / d_in))
+        if k**d_in != cfg.data.num_points:
+            raise ConfigError(
+                expected(
+                    "data.num_points",
+                    f"a perfect {d_in}-th power for a grid (e.g. {k**d_in})",
+                    cfg.data.num_points,
+                )
+            )
+    box = _plain(cfg.data.box)
+    if box is not None:
+        ok = isinstance(box, list) and len(box) == d_in
+        ok = ok and all(
+            isinstance(p, list)
+            and len(p) == 2
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in p)
+            and math.isfinite(p[0])
+            and math.isfinite(p[1])
+            and p[0] < p[1]
+            for p in box
+        )
+        if not ok:
+            raise ConfigError(
+                expected("data.box", f"null or {d_in} pairs [lower, upper], lower < upper", box)
+            )
+    for key, size in (("data.noise_std", m), ("gp.noise_std", m)):
+        value = _plain(OmegaConf.select(cfg, key, default=None))
+        if isinstance(value, list) and len(value) != size:
+            raise ConfigError(expected(key, f"a number or {size} numbers (one per output)", value))
+    ls = _plain(OmegaConf.select(cfg, "kernel.lengthscale", default=None))
+    if isinstance(ls, list) and len(ls) != 1:
+        ard = bool(OmegaConf.select(cfg, "kernel.ard", default=False))
+        if not ard or len(ls) != d_in:
+            raise ConfigError(
+                expected(
+                    "kernel.lengthscale",
+                    f"a number, or {d_in} numbers with kernel.ard=true (GP input dim {d_in})",
+                    ls,
+                )
+            )
 
 
 def _train_gp(cfg: DictConfig, setup: MonteCarloSetup, dtype, device):
@@ -184,17 +236,68 @@ def _train_gp(cfg: DictConfig, setup: MonteCarloSetup, dtype, device):
         variance_mode=cfg.gp.variance_mode,
     )
     losses = []
-    if cfg.gp.optimize:
+    cache_dir = OmegaConf.select(cfg, "gp.cache_dir", default=None)
+    cached, key = None, None
+    if cache_dir is not None:  # learning/cache.py: skip the fit for known data + config
+        from .learning.cache import gp_cache_key, load_cached_gp
+
+        gp_cfg = {k: v for k, v in _plain(cfg.gp).items() if k != "cache_dir"}
+        key = gp_cache_key(
+            data, {"kernel": _plain(cfg.kernel), "gp": gp_cfg, "device": str(device)}
+        )
+        cached = load_cached_gp(cache_dir, key, data, device)
+    if cached is not None:
+        gp, losses = cached
+    elif cfg.gp.optimize:
         losses = gp.fit(cfg.gp.iterations, cfg.gp.lr, cfg.gp.optimizer, progress=cfg.progress)
         log.info(
             "GP marginal likelihood: final loss %.6g after %d steps",
             losses[-1] if losses else math.nan,
             len(losses),
         )
+    if cache_dir is not None:
+        from .learning.cache import cache_path, save_cached_gp
+
+        if cached is None:
+            save_cached_gp(cache_dir, key, gp, losses)
+        gp.cache_info = {
+            "hit": cached is not None,
+            "key": key,
+            "path": str(cache_path(cache_dir, key)),
+        }
     bound = ErrorBound.from_gp(
         gp, cfg.bound.delta, cfg.bound.tau, cfg.bound.safety_factor, generator=seeded(cfg.seed, 4)
     )
     return gp, bound, losses
+
+
+#: distributions whose versions metrics.json records under meta "libraries" (numerics depend on them)
+LIBRARIES = (
+    "torch",
+    "gpytorch",
+    "linear_operator",
+    "cvxpy",
+    "cvxpylayers",
+    "moreau",
+    "diffcp",
+    "pytorch_kinematics",
+    "hydra-core",
+    "omegaconf",
+    "numpy",
+)
+
+
+def library_versions() -> dict[str, str | None]:
+    """Installed version of each of LIBRARIES (None where not installed)."""
+    from importlib import metadata
+
+    out: dict[str, str | None] = {}
+    for name in LIBRARIES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
 
 
 def _git_revision() -> str | None:
@@ -238,6 +341,8 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
             gp, bound, setup.d_true, setup.input_map, cfg.bound.test_points, seeded(cfg.seed, 5)
         )
         gp_report["fit_losses"] = losses
+        if getattr(gp, "cache_info", None) is not None:
+            gp_report["cache"] = gp.cache_info
         gp.save(out_dir / "gp.pt")
     rollouts = run_controllers(setup, specs)
     meta = {
@@ -251,6 +356,7 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
         "python": sys.version.split()[0],
         "torch": torch.__version__,
         "platform": platform.platform(),
+        "libraries": library_versions(),
     }
     metrics = write_results(
         setup,

@@ -4,8 +4,17 @@
 # blocks, x = [x_1, x_2, x_3] in R^6, x_1''' = u + d(x_1) (d: the paper's, now acting on the jerk).
 # The chain h_1 .. h_4 is built by nested autograd (safety/chain.py, generic path): gains c_1, c_2
 # are chosen per window from Theorem 1, c_3 = safety.gains.c_last.
+#
+# Safe set: the paper's two upper half-planes q1 <= pi/2, q1 + q2 <= pi/2 (barrier/paper_upper.yaml;
+# x(0) violates q1 <= pi/2, the reference leaves the set during window 2). With the paper's four
+# rows (barrier=paper_joint) the rows come in opposite pairs, and at the start of window 2 the
+# order-3 constraint pairs A u >= b, -A u >= b' (per-barrier gains from Theorem 1, phi(t0) = 1)
+# have b + b' > 0: the QP is infeasible for every model, the oracle included (measured: oracle
+# PTSf 1.00 / 0.25 on 4 runs, infeasible from t = 1 s on). That is a limitation of the method with
+# opposite constraints at n = 3, not of the learning.
 defaults:
   - override /robot: null
+  - override /barrier: paper_upper
 
 experiment_name: integrator3
 

@@ -181,6 +181,9 @@ class MultiOutputGP(torch.nn.Module):
         self._override: dict[str, torch.Tensor] = {}
         self._override_version = 0
         self._gpytorch_values = None
+        #: False for a subset() of a model that did not share one factorisation: the subset
+        #: then keeps the per-run code path (same arithmetic per run as its parent)
+        self._allow_shared = True
 
     # ----------------------------------------------------------------------------- parameters
     @property
@@ -334,7 +337,7 @@ class MultiOutputGP(torch.nn.Module):
 
     def _shared(self) -> bool:
         """One factorisation serves all runs and outputs (shared inputs, equal hyperparameters)."""
-        if not self.data.shared_inputs:
+        if not (self._allow_shared and self.data.shared_inputs):
             return False
         tensors = [self.lengthscale, self.outputscale, self.noise]
         if self.rq_alpha is not None:
@@ -343,11 +346,29 @@ class MultiOutputGP(torch.nn.Module):
             return False  # equal values now, but each entry needs its own gradient
         return all(bool((t == t[:1, :1]).all()) for t in tensors)  # equal across (run, output)
 
-    def _hyper_tensors(self, shared: bool):
+    def _runs_shared(self) -> bool:
+        """One factorisation per output serves all runs: shared inputs and hyperparameters that
+        are equal across runs, or expanded over runs (stride 0: fine-tuning's shared parameters,
+        whose gradient then flows through the expand)."""
+        if not (self._allow_shared and self.data.shared_inputs):
+            return False
+        tensors = [self.lengthscale, self.outputscale, self.noise]
+        if self.rq_alpha is not None:
+            tensors.append(self.rq_alpha)
+        grad = torch.is_grad_enabled()
+        return all(
+            t.shape[0] == 1 or t.stride(0) == 0 or (not (grad and t.requires_grad) and bool((t == t[:1]).all()))
+            for t in tensors
+        )
+
+    def _hyper_tensors(self, shared: bool, runs_shared: bool = False):
         ls, os_, noise, alpha = self.lengthscale, self.outputscale, self.noise, self.rq_alpha
         if shared:
             ls, os_, noise = ls[:1, :1], os_[:1, :1], noise[:1, :1]
             alpha = None if alpha is None else alpha[:1, :1]
+        elif runs_shared:
+            ls, os_, noise = ls[:1], os_[:1], noise[:1]
+            alpha = None if alpha is None else alpha[:1]
         return ls, os_, noise, alpha
 
     def posterior_cache(self) -> dict[str, torch.Tensor]:
@@ -356,7 +377,7 @@ class MultiOutputGP(torch.nn.Module):
             return self._cache
         key = self._hyper_key()
         shared = self._shared()
-        ls, os_, noise, alpha = self._hyper_tensors(shared)
+        ls, os_, noise, alpha = self._hyper_tensors(shared, not shared and self._runs_shared())
         X = self.data.inputs.unsqueeze(1)  # (Ri, 1, N, d)
         if (
             self.structure == "auto"
@@ -446,6 +467,8 @@ class MultiOutputGP(torch.nn.Module):
                 state[key] = old.detach().clone()
         new.model.load_state_dict(state)
         new.model.eval()
+        with torch.no_grad():
+            new._allow_shared = self._shared()
         if self._override:
             new.set_hyperparameters(
                 **{k: v.detach()[idx.to(v.device)].clone() for k, v in self._override.items()}
@@ -494,10 +517,13 @@ class MultiOutputGP(torch.nn.Module):
             ks = kernel_matrix(
                 self.kernel_name, xq, c["X"], c["ls"], c["outputscale"], c["rq_alpha"]
             )  # (R, mk, Q, N)
-        ks_full = ks.expand(R, self.num_outputs, *ks.shape[2:])
-        mean = torch.einsum("rjqn,rjn->rqj", ks_full, c["alpha"]).reshape(
-            R, *inner, self.num_outputs
-        )
+        # mean (eq. 3) as products batched over the runs (not einsum, whose contraction path
+        # changes with the number of runs, e.g. for one run): the same arithmetic per run
+        if ks.shape[1] == 1:  # one kernel row for all outputs
+            mean = torch.bmm(ks[:, 0], c["alpha"].mT)  # (R, Q, m)
+        else:
+            mean = (ks @ c["alpha"].unsqueeze(-1)).squeeze(-1).transpose(1, 2)
+        mean = mean.reshape(R, *inner, self.num_outputs)
         if not return_var:
             return mean, None
         prior = c["outputscale"].unsqueeze(-1)  # (Rk, mk, 1): stationary kernels have k(x, x) = s^2

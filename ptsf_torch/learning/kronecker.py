@@ -20,7 +20,6 @@ the hyperparameters are shared; ``MultiOutputGP`` selects it automatically outsi
 
 from __future__ import annotations
 
-import string
 
 import torch
 
@@ -89,17 +88,27 @@ class KroneckerPosterior:
     def __call__(self, x: torch.Tensor, return_var: bool = True):
         """Mean ``(R, Q, m)`` and variance ``(R, Q)`` at ``x (R, Q, d)``."""
         ks = self._factors(x)
-        letters = string.ascii_lowercase[: self.d]
-        spec = ",".join(f"rq{c}" for c in letters) + f",rj{letters}->rqj"
-        mean = self.s2 * torch.einsum(spec, *ks, self.alpha)
+        R, nq = x.shape[0], x.shape[1]
+        # Products batched over the runs rather than einsum (its contraction path changes with
+        # the number of runs, e.g. for one run) or one GEMM over all R * Q rows (MKL's result
+        # for a row depends on the number of rows): each run's arithmetic is independent of
+        # how many runs are evaluated together (bit-identical chunked simulation,
+        # sim.batch_size). mean = s^2 sum_{a, b, ..} k_1[a] k_2[b] .. alpha[j, a, b, ..]: the
+        # last axis by bmm, every further one by a product and a sum.
+        m = self.alpha.shape[1]
+        t = torch.bmm(self.alpha.reshape(R, -1, self.shape[-1]), ks[-1].mT)  # (R, m*.., Q)
+        for i in range(self.d - 2, -1, -1):
+            t = (t.reshape(R, -1, self.shape[i], nq) * ks[i].mT.unsqueeze(1)).sum(-2)
+        mean = self.s2 * t.reshape(R, m, nq).transpose(1, 2)
         if not return_var:
             return mean, None
-        # Per-run batched products (bmm over the run dimension) rather than one GEMM over all
-        # R * Q rows: MKL's result for a row depends on the number of rows, and this keeps each
-        # run's arithmetic independent of how many runs are evaluated together (bit-identical
-        # chunked simulation, sim.batch_size).
-        R = x.shape[0]
+        # quad = sum_{a, b, ..} v_1[a] v_2[b] .. D[a, b, ..], batched over the runs as above
+        # (matmul / einsum with the run-free Q_i and D would fold the runs into GEMM rows): the
+        # first axis by bmm, every further one by a product and a sum.
         vs = [torch.bmm(k, Q.expand(R, *Q.shape)).pow(2) for k, Q in zip(ks, self.Q)]
-        spec = ",".join(f"rq{c}" for c in letters) + f",r{letters}->rq"
-        quad = torch.einsum(spec, *vs, self.D.expand(R, *self.D.shape))
+        D1 = self.D.reshape(self.shape[0], -1)
+        quad = torch.bmm(vs[0], D1.expand(R, *D1.shape))  # (R, Q, n_2 * .. * n_d)
+        for i in range(1, self.d):
+            quad = (quad.reshape(R, nq, self.shape[i], -1) * vs[i].unsqueeze(-1)).sum(-2)
+        quad = quad.reshape(R, nq)
         return mean, (self.s2 - self.s2**2 * quad).clamp_min(0.0)

@@ -67,13 +67,19 @@ class Manipulator(ControlAffineSystem):
         return self.kinetic_energy(q, dq) + self.potential_energy(q)
 
     def f_and_g(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """f = M^-1 (-C - G) ``(..., m)`` and g = M^-1 ``(..., m, m)`` from one Cholesky of M."""
+        """f = M^-1 (-C - G) ``(..., m)`` and g = M^-1 ``(..., m, m)`` from one Cholesky of M.
+
+        Where M is singular or not positive definite (a degenerate model or state), f and g are
+        NaN for that batch entry only: one bad run never raises for the whole batch (the rollout
+        reports or isolates the run, see simulate.rollout ``on_fault``)."""
         check_last_dim("x", x, self.state_dim)
         q, dq = self.split(x)
         M, C, G = self.dynamics_terms(q, dq)
-        L = torch.linalg.cholesky(M)
+        L, info = torch.linalg.cholesky_ex(M)
         eye = torch.eye(self.dof, dtype=x.dtype, device=x.device).expand_as(M)
         g = torch.cholesky_solve(eye, L)
+        if bool((info != 0).any()):
+            g = torch.where((info != 0)[..., None, None], torch.full_like(g, float("nan")), g)
         g = 0.5 * (g + g.transpose(-1, -2))
         f = -(g @ (C + G).unsqueeze(-1)).squeeze(-1)
         return f, g

@@ -48,7 +48,10 @@ __all__ = ["BarrierChain"]
 
 def _autograd_jvp(fn, primals, tangents):
     """(fn(*primals), J tangents) by two reverse-mode passes (J^T w, then d/dw . tangent); works
-    for any autograd-differentiable fn and nests (create_graph) for higher orders."""
+    for any autograd-differentiable fn and nests (create_graph) for higher orders. Called with
+    autograd off (a rollout under no_grad), the outermost call returns detached tensors, so the
+    QP downstream does not record a graph."""
+    outer_grad = torch.is_grad_enabled()
     with torch.enable_grad():
         inputs = [p if p.requires_grad else p.detach().requires_grad_(True) for p in primals]
         out = fn(*inputs)
@@ -58,6 +61,8 @@ def _autograd_jvp(fn, primals, tangents):
         )
         terms = [(g * v).sum() for g, v in zip(grads, tangents) if g is not None]
         (jv,) = torch.autograd.grad(sum(terms), w, create_graph=True)
+    if not outer_grad:
+        return out.detach(), jv.detach()
     return out, jv
 
 
@@ -88,7 +93,10 @@ class BarrierChain:
         self.policy = gains
         self.dt = float(dt)
         self.kappa = float(kappa)
-        self._jvp = jvp if barrier.functorch else _autograd_jvp
+        # Nested torch.func jvps (order >= 3) run through op decompositions: ~35 ms per constraint
+        # for a 2-row linear barrier at n = 3 versus ~8 ms with nested reverse-mode products
+        # (same values); forward mode is kept where it nests at most once.
+        self._jvp = jvp if barrier.functorch and order <= 2 else _autograd_jvp
         self.fast = bool(fast)
         self.window = -1
         self.gains: list[torch.Tensor] = []  # c_1 .. c_n, each (R, d_h)

@@ -27,11 +27,22 @@ the KKT check are solved exactly without calling the solver (the KKT conditions 
 for this convex QP, so this changes no answer); the rest go through the layer as above. Call
 :meth:`reset` between independent batches (controllers do so at every rollout start).
 
+**Failures never crash the batch.** A problem with non-finite ``A``, ``b`` or ``u_nom`` is not
+passed to the solver (a dummy takes its place). When the solver raises for a batch, its problems
+are solved one at a time; a problem whose solve still raises or returns non-finite values falls
+back to the active-set iteration from an empty set, which solves it exactly if it passes the KKT
+check. A problem left without a certified or relaxed answer is returned with ``u = NaN``,
+``slack = NaN``, ``infeasible = True`` and ``failed = True``: there is no trustworthy filtered
+input, and a NaN makes the rollout report the run (``on_fault="raise"``) or freeze it
+(``"isolate"``) instead of silently applying an unfiltered input.
+
 Shapes: ``A (..., k, m)``, ``b (..., k)``, ``u_nom (..., m)``; batch dims are flattened only here.
 """
 
 from __future__ import annotations
 
+import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -55,13 +66,16 @@ _SOLVERS = {
 @dataclass
 class QPResult:
     """``u (..., m)``; ``slack (..., k)`` (zero unless infeasible); ``infeasible (...)`` bool;
-    ``active (..., k)`` bool (barrier rows active at the solution); ``polished (...)`` bool."""
+    ``active (..., k)`` bool (barrier rows active at the solution); ``polished (...)`` bool;
+    ``failed (...)`` bool: no answer (non-finite inputs, or the solver failed and the fallback
+    found no solution; ``u`` is NaN there, see the module docstring)."""
 
     u: torch.Tensor
     slack: torch.Tensor
     infeasible: torch.Tensor
     active: torch.Tensor
     polished: torch.Tensor
+    failed: torch.Tensor | None = None
 
 
 class SafetyQP:
@@ -154,15 +168,27 @@ class SafetyQP:
         A = A.expand(*batch, k, m).reshape(-1, k, m)
         b = b.expand(*batch, k).reshape(-1, k)
         u_nom = u_nom.expand(*batch, m).reshape(-1, m)
+        bad = ~(
+            torch.isfinite(A.detach()).all(-1).all(-1)
+            & torch.isfinite(b.detach()).all(-1)
+            & torch.isfinite(u_nom.detach()).all(-1)
+        )
+        if bool(bad.any()):  # never hand NaN/inf to the solver: a trivial dummy problem instead
+            dummy = torch.zeros_like(A)
+            dummy[..., 0] = 1.0
+            A = torch.where(bad[:, None, None], dummy, A)
+            b = torch.where(bad[:, None], torch.full_like(b, -1.0), b)
+            u_nom = torch.where(bad[:, None], torch.zeros_like(u_nom), u_nom)
         scale = A.norm(dim=-1).clamp_min(1e-12)
         An, bn = A / scale.unsqueeze(-1), b / scale
         G, h = self._stack(An, bn)
         B, rows = G.shape[0], G.shape[1]
         if self.gradient == "layer":
-            u_s, _ = self.layer(An, bn, u_nom)
-            u_s = self._clip(u_s.to(A.dtype))
+            u_s, failed = self._solve(An, bn, u_nom)
+            u_s = self._clip(u_s)
             violation = (bn - (An @ u_s.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
             ok = violation.amax(-1) <= QP_FEASIBILITY_TOL * (1 + bn.abs().amax(-1))
+            ok = ok & ~failed
             u, active = u_s, violation > -QP_ACTIVE_TOL
         else:
             with torch.no_grad():
@@ -177,11 +203,12 @@ class SafetyQP:
                     # previous step's active set, certified by the KKT check (sufficient for a convex QP)
                     mask, ok = self._active_set(Gd, hd, ud, self._last_mask.clone(), iterations=2)
                 u_s = torch.zeros_like(ud)
+                failed = torch.zeros(B, dtype=torch.bool, device=G.device)
                 todo = (~ok).nonzero().flatten()
                 if todo.numel():
-                    sol, _ = self.layer(An.detach()[todo], bn.detach()[todo], ud[todo])
-                    sol = self._clip(sol.to(A.dtype))
-                    u_s[todo] = sol
+                    sol, failed_t = self._solve(An.detach()[todo], bn.detach()[todo], ud[todo])
+                    sol = self._clip(sol)
+                    u_s[todo], failed[todo] = sol, failed_t
                     if self.polish:
                         start = (
                             (Gd[todo] @ sol.unsqueeze(-1)).squeeze(-1) - hd[todo]
@@ -198,6 +225,8 @@ class SafetyQP:
                             1 + bn.detach()[todo].abs().amax(-1)
                         )
                         mask[todo] = viol > -QP_ACTIVE_TOL
+                ok &= ~bad
+                failed &= ~ok  # a solver failure the active-set fallback solved exactly is no failure
                 self._last_mask = torch.where(ok.unsqueeze(-1), mask, torch.zeros_like(mask))
             if self.polish:
                 u_p, _ = self._project(G, h, u_nom, mask)
@@ -205,6 +234,10 @@ class SafetyQP:
             else:
                 u = u_s
             active = mask
+        ok, failed = ok & ~bad, failed | bad
+        if bool(failed.any()):
+            u = torch.where(failed.unsqueeze(-1), torch.full_like(u, math.nan), u)
+            active = active & ~failed.unsqueeze(-1)
         violation = (bn - (An @ u.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
         slack = torch.where(ok.unsqueeze(-1), torch.zeros_like(violation), violation * scale)
         shape = tuple(batch)
@@ -214,7 +247,30 @@ class SafetyQP:
             infeasible=(~ok).reshape(shape),
             active=active[..., :k].reshape(*shape, k),
             polished=ok.reshape(shape),
+            failed=failed.reshape(shape),
         )
+
+    def _solve(self, A, b, u_nom) -> tuple[torch.Tensor, torch.Tensor]:
+        """The layer's relaxed solutions ``(B, m)`` and ``failed (B,)``. Never raises for a
+        solver error: if the batched call raises, the problems are solved one at a time; a
+        problem whose solve raises or returns non-finite values gets NaN and ``failed``."""
+        try:
+            sol = self.layer(A, b, u_nom)[0].to(A.dtype)
+        except Exception as err:  # noqa: BLE001 - any solver error is isolated per problem
+            warnings.warn(
+                f"QP solver failed on a batch of {A.shape[0]} problem(s) ({type(err).__name__}: "
+                f"{err}); solving them one at a time",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            sols = []
+            for i in range(A.shape[0]):
+                try:
+                    sols.append(self.layer(A[i : i + 1], b[i : i + 1], u_nom[i : i + 1])[0])
+                except Exception:  # noqa: BLE001
+                    sols.append(torch.full((1, self.m), math.nan, dtype=A.dtype, device=A.device))
+            sol = torch.cat([s.to(A.dtype) for s in sols])
+        return sol, ~torch.isfinite(sol).all(-1)
 
     def reset(self) -> None:
         """Forget the warm-start active set (call at the start of a rollout)."""

@@ -50,12 +50,13 @@ def test_order3_links_match_finite_differences_along_a_trajectory():
     t, e = 0.3, 1e-4
     x_plus = integrator_step(plant, x, u, e, "rk4")
     x_minus = integrator_step(plant, x, u, -e, "rk4")
-    h = chain.values(t, x)
-    hp, hm = chain.values(t + e, x_plus), chain.values(t - e, x_minus)
-    tt = torch.full((R, 1), t, dtype=D)
-    phi_t = chain._phi(tt)
-    f, g = sys3.f_and_g(x)
-    A, b, h1 = chain.constraint(t, x, f, g, mu=d(x))
+    with torch.no_grad():
+        h = chain.values(t, x)
+        hp, hm = chain.values(t + e, x_plus), chain.values(t - e, x_minus)
+        tt = torch.full((R, 1), t, dtype=D)
+        phi_t = chain._phi(tt)
+        f, g = sys3.f_and_g(x)
+        A, b, h1 = chain.constraint(t, x, f, g, mu=d(x))
     h4 = (A @ u.unsqueeze(-1)).squeeze(-1) - b
     torch.testing.assert_close(h1, bar(x[:, :2]))
     for i in range(3):

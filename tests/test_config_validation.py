@@ -1,0 +1,144 @@
+"""Validated configuration (issue 9): every bad config fails before any work, with a message that
+names the key, the expected form or range and the given value (see also tests/test_config.py)."""
+
+from __future__ import annotations
+
+import pytest
+
+import ptsf_torch.train as train
+from ptsf_torch.exceptions import ConfigError, PTSFError
+from ptsf_torch.learning import MultiOutputGP
+
+# (override(s), key named in the message, expected form / range, given value as repr)
+BAD = [
+    # wrong types
+    ("runs=abc", "runs", "an integer >= 1", "'abc'"),
+    ("runs=1.5", "runs", "an integer >= 1", "1.5"),
+    ("runs=true", "runs", "an integer >= 1", "True"),
+    ("seed=abc", "seed", "an integer", "'abc'"),
+    ("sim.dt=[1]", "sim.dt", "a finite number > 0", "[1]"),
+    ("sim.horizon=abc", "sim.horizon", "a finite number > 0", "'abc'"),
+    ("sim.batch_size=2.5", "sim.batch_size", "null or an integer >= 1", "2.5"),
+    ("bound.delta=abc", "bound.delta", "a finite number in (0, 1)", "'abc'"),
+    ("safety.alpha=abc", "safety.alpha", "a finite number >= 0", "'abc'"),
+    ("safety.gains.floor=[1]", "safety.gains.floor", "a finite number > 0", "[1]"),
+    ("kernel.lengthscale=abc", "kernel.lengthscale", "a finite number > 0", "'abc'"),
+    ("data.noise_std=abc", "data.noise_std", "a finite number >= 0", "'abc'"),
+    ("gp.optimize=maybe", "gp.optimize", "true or false", "'maybe'"),
+    ("output.figures=1", "output.figures", "true or false", "1"),
+    ("qp.u_min=abc", "qp.u_min", "null or a finite number", "'abc'"),
+    ("gp.cache_dir=5", "gp.cache_dir", "null or a directory path", "5"),
+    # choices
+    ("dtype=float16", "dtype", "one of ['float64', 'float32']", "'float16'"),
+    ("sim.method=rk2", "sim.method", "one of ['rk4', 'euler']", "'rk2'"),
+    ("sim.on_fault=ignore", "sim.on_fault", "one of ['raise', 'isolate']", "'ignore'"),
+    ("data.sampling=random", "data.sampling", "one of ['grid', 'uniform']", "'random'"),
+    ("gp.optimizer=sgd", "gp.optimizer", "one of ['adam', 'lbfgs']", "'sgd'"),
+    ("kernel.kernel=linear", "kernel.kernel", "one of ['rbf'", "'linear'"),
+    # ranges: step, horizon, runs
+    ("sim.dt=0", "sim.dt", "a finite number > 0", "0"),
+    ("sim.dt=-0.001", "sim.dt", "a finite number > 0", "-0.001"),
+    ("sim.dt=nan", "sim.dt", "a finite number > 0", "nan"),
+    ("sim.horizon=-1", "sim.horizon", "a finite number > 0", "-1"),
+    ("sim.horizon=inf", "sim.horizon", "a finite number > 0", "inf"),
+    (["sim.dt=0.1", "sim.horizon=0.05"], "sim.dt", "<= sim.horizon = 0.05", "0.1"),
+    ("sim.batch_size=0", "sim.batch_size", "null or an integer >= 1", "0"),
+    ("runs=0", "runs", "an integer >= 1", "0"),
+    # the error bound
+    ("bound.delta=0", "bound.delta", "a finite number in (0, 1)", "0"),
+    ("bound.delta=1.5", "bound.delta", "a finite number in (0, 1)", "1.5"),
+    ("bound.delta=0.6", "bound.delta", "(0, 0.5) for m = 2", "0.6"),  # Theorem 1: delta < 1/m
+    ("bound.tau=0", "bound.tau", "a finite number > 0", "0"),
+    ("bound.tau=-1e-10", "bound.tau", "a finite number > 0", "-1e-10"),
+    ("bound.safety_factor=0.5", "bound.safety_factor", "a finite number >= 1", "0.5"),
+    ("bound.test_points=0", "bound.test_points", "an integer >= 1", "0"),
+    # blow-up, windows, gains
+    ("safety.alpha=-2", "safety.alpha", "a finite number >= 0", "-2"),
+    ("safety.kappa=0", "safety.kappa", "a finite number > 0", "0"),
+    ("safety.windows=[[0.0,-1.0]]", "safety.windows[0].T_pre", "a number > 0", "-1.0"),
+    ("safety.windows=[[-1.0,1.0]]", "safety.windows[0].t0", "a number >= 0", "-1.0"),
+    ("safety.windows=[[0.0,1.0],[0.5,1.0]]", "safety.windows[1].t0", "non-overlapping", "0.5"),
+    ("safety.windows=abc", "safety.windows", "a list of [t0, T_pre] pairs", "'abc'"),
+    ("safety.gains.c_last=0", "safety.gains.c_last", "a finite number > 0", "0"),
+    ("safety.gains.c_last=[1.0,-1.0]", "safety.gains.c_last", "a finite number > 0", "[1.0, -1.0]"),
+    ("safety.gains.floor=0", "safety.gains.floor", "a finite number > 0", "0"),
+    ("safety.gains.margin=-0.1", "safety.gains.margin", "a finite number > 0", "-0.1"),
+    ("safety.gains.ceiling=0.5", "safety.gains.ceiling", "a number >= floor = 1.0", "0.5"),
+    ("safety.gains.fixed=[-1.0]", "safety.gains.fixed", "null or a finite number > 0", "[-1.0]"),
+    ("nominal.kp=[-50.0,50.0]", "nominal.kp", "a finite number >= 0", "[-50.0, 50.0]"),
+    ("nominal.kd=-1", "nominal.kd", "a finite number >= 0", "-1"),
+    # data, noise, kernel
+    ("data.num_points=0", "data.num_points", "an integer >= 1", "0"),
+    ("data.num_points=101", "data.num_points", "a perfect 2-th power for a grid", "101"),
+    ("data.noise_std=-0.1", "data.noise_std", "a finite number >= 0", "-0.1"),
+    ("data.noise_std=[0.1,0.1,0.1]", "data.noise_std", "a number or 2 numbers", "[0.1, 0.1, 0.1]"),
+    ("data.box=[[1.0,-1.0],[0.0,1.0]]", "data.box", "lower < upper", "[[1.0, -1.0], [0.0, 1.0]]"),
+    ("gp.noise_std=0", "gp.noise_std", "null or a finite number > 0", "0"),
+    ("gp.noise_std=-0.01", "gp.noise_std", "null or a finite number > 0", "-0.01"),
+    ("gp.iterations=-1", "gp.iterations", "an integer >= 0", "-1"),
+    ("gp.lr=0", "gp.lr", "a finite number > 0", "0"),
+    ("kernel.lengthscale=0", "kernel.lengthscale", "a finite number > 0", "0"),
+    ("kernel.lengthscale=-0.4", "kernel.lengthscale", "a finite number > 0", "-0.4"),
+    ("kernel.lengthscale=[0.4,0.4]", "kernel.lengthscale", "kernel.ard=true", "[0.4, 0.4]"),
+    ("kernel.signal_std=0", "kernel.signal_std", "a finite number > 0", "0"),
+    ("kernel.rq_alpha=-1", "kernel.rq_alpha", "a finite number > 0", "-1"),
+    ("uncertainty.offset_width=-1", "uncertainty.offset_width", "a finite number >= 0", "-1"),
+    ("initial_state.spread=-1", "initial_state.spread", "a finite number >= 0", "-1"),
+    ("metrics.tol=-1", "metrics.tol", "a finite number >= 0", "-1"),
+    ("qp.slack_weight=0", "qp.slack_weight", "a finite number > 0", "0"),
+    ("output.plot_runs=-1", "output.plot_runs", "an integer >= 0", "-1"),
+    # unknown keys (added with '+': Hydra itself rejects a plain misspelt override)
+    ("+sim.dtt=0.1", "sim.dtt", "a known key of 'sim'", "0.1"),
+    ("+gp.iters=5", "gp.iters", "a known key of 'gp'", "5"),
+    ("+bound.detla=0.01", "bound.detla", "a known key of 'bound'", "0.01"),
+    ("+safety.gains.c1=2", "safety.gains.c1", "a known key of 'safety.gains'", "2"),
+]
+
+
+def _id(case):
+    over = case[0]
+    return over if isinstance(over, str) else " ".join(over)
+
+
+@pytest.fixture
+def no_training(monkeypatch):
+    """Fail loudly if anything expensive starts."""
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a GP was trained / fitted for an invalid config")
+
+    monkeypatch.setattr(train, "_train_gp", forbidden)
+    monkeypatch.setattr(MultiOutputGP, "fit", forbidden)
+    monkeypatch.setattr(train, "run_controllers", forbidden)
+
+
+@pytest.mark.parametrize("case", BAD, ids=[_id(c) for c in BAD])
+def test_bad_config_fails_before_any_work(compose_cfg, tmp_path, no_training, case):
+    overrides, key, form, given = case
+    overrides = [overrides] if isinstance(overrides, str) else overrides
+    cfg = compose_cfg(["+experiment=two_link", "progress=false", *overrides])
+    out = tmp_path / "run"
+    with pytest.raises(PTSFError) as info:
+        train.run(cfg, out)
+    msg = str(info.value)
+    assert msg.startswith(f"{key}: expected "), msg
+    assert form in msg, msg
+    assert f"(got {given})" in msg, msg
+    assert not (out / "gp.pt").exists() and not (out / "metrics.json").exists()
+
+
+def test_messages_are_config_errors_with_the_standard_form(compose_cfg, no_training):
+    cfg = compose_cfg(["bound.tau=0"])
+    with pytest.raises(ConfigError, match=r"^bound\.tau: expected a finite number > 0 \(got 0\)$"):
+        train.build_setup(cfg)
+
+
+def test_valid_configs_pass(compose_cfg, no_training):
+    """Boundary values that are allowed do not trip the checks."""
+    for overrides in (
+        ["sim.batch_size=1", "sim.on_fault=isolate", "gp.cache_dir=/tmp/x"],
+        ["bound.delta=0.49", "safety.alpha=0", "initial_state.spread=0", "data.noise_std=0"],
+        ["kernel.ard=true", "kernel.lengthscale=[0.4,0.5]", "gp.noise_std=[0.01,0.02]"],
+        ["safety.gains.fixed=[2.0]", "qp.u_min=-100", "qp.u_max=[100,100]"],
+    ):
+        train.build_setup(compose_cfg(overrides))
