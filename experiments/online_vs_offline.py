@@ -165,13 +165,25 @@ def main() -> None:
             "eta": _eta_stats(ro.info["eta"], ro.t, setup.schedule.windows),
             "rollout_s": elapsed,
         }
+        steps = ro.info["infeasible"].any(0).nonzero().flatten()
+        row["infeasible_times"] = sorted({round(float(ro.t[k]), 3) for k in steps.tolist()})
         if isinstance(model, OnlineGPModel):
             row["online_points_per_run"] = model.online.count.tolist()
+            row["trajectory_bound_coverage"] = model.trajectory_coverage
+        elif isinstance(model, GPModel):  # |d - mu| <= eta along the trajectory (mean re-evaluated)
+            with torch.no_grad():
+                mu, _ = model.gp.posterior(setup.input_map(ro.x[:, :-1]), return_var=False)
+                err = (setup.d_true(ro.x[:, :-1]) - mu).abs()
+            row["trajectory_bound_coverage"] = float(
+                (err <= ro.info["eta"]).all(-1).double().mean()
+            )
         summary[name] = row
         print(
             f"{name:15s} PTSf {['n/a' if r is None else round(r, 2) for r in s['ptsf_rate']]} "
             f"min h {min(s['min_h']):.3g} infeasible steps {s['qp_infeasible_steps']} "
-            f"eta median w2 {[round(v, 3) for v in row['eta'].get('w2', {}).get('median', [])]} "
+            f"eta median w1/w2 {[round(v, 3) for v in row['eta'].get('w1', {}).get('median', [])]}"
+            f"/{[round(v, 3) for v in row['eta'].get('w2', {}).get('median', [])]} "
+            f"coverage {row.get('trajectory_bound_coverage')} "
             f"({elapsed:.0f} s)"
             + (
                 f" online points {row['online_points_per_run']}"

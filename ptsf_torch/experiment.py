@@ -35,7 +35,7 @@ from .safety.blowup import WindowSchedule
 from .safety.chain import BarrierChain
 from .safety.filter import SafetyQP
 from .safety.gains import GainPolicy
-from .simulate import Rollout, concat_rollouts, rollout
+from .simulate import Fault, Rollout, rollout
 from .systems import ControlAffineSystem, Plant
 
 __all__ = ["MonteCarloSetup", "gp_quality", "run_controllers", "write_results", "summary_table"]
@@ -157,23 +157,21 @@ def run_controllers(setup: MonteCarloSetup, specs: dict[str, ControllerSpec]) ->
     out = {}
     for name, spec in specs.items():
         start = time.perf_counter()
-        parts = []
-        for j, part in enumerate(chunks):
-            parts.append(
-                rollout(
-                    Plant(part.system, part.d_true),
-                    part.controller(spec),
-                    part.x0,
-                    part.horizon,
-                    part.dt,
-                    part.method,
-                    progress=part.progress,
-                    desc=name if len(chunks) == 1 else f"{name} [{j + 1}/{len(chunks)}]",
-                    on_fault=part.on_fault,
-                )
+        parts = (
+            rollout(
+                Plant(part.system, part.d_true),
+                part.controller(spec),
+                part.x0,
+                part.horizon,
+                part.dt,
+                part.method,
+                progress=part.progress,
+                desc=name if len(chunks) == 1 else f"{name} [{j + 1}/{len(chunks)}]",
+                on_fault=part.on_fault,
             )
-        out[name] = concat_rollouts(parts)
-        del parts
+            for j, part in enumerate(chunks)
+        )
+        out[name] = next(parts) if len(chunks) == 1 else _assemble(parts, R)
         setup.timings[f"rollout_{name}"] = time.perf_counter() - start
         for fault in out[name].faults:
             log.warning("%s: %s (run frozen, on_fault=isolate)", name, fault)
@@ -185,6 +183,31 @@ def run_controllers(setup: MonteCarloSetup, specs: dict[str, ControllerSpec]) ->
             setup.timings[f"rollout_{name}"],
         )
     return out
+
+
+def _assemble(parts, runs: int) -> Rollout:
+    """The rollouts of consecutive run chunks (an iterator: each is simulated on demand) copied
+    into preallocated ``(runs, ...)`` records as they finish, so that at most one chunk exists
+    besides the full record (``concat_rollouts`` of all chunks would hold the record twice)."""
+    full, start, faults = None, 0, []
+    for part in parts:
+        n = part.runs
+        if full is None:
+            full = Rollout(
+                t=part.t,
+                x=part.x.new_empty((runs, *part.x.shape[1:])),
+                u=part.u.new_empty((runs, *part.u.shape[1:])),
+                info={k: v.new_empty((runs, *v.shape[1:])) for k, v in part.info.items()},
+            )
+        full.x[start : start + n] = part.x
+        full.u[start : start + n] = part.u
+        for key, value in part.info.items():
+            full.info[key][start : start + n] = value
+        faults += [Fault(f.run + start, f.time, f.what) for f in part.faults]
+        start += n
+        del part
+    full.faults = sorted(faults, key=lambda f: (f.time, f.run))
+    return full
 
 
 def gp_quality(
@@ -244,11 +267,15 @@ def gp_quality(
 
 def _trajectory_gp(setup: MonteCarloSetup, ro: Rollout) -> dict[str, torch.Tensor]:
     """|d - mu| and eta along a rollout ``(R, T, m)`` (eta as recorded by the controller, the
-    mean re-evaluated: cheap, no variance)."""
+    mean re-evaluated: cheap, no variance). Evaluated in chunks of 256 time steps: the
+    posterior's intermediates are (R, m * n, queries), 1.4 GB for 1000 runs x 3000 steps at once."""
     x = ro.x[:, :-1]
+    err = torch.empty(*x.shape[:-1], setup.system.block_dim, dtype=x.dtype, device=x.device)
     with torch.no_grad():
-        mean, _ = setup.gp.posterior(setup.input_map(x), return_var=False)
-        err = (setup.d_true(x) - mean).abs()
+        for i in range(0, x.shape[1], 256):
+            xi = x[:, i : i + 256]
+            mean, _ = setup.gp.posterior(setup.input_map(xi), return_var=False)
+            err[:, i : i + 256] = (setup.d_true(xi) - mean).abs()
     return {"err": err, "eta": ro.info["eta"]}
 
 

@@ -66,9 +66,10 @@ class Fault:
 @dataclass
 class Rollout:
     """Recorded trajectories. ``t (T+1,)``, ``x (R, T+1, m*n)``, ``u (R, T, m)``; ``info[k]
-    (R, T, ...)`` holds the controller's diagnostics at the start of each step, except the
-    per-run fault record ``info["fault"] (R,)`` bool and ``info["fault_time"] (R,)`` (the time
-    the run was frozen, NaN if never; see :func:`rollout`). ``faults`` lists them readably."""
+    (R, T, ...)`` holds the controller's diagnostics at the start of each step, and with
+    ``on_fault="isolate"`` the per-run fault record ``info["fault"] (R,)`` bool and
+    ``info["fault_time"] (R,)`` (the time the run was frozen, NaN if never; see
+    :func:`rollout`). ``faults`` lists them readably."""
 
     t: torch.Tensor
     x: torch.Tensor
@@ -105,14 +106,31 @@ def integrator_step(
     raise ConfigError(expected("sim.method", "'rk4' or 'euler'", method))
 
 
-def _check_finite(name: str, value: torch.Tensor, t: float, what: str) -> None:
+def _check_finite(name: str, value: torch.Tensor, t: float, what: str, info=None) -> None:
     finite = torch.isfinite(value.reshape(value.shape[0], -1)).all(dim=1)
     if not bool(finite.all()):
         runs = (~finite).nonzero().flatten().tolist()
+        causes = _causes(info, runs[0], value.shape[0]) if info else []
+        cause = f" ({', '.join(causes)})" if causes else ""
         raise SimulationError(
-            f"non-finite {what} '{name}' in run {runs[0]} at t = {t:.6g} s "
-            f"({len(runs)} run(s) affected: {runs[:10]})"
+            f"non-finite {what} '{name}' in run {runs[0]} at t = {t:.6g} s{cause} "
+            f"({len(runs)} run(s) affected: {runs[:10]}; sim.on_fault=isolate freezes such "
+            "runs and keeps the others)"
         )
+
+
+def _causes(info: dict, r: int, R: int) -> list[str]:
+    """The controller's diagnostics of run ``r`` that are non-finite or a set ``*failed`` flag."""
+    causes = []
+    for name, value in info.items():
+        if not (isinstance(value, torch.Tensor) and value.ndim and value.shape[0] == R):
+            continue
+        if value.dtype == torch.bool:
+            if name.endswith("failed") and bool(value[r].any()):
+                causes.append(name)
+        elif not bool(torch.isfinite(value[r].detach()).all()):
+            causes.append(f"non-finite {name}")
+    return causes
 
 
 def rollout(
@@ -142,10 +160,10 @@ def rollout(
       returned and are not meaningful after the fault). Every operation of a step is per run,
       so the other runs are unaffected.
 
-    Either way ``info["fault"] (R,)`` (bool) and ``info["fault_time"] (R,)`` (NaN where none)
-    record the frozen runs and ``Rollout.faults`` lists them, sorted by (time, run), with the
-    quantity and the controller's diagnostics that were non-finite (or a ``*failed`` flag set)
-    for the run at that step.
+    With ``"isolate"``, ``info["fault"] (R,)`` (bool) and ``info["fault_time"] (R,)`` (NaN
+    where none) record the frozen runs and ``Rollout.faults`` lists them, sorted by (time, run),
+    with the quantity and the controller's diagnostics that were non-finite (or a ``*failed``
+    flag set) for the run at that step.
     """
     if on_fault not in ON_FAULT:
         raise ConfigError(expected("sim.on_fault", f"one of {list(ON_FAULT)}", on_fault))
@@ -178,7 +196,7 @@ def rollout(
             if isolate:
                 u = _isolate_input(u, info, t, fault, fault_time, faults)
             else:
-                _check_finite("u", u, t, "control input")
+                _check_finite("u", u, t, "control input", info)
             if keep_graph:
                 u_rec = [] if u_rec is None else u_rec
                 u_rec.append(u)
@@ -208,7 +226,8 @@ def rollout(
         x_rec = torch.stack(xs, dim=1)
         u_rec = torch.stack(u_rec, dim=1)
         info_rec = {k: torch.stack(v, dim=1) for k, v in info_rec.items()}
-    info_rec["fault"], info_rec["fault_time"] = fault, fault_time
+    if isolate:
+        info_rec["fault"], info_rec["fault_time"] = fault, fault_time
     faults.sort(key=lambda f: (f.time, f.run))
     return Rollout(t=t_grid, x=x_rec, u=u_rec, info=info_rec, faults=faults)
 
@@ -223,21 +242,14 @@ def _isolate_input(u, info, t, fault, fault_time, faults) -> torch.Tensor:
     ``fault_time``, ``faults``) and return the input with every faulted run's row set to zero."""
     new = ~_finite_rows(u) & ~fault
     if bool(new.any()):
-        R = u.shape[0]
         for r in new.nonzero().flatten().tolist():
-            causes = []
-            for name, value in info.items():
-                if not (isinstance(value, torch.Tensor) and value.ndim and value.shape[0] == R):
-                    continue
-                if value.dtype == torch.bool:
-                    if name.endswith("failed") and bool(value[r].any()):
-                        causes.append(name)
-                elif not bool(torch.isfinite(value[r].detach()).all()):
-                    causes.append(f"non-finite {name}")
+            causes = _causes(info, r, u.shape[0])
             what = "non-finite control input 'u'"
             faults.append(Fault(r, float(t), what + (f" ({', '.join(causes)})" if causes else "")))
         fault_time[new] = t
         fault |= new
+    if not bool(fault.any()):
+        return u
     return torch.where(fault.unsqueeze(-1), torch.zeros_like(u), u)
 
 

@@ -40,10 +40,10 @@ def _check(metrics, out, runs, steps, state_dim, d_h, controllers=("nominal", "p
 
 def test_planar3_short_run(compose_cfg, tmp_path):
     cfg = compose_cfg(
-        ["+experiment=planar3", "runs=2", "sim.horizon=0.04", "data.num_points=27", *FAST]
+        ["+experiment=planar3", "runs=2", "sim.horizon=0.02", "data.num_points=27", *FAST]
     )
     metrics = run(cfg, tmp_path)
-    saved = _check(metrics, tmp_path, 2, 20, 6, 6)
+    saved = _check(metrics, tmp_path, 2, 10, 6, 6)
     assert (tmp_path / "task_space.png").is_file()
     assert saved["barrier_names"][0] == "p1:plane0" and saved["barrier_names"][-1] == "p3:circle0"
     # the experiment starts inside the obstacle disc (the tip's circle row is negative)

@@ -92,10 +92,9 @@ def test_chunked_simulation_dense_gp_path_bit_identical():
     setup.batch_size = 2
     chunked = run_controllers(setup, specs)["ptsgpc"]
     assert torch.equal(one.x, chunked.x) and torch.equal(one.u, chunked.u)
+    assert one.info.keys() == chunked.info.keys()
     for key, value in one.info.items():
-        assert torch.equal(value, chunked.info[key]) or (
-            value.is_floating_point() and torch.allclose(value, chunked.info[key], equal_nan=True, rtol=0, atol=0)
-        ), key
+        assert torch.equal(value, chunked.info[key]), key
 
 
 @pytest.mark.parametrize(

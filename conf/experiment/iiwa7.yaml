@@ -8,6 +8,9 @@
 # inside at t = 1 (window 1 [0, 1): get out). Then it lowers the flange below the table
 # (t > ~1.4 s) and drives q4 past its shrunk limit -1.84 (t > ~2.5 s) (window 2 [1, 4), checked
 # up to the 3 s horizon: stay safe).
+# Measured (seed 0, 3 runs, ~10 min on 2 cores shared with other jobs, ~75 s of it the GP fit):
+# PTSf w1 / w2 = 0.00 / 0.00 nominal, 1.00 / 0.33 ptsc (flange below the table), 1.00 / 1.00
+# ptsgpc and oracle; ptsgpc needs the slack in 44 steps, all at the two window starts.
 defaults:
   - override /robot: iiwa7
   - override /uncertainty: iiwa7

@@ -9,9 +9,11 @@
 # x(0) violates q1 <= pi/2, the reference leaves the set during window 2). With the paper's four
 # rows (barrier=paper_joint) the rows come in opposite pairs, and at the start of window 2 the
 # order-3 constraint pairs A u >= b, -A u >= b' (per-barrier gains from Theorem 1, phi(t0) = 1)
-# have b + b' > 0: the QP is infeasible for every model, the oracle included (measured: oracle
-# PTSf 1.00 / 0.25 on 4 runs, infeasible from t = 1 s on). That is a limitation of the method with
-# opposite constraints at n = 3, not of the learning.
+# have b + b' > 0: the QP is infeasible for every model, the oracle included (measured, 20 runs:
+# PTSf window 2 = 0.05 ptsc, 0.00 ptsgpc, 0.00 oracle, every run infeasible from t = 1 s on). That
+# is a limitation of the method with opposite constraints at n = 3, not of the learning.
+# Measured with this file (100 runs, ~2 min): PTSf 1.00 / 1.00 for ptsc, ptsgpc and oracle, 0 / 0
+# nominal; the order-3 blow-up makes the jerk input large (max |u| ~4e5 near the phi cap).
 defaults:
   - override /robot: null
   - override /barrier: paper_upper

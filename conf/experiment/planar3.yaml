@@ -9,6 +9,10 @@
 # inside the disc in ~98% of the runs. Window 1 [0, 1): bring the arm out of the obstacle (the
 # nominal PD is inside it at t = 1); window 2 [1, 4) (checked up to the 3 s horizon): keep it out
 # of the obstacle and above the floor while the reference goes below the floor.
+# Measured (seed 0, 20 runs, ~4-5 min on 2 shared cores): PTSf w1 / w2 = 0.00 / 0.00 nominal,
+# 1.00 / 0.30 ptsc (the unmodelled d pushes the tip back into the disc), 1.00 / 1.00 ptsgpc and
+# oracle; QP infeasible (slack) in the first ~15 steps, where the tip starts near the disc centre
+# (the gradient of ||p - c||^2 - r^2 vanishes there), and for ptsgpc at the window-2 start.
 defaults:
   - override /robot: planar3
   - override /uncertainty: planar3

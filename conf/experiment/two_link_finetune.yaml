@@ -4,18 +4,18 @@
 experiment_name: two_link_finetune
 gp:
   optimize: true
-  iterations: 40
+  iterations: 20
 finetune:
   enabled: true
   trainable: [lengthscale, outputscale, noise]   # add c_last / alpha to tune the gains too
-  epochs: 6
+  epochs: 4
   lr: 0.05
-  tbptt_steps: 100
-  horizon: 1.5          # training/evaluation loss horizon [s] (window 1 + half of window 2)
+  tbptt_steps: 300     # truncated back-propagation window [steps]; memory grows with it
+  horizon: 1.2          # loss horizon [s]: window 1 + 0.2 s of window 2 (where the safety term acts)
   train_seed: 100
-  train_runs: 8
+  train_runs: 4
   eval_seed: 200
-  eval_runs: 8
+  eval_runs: 4
   quality_points: 300
   weights:
     tracking: 1.0

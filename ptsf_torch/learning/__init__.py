@@ -4,6 +4,7 @@ from .bound import ErrorBound, beta_constant
 from .data import InputMap, TrainingData, grid_points, make_dataset, paper_box
 from .gp import MultiOutputGP
 from .kernels import KERNELS, kernel_matrix, lipschitz_constant, make_gpytorch_kernel
+from .online import OnlineGP, OnlineGPModel
 
 __all__ = [
     "ErrorBound",
@@ -18,4 +19,6 @@ __all__ = [
     "kernel_matrix",
     "lipschitz_constant",
     "make_gpytorch_kernel",
+    "OnlineGP",
+    "OnlineGPModel",
 ]

@@ -47,7 +47,11 @@ def gp_cache_key(data: TrainingData, config: dict) -> str:
     meta = {
         "format": CACHE_FORMAT,
         "config": config,
-        "versions": {"ptsf_torch": __version__, "torch": torch.__version__, "gpytorch": gpytorch.__version__},
+        "versions": {
+            "ptsf_torch": __version__,
+            "torch": torch.__version__,
+            "gpytorch": gpytorch.__version__,
+        },
     }
     h.update(json.dumps(meta, sort_keys=True, default=str).encode())
     for name in _DATA_FIELDS:

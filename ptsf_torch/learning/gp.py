@@ -357,7 +357,9 @@ class MultiOutputGP(torch.nn.Module):
             tensors.append(self.rq_alpha)
         grad = torch.is_grad_enabled()
         return all(
-            t.shape[0] == 1 or t.stride(0) == 0 or (not (grad and t.requires_grad) and bool((t == t[:1]).all()))
+            t.shape[0] == 1
+            or t.stride(0) == 0
+            or (not (grad and t.requires_grad) and bool((t == t[:1]).all()))
             for t in tensors
         )
 
@@ -467,8 +469,9 @@ class MultiOutputGP(torch.nn.Module):
                 state[key] = old.detach().clone()
         new.model.load_state_dict(state)
         new.model.eval()
-        with torch.no_grad():
-            new._allow_shared = self._shared()
+        with torch.no_grad():  # keep the parent's code path (same arithmetic per run)
+            runs_shared = getattr(self, "_runs_shared", lambda: False)
+            new._allow_shared = self._shared() or runs_shared()
         if self._override:
             new.set_hyperparameters(
                 **{k: v.detach()[idx.to(v.device)].clone() for k, v in self._override.items()}
@@ -528,10 +531,11 @@ class MultiOutputGP(torch.nn.Module):
             return mean, None
         prior = c["outputscale"].unsqueeze(-1)  # (Rk, mk, 1): stationary kernels have k(x, x) = s^2
         mk, Q, N = ks.shape[1], ks.shape[2], ks.shape[3]
-        if c["shared"]:
-            # One factor (1, 1, N, N) for all runs and outputs: fold the runs and queries into
-            # one matrix product / triangular solve instead of R small ones, in blocks of a
+        if c["L"].shape[0] == 1 and self._allow_shared:
+            # One factor (1, mk, N, N) for all runs: fold the runs and queries into one matrix
+            # product / triangular solve per output instead of R small ones, in blocks of a
             # fixed size (_query_blocks) so that no query's result depends on the batch size.
+            # (Not for a one-run subset() of a per-run model: it keeps its parent's path.)
             rows = ks.permute(1, 0, 2, 3).reshape(mk, R * Q, N)  # (mk, R*Q, N)
             if "W" in c:
                 Wt = c["W"][0].mT

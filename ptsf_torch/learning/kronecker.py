@@ -20,7 +20,6 @@ the hyperparameters are shared; ``MultiOutputGP`` selects it automatically outsi
 
 from __future__ import annotations
 
-
 import torch
 
 __all__ = ["grid_axes", "KroneckerPosterior"]

@@ -40,7 +40,14 @@ __all__ = ["phi", "dphi", "WindowSchedule", "cap_time"]
 
 def phi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
     """phi at elapsed window time ``s`` (any shape), eq. (8); valid for 0 <= s < T."""
-    return (T / (T - s)) ** 2 + alpha * s**2
+    rest = T - s
+    if isinstance(rest, torch.Tensor):
+        # tensor / tensor: a correctly rounded division, so phi(t0) = 1 exactly (``float /
+        # tensor`` is computed as float * reciprocal(tensor), 1 ulp below 1 for some T)
+        ratio = torch.as_tensor(T, dtype=rest.dtype, device=rest.device) / rest
+    else:
+        ratio = T / rest
+    return ratio**2 + alpha * s**2
 
 
 def dphi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:

@@ -226,7 +226,8 @@ class SafetyQP:
                         )
                         mask[todo] = viol > -QP_ACTIVE_TOL
                 ok &= ~bad
-                failed &= ~ok  # a solver failure the active-set fallback solved exactly is no failure
+                # a solver failure that the active-set fallback solved exactly is no failure
+                failed &= ~ok
                 self._last_mask = torch.where(ok.unsqueeze(-1), mask, torch.zeros_like(mask))
             if self.polish:
                 u_p, _ = self._project(G, h, u_nom, mask)
