@@ -201,10 +201,24 @@ class SafetyQP:
                     and self._last_mask.shape == (B, rows)
                 ):
                     # previous step's active set, certified by the KKT check (sufficient for a convex QP)
-                    mask, ok = self._active_set(Gd, hd, ud, self._last_mask.clone(), iterations=2)
+                    mask, ok, u_act = self._active_set(
+                        Gd, hd, ud, self._last_mask.clone(), iterations=2
+                    )
+                else:
+                    u_act = ud.clone()
+                todo = (~ok).nonzero().flatten()
+                if self.warm_start and todo.numel():
+                    # cold primal active-set method from the unconstrained point: exact for
+                    # feasible problems once the KKT check passes; only the rest (infeasible or
+                    # degenerate) needs the solver
+                    empty = torch.zeros(todo.numel(), rows, dtype=torch.bool, device=G.device)
+                    m_c, ok_c, u_c = self._active_set(
+                        Gd[todo], hd[todo], ud[todo], empty, iterations=rows + 2
+                    )
+                    mask[todo], ok[todo], u_act[todo] = m_c, ok_c, u_c
+                    todo = (~ok).nonzero().flatten()
                 u_s = torch.zeros_like(ud)
                 failed = torch.zeros(B, dtype=torch.bool, device=G.device)
-                todo = (~ok).nonzero().flatten()
                 if todo.numel():
                     sol, failed_t = self._solve(An.detach()[todo], bn.detach()[todo], ud[todo])
                     sol = self._clip(sol)
@@ -213,10 +227,10 @@ class SafetyQP:
                         start = (
                             (Gd[todo] @ sol.unsqueeze(-1)).squeeze(-1) - hd[todo]
                         ) <= QP_ACTIVE_TOL * (1 + hd[todo].abs())
-                        m_t, ok_t = self._active_set(
+                        m_t, ok_t, u_t = self._active_set(
                             Gd[todo], hd[todo], ud[todo], start, iterations=rows + 1
                         )
-                        mask[todo], ok[todo] = m_t, ok_t
+                        mask[todo], ok[todo], u_act[todo] = m_t, ok_t, u_t
                     else:
                         viol = (
                             bn.detach()[todo] - (An.detach()[todo] @ sol.unsqueeze(-1)).squeeze(-1)
@@ -230,7 +244,11 @@ class SafetyQP:
                 failed &= ~ok
                 self._last_mask = torch.where(ok.unsqueeze(-1), mask, torch.zeros_like(mask))
             if self.polish:
-                u_p, _ = self._project(G, h, u_nom, mask)
+                needs_grad = torch.is_grad_enabled() and (
+                    G.requires_grad or h.requires_grad or u_nom.requires_grad
+                )
+                # under autograd, project once more with the final active set to carry gradients
+                u_p = self._project(G, h, u_nom, mask)[0] if needs_grad else u_act
                 u = torch.where(ok.unsqueeze(-1), u_p, u_s)
             else:
                 u = u_s
@@ -309,7 +327,7 @@ class SafetyQP:
         """Primal active-set refinement from ``mask (B, rows)``: solve the KKT system on the
         mask; where a multiplier is negative drop the most negative row, else add the most
         violated row; stop when every problem passes the KKT check (then its projection is the
-        exact optimum). Returns (mask, ok (B,))."""
+        exact optimum). Returns (mask, ok (B,), u (B, m)); u is the exact optimum where ok."""
         rows = G.shape[1]
         tol_f = QP_FEASIBILITY_TOL * (1 + h.abs())
         ok = torch.zeros(G.shape[0], dtype=torch.bool, device=G.device)
@@ -318,8 +336,11 @@ class SafetyQP:
             resid = (G @ u.unsqueeze(-1)).squeeze(-1) - h
             lam_tol = QP_MULTIPLIER_TOL * (1 + lam.abs().amax(-1, keepdim=True))
             neg = mask & (lam < -lam_tol)
-            viol = ~mask & (resid < -tol_f)
-            ok = ~neg.any(-1) & ~viol.any(-1)
+            # primal feasibility of *every* row: an inconsistent (rank-deficient) active set
+            # leaves active rows violated and must not pass
+            violated = resid < -tol_f
+            viol = ~mask & violated
+            ok = ~neg.any(-1) & ~violated.any(-1)
             if bool(ok.all()):
                 break
             drop = torch.nn.functional.one_hot(
@@ -327,7 +348,7 @@ class SafetyQP:
             ).bool()
             add = torch.nn.functional.one_hot(
                 torch.where(viol, resid, torch.inf).argmin(-1), rows
-            ).bool()
+            ).bool() & viol.any(-1, keepdim=True)
             change = torch.where(neg.any(-1, keepdim=True), drop, add) & ~ok.unsqueeze(-1)
             mask = mask ^ change
-        return mask, ok
+        return mask, ok, u
