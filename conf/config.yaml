@@ -17,7 +17,8 @@ runs: 100            # Monte Carlo runs, simulated together as one batch
 device: cpu          # any torch device, e.g. cuda
 dtype: float64       # float64 recommended for GP, bound, chain and QP math
 threads: 1           # torch intra-op threads (null: torch's default). The loop's tensors are small:
-                     # one thread was fastest on 2 cores and does not degrade on a loaded machine
+                     # threads gain nothing there, and on a loaded 2-core machine small batched
+                     # solves took ~12 ms with 2 threads vs ~15 us with 1 (measured)
 progress: true       # progress bars
 skip_finished: true  # skip a job whose output dir holds metrics.json of the same config (re-run sweeps)
 
