@@ -1,4 +1,5 @@
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from ptsf_torch.config import config_dir
@@ -13,3 +14,13 @@ def compose_cfg():
             return compose(config_name="config", overrides=list(overrides))
 
     return _compose
+
+
+@pytest.fixture(autouse=True, scope="module")  # module scope: set up before other module fixtures
+def _single_thread():
+    """Every test runs single-threaded: on the 2-core CI machine torch's intra-op threads spin
+    against each other for the tests' tiny batches (small solves took ~12 ms instead of ~15 us)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -16,14 +16,6 @@ FAST = ["progress=false", "output.formats=[png]", "bound.test_points=50"]
 FILES = ("metrics.json", "rollouts.npz", "gp.pt", "barriers.png", "control_inputs.png")
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _check(metrics, out, runs, steps, state_dim, d_h, controllers=("nominal", "ptsc", "ptsgpc")):
     for name in FILES:
         assert (out / name).is_file(), name

@@ -7,7 +7,6 @@ import itertools
 import math
 
 import numpy as np
-import pytest
 import torch
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
@@ -34,14 +33,6 @@ SETTINGS = settings(
     suppress_health_check=[HealthCheck.filter_too_much],
 )
 num = st.floats(-5.0, 5.0, allow_nan=False, allow_infinity=False)
-
-
-@pytest.fixture(autouse=True)
-def _single_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 # ------------------------------------------------------------------------------------ QP filter

@@ -30,14 +30,6 @@ TINY = [
 VOLATILE = ("timings_s", "peak_rss_gib", "platform")
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _cfg(*overrides):
     with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
         return compose(config_name="config", overrides=TINY + list(overrides))

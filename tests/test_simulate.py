@@ -15,14 +15,6 @@ from ptsf_torch.systems import IntegratorChain, Plant
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 class PDController:
     """u = G(q) + M(q) (-Kp (q - q_d(t)) - Kd dq) with a moving target q_d(t) = A sin(w t);
     records how often it was reset and per-run diagnostics."""
