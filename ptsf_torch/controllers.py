@@ -156,8 +156,8 @@ class SafetyFilterController:
         u_nom = self.nominal(t, x)
         R, m, dh = x.shape[0], self.system.block_dim, self.chain.barrier.dim
         k = self.chain.schedule.index(t)
-        h1 = self.chain.barrier(x[..., :m])
         if k < 0:  # before the first window: no constraint
+            h1 = self.chain.barrier(x[..., :m])
             self._record(t, x, u_nom)
             zeros = torch.zeros(R, dh, dtype=x.dtype, device=x.device)
             return u_nom, {

@@ -66,7 +66,7 @@ _SOLVERS = {
 @dataclass
 class QPResult:
     """``u (..., m)``; ``slack (..., k)`` (zero unless infeasible); ``infeasible (...)`` bool;
-    ``active (..., k)`` bool (barrier rows active at the solution); ``polished (...)`` bool;
+    ``active (..., k)`` bool (barrier rows active at the solution);
     ``failed (...)`` bool: no answer (non-finite inputs, or the solver failed and the fallback
     found no solution; ``u`` is NaN there, see the module docstring)."""
 
@@ -74,7 +74,6 @@ class QPResult:
     slack: torch.Tensor
     infeasible: torch.Tensor
     active: torch.Tensor
-    polished: torch.Tensor
     failed: torch.Tensor | None = None
 
 
@@ -265,7 +264,6 @@ class SafetyQP:
             slack=slack.reshape(*shape, k),
             infeasible=(~ok).reshape(shape),
             active=active[..., :k].reshape(*shape, k),
-            polished=ok.reshape(shape),
             failed=failed.reshape(shape),
         )
 
