@@ -17,6 +17,13 @@ bench:
   gp_sizes: [900, 2500, 10000]
   gp_fit_iterations: 5     # item 4: marginal-likelihood steps timed (per-iteration time reported)
   baseline_steps: 200      # item 5: baseline control steps measured (then extrapolated)
+  streaming:                # item 7: peak memory of batched studies (child processes; the full set
+                            # takes ~20 min at horizon 0.5 s): off unless enabled
+    enabled: false
+    only: false             # run item 7 alone
+    horizon: null           # sim.horizon of the child studies (null: the config's)
+    save_arrays: true
+    studies: [[250, null], [2000, 250], [10000, 250]]   # [runs, sim.batch_size or null]
   targets:
     step_median_ms: 1.0
     step_p99_ms: 2.0

@@ -121,6 +121,12 @@ metrics:
   fine_substeps: 10  # re-check every filter's rates between samples on a 10x finer grid of the
                      # held inputs (metrics.json <ctrl>.between_samples); 0 or 1: off
 
+health:             # checks of the trained GP before any rollout (ptsf_torch/health.py): uniform bound
+                     # coverage >= 1 - m delta, a marginal-likelihood fit that did not diverge or hit a
+                     # constraint bound, a finite posterior
+  on_failure: raise  # raise: stop with the failed checks | warn: run anyway, failed checks marked in
+                     # metrics.json (health) and the console table
+
 output:
   save_arrays: true
   figures: true
@@ -130,6 +136,9 @@ output:
 hydra:
   job:
     chdir: false
+  callbacks:         # one run per folder: a second run into a busy folder fails at once (ptsf_torch/jobs.py)
+    run_folder_lock:
+      _target_: ptsf_torch.jobs.RunFolderLockCallback
 
 # `python -m ptsf_torch.feasibility`: where the tightened QP of each filter is infeasible, on a
 # 2-D grid of states at chosen times (ptsf_torch/feasibility.py; not used by ptsf_torch.train)

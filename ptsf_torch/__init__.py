@@ -4,6 +4,7 @@ Implements Huang et al., "Learning-based Prescribed-Time Safety for Control of U
 Control Barrier Functions" (PTSGPC) and its no-learning baseline PTSC (Abel et al.).
 """
 
+from ._version import __version__
 from .controllers import (
     ControllerSpec,
     GPModel,
@@ -14,8 +15,6 @@ from .controllers import (
 )
 from .exceptions import ConfigError, PTSFError, ShapeError, SimulationError, ValueRangeError
 from .systems import ControlAffineSystem, IntegratorChain, Plant
-
-__version__ = "0.1.0"
 
 __all__ = [
     "ControllerSpec",

@@ -15,7 +15,12 @@ Measures on the current machine, in one run:
 6. the cost of the guarantee features (issue 13): the single-robot step and the batched step at
    R = 100 with the paper's filter (Theorem 1 gains, no margin), with the sampled-data margin,
    and with the margin plus the feasibility-aware gains (an LP per run at each window start),
-   each measured in the same run.
+   each measured in the same run;
+7. streaming memory (issue 18, opt-in: ``bench.streaming.enabled=true``, alone with
+   ``bench.streaming.only=true``): peak RSS and wall of the two-link experiment as child
+   processes for 250 runs unbatched and 2000 and 10000 runs with ``sim.batch_size=250``
+   (``bench.streaming.horizon=...`` shortens ``sim.horizon``), and the ratio of the largest
+   study's peak to the first one's.
 
 No timing is asserted in the test suite; the smoke test runs ``bench.quick=true``.
 """
@@ -47,7 +52,14 @@ from .controllers import ControllerSpec
 from .io import atomic_write_bytes, atomic_write_json
 from .systems import Plant
 
-__all__ = ["main", "control_step_latency", "batched_throughput", "baseline_step", "guarantee_costs"]
+__all__ = [
+    "main",
+    "control_step_latency",
+    "batched_throughput",
+    "baseline_step",
+    "guarantee_costs",
+    "streaming_memory",
+]
 
 #: the variants of item 6: config overrides on top of the benchmarked config
 GUARANTEE_VARIANTS = {
@@ -281,6 +293,97 @@ def full_experiment(overrides: list[str]) -> dict:
     }
 
 
+#: item 7: (runs, sim.batch_size) of each child study (None: one batch); quick mode's sizes
+STREAMING_STUDIES = ((250, None), (2000, 250), (10000, 250))
+STREAMING_QUICK = ((4, None), (8, 4), (16, 4))
+
+
+def _streaming_options(b: DictConfig, quick: bool) -> dict:
+    """``bench.streaming`` (conf/bench.yaml, ``bench.streaming.<key>=...``): enabled, only,
+    horizon (null: the config's), save_arrays, studies ([[runs, batch_size or null], ...])."""
+    node = OmegaConf.select(b, "streaming", default=None)
+    opts = OmegaConf.to_container(node) if node is not None else {}
+    studies = opts.get("studies") or (STREAMING_QUICK if quick else STREAMING_STUDIES)
+    return {
+        "enabled": bool(opts.get("enabled", False) or opts.get("only", False)),
+        "only": bool(opts.get("only", False)),
+        "horizon": opts.get("horizon", 0.02 if quick else None),
+        "save_arrays": bool(opts.get("save_arrays", True)),
+        "studies": [(int(r), None if s is None else int(s)) for r, s in studies],
+    }
+
+
+def _train_child(overrides: list[str], out_dir: Path) -> dict:
+    """``python -m ptsf_torch.train`` with ``overrides`` into ``out_dir``: wall time and the
+    child's own peak RSS (os.wait4: this child alone, not every child so far)."""
+    cmd = [sys.executable, "-m", "ptsf_torch.train", *overrides, f"hydra.run.dir={out_dir}"]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / "child.log", "wb") as log:
+        start = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - start
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    row = {"wall_s": wall, "peak_rss_gib": usage.ru_maxrss / 2**20}
+    if proc.returncode != 0:
+        row["error"] = (out_dir / "child.log").read_text(errors="replace")[-2000:]
+        return row
+    metrics = json.loads((out_dir / "metrics.json").read_text())
+    row["peak_rss_gib_reported"] = metrics.get("peak_rss_gib")
+    row["phases_s"] = metrics.get("timings_s", {})
+    row["ptsf_rate_strict"] = {k: v["ptsf_rate_strict"] for k, v in metrics["controllers"].items()}
+    return row
+
+
+def streaming_memory(base: list[str], studies, horizon=None, save_arrays: bool = True) -> dict:
+    """Item 7: peak RSS and wall of the experiment ``base`` (overrides) as a child process per
+    (runs, batch_size) of ``studies``, without figures, ``sim.horizon=horizon`` if given; and
+    ``peak_ratio``: the last study's peak over the first one's (e.g. 10000 runs in batches of
+    250 against 250 runs in one batch)."""
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (runs, batch) in enumerate(studies):
+            overrides = [*base, f"runs={runs}", "output.figures=false", "skip_finished=false"]
+            overrides.append(f"output.save_arrays={str(bool(save_arrays)).lower()}")
+            if batch is not None:
+                overrides.append(f"sim.batch_size={batch}")
+            if horizon is not None:
+                overrides.append(f"sim.horizon={horizon}")
+            print(f"   streaming: runs={runs} batch_size={batch} ...", flush=True)
+            row = {"runs": runs, "batch_size": batch}
+            row.update(_train_child(overrides, Path(tmp) / f"study-{i}"))
+            rows.append(row)
+    ok = [r for r in rows if "error" not in r]
+    ratio = ok[-1]["peak_rss_gib"] / ok[0]["peak_rss_gib"] if len(ok) == len(rows) else None
+    return {
+        "horizon_s": horizon,
+        "save_arrays": save_arrays,
+        "studies": rows,
+        "peak_ratio": ratio,
+        "peak_ratio_of": f"runs={rows[-1]['runs']} over runs={rows[0]['runs']}",
+    }
+
+
+def _streaming_table(st: dict) -> list[str]:
+    horizon = "config" if st["horizon_s"] is None else f"{st['horizon_s']:g} s"
+    lines = [
+        "",
+        "| runs | sim.batch_size | horizon | wall [s] | peak RSS [GiB] | peak / first |",
+        "|---|---|---|---|---|---|",
+    ]
+    first = st["studies"][0].get("peak_rss_gib")
+    for r in st["studies"]:
+        if "error" in r:
+            lines.append(f"| {r['runs']} | {r['batch_size']} | {horizon} | failed | - | - |")
+            continue
+        rel = r["peak_rss_gib"] / first if first else math.nan
+        lines.append(
+            f"| {r['runs']} | {r['batch_size'] or '-'} | {horizon} | {r['wall_s']:.1f} | "
+            f"{r['peak_rss_gib']:.2f} | {rel:.2f} |"
+        )
+    return lines
+
+
 # ----------------------------------------------------------------------------------- report
 def _table(res: dict) -> str:
     lines = ["| item | measured | target | met |", "|---|---|---|---|"]
@@ -313,6 +416,8 @@ def _table(res: dict) -> str:
             lines.append(
                 f"| {row['num_points']} | {kind} | {row['seconds']:.3f} | {per} | {row['peak_rss_gib']:.2f} | {row['structure']} |"
             )
+    if res.get("streaming"):
+        lines += _streaming_table(res["streaming"])
     return "\n".join(lines)
 
 
@@ -385,6 +490,9 @@ def run_bench(cfg: DictConfig, out_dir: Path) -> dict:
         "date": time.strftime("%Y-%m-%d"),
         "quick": quick,
     }
+    streaming = _streaming_options(b, quick)
+    if streaming["only"]:
+        return _streaming_only(cfg, res, streaming, out_dir)
     print("1/6 control-step latency ...", flush=True)
     res["latency"] = control_step_latency(cfg, steps_lat)
     print("2/6 batched throughput ...", flush=True)
@@ -427,6 +535,9 @@ def run_bench(cfg: DictConfig, out_dir: Path) -> dict:
         res["speedup"]["experiment"] = baseline_exp_s / exp["wall_s"]
     else:
         res["speedup"]["experiment"] = None
+    if streaming["enabled"]:
+        print("7 streaming memory (child processes) ...", flush=True)
+        res["streaming"] = _run_streaming(cfg, streaming)
     res["targets"] = _targets(res, b.targets)
     res["peak_rss_gib_bench_process"] = _peak_rss_gib()
     atomic_write_json(out_dir / "bench.json", res)
@@ -443,8 +554,29 @@ def run_bench(cfg: DictConfig, out_dir: Path) -> dict:
     return res
 
 
+def _run_streaming(cfg: DictConfig, opts: dict) -> dict:
+    base = [o for o in cfg.bench.experiment_overrides]
+    return streaming_memory(base, opts["studies"], opts["horizon"], opts["save_arrays"])
+
+
+def _streaming_only(cfg: DictConfig, res: dict, opts: dict, out_dir: Path) -> dict:
+    """``bench.streaming.only``: item 7 alone, into bench.json and bench.md."""
+    print("7 streaming memory (child processes) ...", flush=True)
+    res["streaming"] = _run_streaming(cfg, opts)
+    atomic_write_json(out_dir / "bench.json", res)
+    table = "\n".join(_streaming_table(res["streaming"])[1:])
+    atomic_write_bytes(out_dir / "bench.md", (table + "\n").encode())
+    print(table)
+    print(f"peak ratio ({res['streaming']['peak_ratio_of']}): {res['streaming']['peak_ratio']}")
+    print(f"results: {out_dir}")
+    return res
+
+
 @hydra.main(version_base="1.3", config_path=str(config_dir()), config_name="bench")
 def main(cfg: DictConfig) -> None:
+    from .config import validate_top_level
+
+    validate_top_level(cfg)  # bench.* keys name themselves (bench.latency_steps=-5, ...)
     run_bench(cfg, Path(HydraConfig.get().runtime.output_dir))
 
 

@@ -14,6 +14,7 @@ __all__ = [
     "NonFiniteError",
     "SimulationError",
     "SolverError",
+    "ArtifactError",
     "expected",
 ]
 
@@ -44,6 +45,13 @@ class SimulationError(PTSFError, RuntimeError):
 
 class SolverError(PTSFError, RuntimeError):
     """The QP solver returned no usable solution."""
+
+
+class ArtifactError(PTSFError, ValueError):
+    """A saved file (GP checkpoint, GP cache entry, fine-tuning result) cannot be used: missing,
+    not a torch zip archive, truncated, corrupted (CRC or integrity hash mismatch), unsafe to
+    unpickle, or without the expected content. The message names the file and the reason in
+    one line (ptsf_torch.integrity)."""
 
 
 def expected(name: str, form: str, got: object) -> str:

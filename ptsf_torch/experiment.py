@@ -2,14 +2,22 @@
 
 data per run -> batched GP fit -> error bound -> every controller on the same runs ->
 metrics.json, rollouts.npz, figures, console table
+
+With ``sim.batch_size`` the runs are simulated batch by batch and every batch's rollouts are
+reduced to per-run facts (metrics.reduce_rollout, the between-samples and along-trajectory
+checks), spooled to disk and dropped before the next batch (:class:`BatchedRollouts`,
+:func:`write_results`): peak memory is bounded by the batch, and the metrics, rollouts.npz and
+figures are those of one batch, bit for bit.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
-from collections.abc import Callable
+import zipfile
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,12 +33,18 @@ from .controllers import (
     ZeroModel,
 )
 from .exceptions import ConfigError, expected
-from .io import atomic_savez, atomic_write_json
+from .io import _atomic, atomic_savez
 from .learning.bound import ErrorBound
-from .learning.coverage import bound_ratio, ratio_summary, uniform_check
+from .learning.coverage import WorstRatio, bound_ratio, uniform_check
 from .learning.data import InputMap
 from .learning.gp import MultiOutputGP
-from .metrics import ptsf_metrics, rollout_summary
+from .metrics import (
+    concat_reductions,
+    reduce_rollout,
+    summarise_rollout,
+    summarise_windows,
+    window_reduction,
+)
 from .safety.barriers import Barrier
 from .safety.blowup import PhiCap, WindowSchedule
 from .safety.chain import BarrierChain
@@ -40,7 +54,14 @@ from .safety.sampled_data import SampledDataMargin
 from .simulate import Fault, Rollout, between_samples, rollout
 from .systems import ControlAffineSystem, Plant
 
-__all__ = ["MonteCarloSetup", "gp_quality", "run_controllers", "write_results", "summary_table"]
+__all__ = [
+    "MonteCarloSetup",
+    "BatchedRollouts",
+    "gp_quality",
+    "run_controllers",
+    "write_results",
+    "summary_table",
+]
 
 log = logging.getLogger("ptsf_torch")
 
@@ -48,6 +69,11 @@ log = logging.getLogger("ptsf_torch")
 #: the fine record of 50 runs x 3000 steps x 10 substeps is ~0.4 GB of states and barrier
 #: values, transient (the 1000-run soak test stays below its 4 GiB peak)
 BETWEEN_SAMPLES_CHUNK = 50
+
+#: runs per chunk of gp_quality's held-out test points (more runs: the GP, bound and d of a
+#: chunk, bit-identical per run): the posterior at 500 points per run took 1.4 GB transiently
+#: for 2000 runs at once (measured), ~0.2 GB per 250-run chunk
+GP_QUALITY_CHUNK = 250
 
 
 @dataclass
@@ -89,6 +115,18 @@ class MonteCarloSetup:
     def subset(self, index: torch.Tensor) -> MonteCarloSetup:
         """The same study restricted to the runs ``index``: x0, the per-run d (``d_true.subset``),
         the GP (``MultiOutputGP.subset``) and its bound. Shares timings with this setup."""
+        sub = self._d_subset()
+        return dataclasses.replace(
+            self,
+            d_true=sub(index),
+            x0=self.x0[index.to(self.x0.device)],
+            gp=None if self.gp is None else self.gp.subset(index),
+            bound=None if self.bound is None else self.bound.subset(index),
+            timings=self.timings,
+        )
+
+    def _d_subset(self):
+        """``d_true.subset``; a ConfigError naming sim.batch_size if d_true has none."""
         sub = getattr(self.d_true, "subset", None)
         if sub is None:
             raise ConfigError(
@@ -98,14 +136,7 @@ class MonteCarloSetup:
                     self.batch_size,
                 )
             )
-        return dataclasses.replace(
-            self,
-            d_true=sub(index),
-            x0=self.x0[index.to(self.x0.device)],
-            gp=None if self.gp is None else self.gp.subset(index),
-            bound=None if self.bound is None else self.bound.subset(index),
-            timings=self.timings,
-        )
+        return sub
 
     def controller(self, spec: ControllerSpec):
         if not spec.filter:
@@ -149,54 +180,128 @@ class MonteCarloSetup:
         return SafetyFilterController(self.system, self.nominal, chain, qp, model, margin)
 
 
-def run_controllers(setup: MonteCarloSetup, specs: dict[str, ControllerSpec]) -> dict[str, Rollout]:
+def run_controllers(
+    setup: MonteCarloSetup, specs: dict[str, ControllerSpec]
+) -> dict[str, Rollout] | BatchedRollouts:
     """Simulate every controller on the same runs (same x0, same per-run d).
 
-    With ``setup.batch_size`` = B the R runs are simulated in consecutive chunks of B runs
-    (runs [0, B), [B, 2B), ...; each chunk has its own controller, GP subset and bound subset)
-    and the rollouts concatenated: bounded working memory for large R. Every run's arithmetic is
-    independent of the others, so on CPU the result is bit-identical to one batch (tested); an
-    online GP model (``controller.online``) draws its measurement noise per chunk, so its
-    results depend on B.
+    Without ``setup.batch_size`` (or with B >= R) all runs are simulated in one batch per
+    controller and the rollouts returned. With B < R nothing is simulated yet: the
+    :class:`BatchedRollouts` returned simulates the runs in consecutive chunks of B runs (runs
+    [0, B), [B, 2B), ...; each chunk has its own controller, GP subset and bound subset) when
+    they are used: :func:`write_results` streams them batch by batch (memory bounded by the
+    batch, not by R), indexing by a controller's name assembles its full rollout. Every run's
+    arithmetic is independent of the others, so on CPU the result is bit-identical to one batch
+    (tested); an online GP model (``controller.online``) draws its measurement noise per chunk,
+    so its results depend on B.
     """
     R = setup.x0.shape[0]
     B = setup.batch_size
     if B is not None and not (isinstance(B, int) and not isinstance(B, bool) and B >= 1):
         raise ConfigError(expected("sim.batch_size", "null or an integer >= 1", B))
-    chunks = (
-        [setup]
-        if B is None or B >= R
-        else [setup.subset(torch.arange(i, min(i + B, R))) for i in range(0, R, B)]
-    )
+    if B is not None and B < R:
+        return BatchedRollouts(setup, specs)
     out = {}
     for name, spec in specs.items():
         start = time.perf_counter()
-        parts = (
-            rollout(
-                Plant(part.system, part.d_true),
-                part.controller(spec),
-                part.x0,
-                part.horizon,
-                part.dt,
-                part.method,
-                progress=part.progress,
-                desc=name if len(chunks) == 1 else f"{name} [{j + 1}/{len(chunks)}]",
-                on_fault=part.on_fault,
-            )
-            for j, part in enumerate(chunks)
+        out[name] = rollout(
+            Plant(setup.system, setup.d_true),
+            setup.controller(spec),
+            setup.x0,
+            setup.horizon,
+            setup.dt,
+            setup.method,
+            progress=setup.progress,
+            desc=name,
+            on_fault=setup.on_fault,
         )
-        out[name] = next(parts) if len(chunks) == 1 else _assemble(parts, R)
         setup.timings[f"rollout_{name}"] = time.perf_counter() - start
-        for fault in out[name].faults:
-            log.warning("%s: %s (run frozen, on_fault=isolate)", name, fault)
-        log.info(
-            "%s: %d runs x %d steps in %.1f s",
-            name,
-            setup.x0.shape[0],
-            out[name].u.shape[1],
-            setup.timings[f"rollout_{name}"],
-        )
+        _log_faults(name, out[name].faults)
+        _log_rollout(setup, name, out[name].u.shape[1])
     return out
+
+
+def _log_faults(name: str, faults: list[Fault], offset: int = 0) -> None:
+    for f in faults:
+        fault = Fault(f.run + offset, f.time, f.what)
+        log.warning("%s: %s (run frozen, on_fault=isolate)", name, fault)
+
+
+def _log_rollout(setup: MonteCarloSetup, name: str, steps: int) -> None:
+    log.info(
+        "%s: %d runs x %d steps in %.1f s",
+        name,
+        setup.x0.shape[0],
+        steps,
+        setup.timings[f"rollout_{name}"],
+    )
+
+
+class BatchedRollouts(Mapping):
+    """The rollouts of :func:`run_controllers` with ``setup.batch_size`` = B < R, simulated in
+    consecutive batches of B runs only when used.
+
+    :meth:`batches` yields one batch at a time (its setup and its controllers' rollouts, each
+    simulated when reached): :func:`write_results` reduces every rollout to per-run facts and
+    drops it, so no record of all R runs exists. Indexing by a controller's name simulates all
+    batches of that controller and assembles its full rollout ``(R, ...)`` (kept), as
+    run_controllers returned it before. ``setup.timings["rollout_<name>"]`` adds up the
+    batches' simulation times.
+    """
+
+    def __init__(self, setup: MonteCarloSetup, specs: dict[str, ControllerSpec]) -> None:
+        setup._d_subset()  # fail now, not at the first batch, if d cannot be split
+        self.setup, self.specs = setup, specs
+        self.runs, self.batch_size = setup.x0.shape[0], setup.batch_size
+        self.starts = list(range(0, self.runs, self.batch_size))
+        self._full: dict[str, Rollout] = {}
+
+    def __getitem__(self, name: str) -> Rollout:
+        if name not in self._full:
+            if name not in self.specs:
+                raise KeyError(name)
+            parts = (self.simulate(name, j, part) for j, (_, part) in enumerate(self.parts()))
+            self._full[name] = _assemble(parts, self.runs)
+            _log_rollout(self.setup, name, self._full[name].u.shape[1])
+        return self._full[name]
+
+    def __iter__(self):
+        return iter(self.specs)
+
+    def __len__(self) -> int:
+        return len(self.specs)
+
+    def parts(self):
+        """(run offset, the setup restricted to the batch's runs) per batch, built on demand."""
+        for start in self.starts:
+            stop = min(start + self.batch_size, self.runs)
+            yield start, self.setup.subset(torch.arange(start, stop))
+
+    def batches(self):
+        """(run offset, batch setup, iterator of (controller name, its rollout of the batch))
+        per batch; each rollout is simulated when the iterator reaches it."""
+        for j, (start, part) in enumerate(self.parts()):
+            yield start, part, ((name, self.simulate(name, j, part)) for name in self.specs)
+
+    def simulate(self, name: str, j: int, part: MonteCarloSetup) -> Rollout:
+        """Controller ``name`` on batch ``j`` (its setup ``part``); timed, faults logged with
+        run indices of the whole study."""
+        start = time.perf_counter()
+        ro = rollout(
+            Plant(part.system, part.d_true),
+            part.controller(self.specs[name]),
+            part.x0,
+            part.horizon,
+            part.dt,
+            part.method,
+            progress=part.progress,
+            desc=f"{name} [{j + 1}/{len(self.starts)}]",
+            on_fault=part.on_fault,
+        )
+        key = f"rollout_{name}"
+        self.setup.timings[key] = self.setup.timings.get(key, 0.0) + time.perf_counter() - start
+        _log_faults(name, ro.faults, self.starts[j])
+        return ro
 
 
 def _assemble(parts, runs: int) -> Rollout:
@@ -288,10 +393,7 @@ def _pointwise_quality(gp, bound, d_true, input_map, test_points, generator) -> 
     box = gp.data.box
     u = torch.rand(gp.runs, test_points, box.shape[0], generator=generator, dtype=box.dtype)
     x = box[:, 0] + u.to(box.device) * (box[:, 1] - box[:, 0])
-    with torch.no_grad():
-        mean, var = gp.posterior(x)
-        eta = bound.eta(var.sqrt())
-        err = (d_true(input_map.to_state(x)) - mean).abs()
+    err, eta = _test_errors(gp, bound, d_true, input_map, x)
     return {
         "test_points_per_run": test_points,
         "test_rmse": err.pow(2).mean((0, 1)).sqrt().tolist(),
@@ -300,6 +402,28 @@ def _pointwise_quality(gp, bound, d_true, input_map, test_points, generator) -> 
         "mean_eta": eta.mean((0, 1)).tolist(),
         "max_abs_error": err.amax((0, 1)).tolist(),
     }
+
+
+def _test_errors(gp, bound, d_true, input_map, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """``|d - mu|`` and ``eta`` ``(R, Q, m)`` at the GP inputs ``x (R, Q, d_in)``: in chunks of
+    GP_QUALITY_CHUNK runs (GP, bound and d restricted to the chunk: bit-identical per run) when
+    d can be restricted, so that the posterior's intermediates are the chunk's."""
+    subset = getattr(d_true, "subset", None)
+    R = x.shape[0]
+    if subset is None or R <= GP_QUALITY_CHUNK:
+        chunks = [(gp, bound, d_true, x)]
+    else:
+        index = [
+            torch.arange(i, min(i + GP_QUALITY_CHUNK, R)) for i in range(0, R, GP_QUALITY_CHUNK)
+        ]
+        chunks = ((gp.subset(i), bound.subset(i), subset(i), x[i[0] : i[-1] + 1]) for i in index)
+    errs, etas = [], []
+    with torch.no_grad():
+        for gp_c, bound_c, d_c, x_c in chunks:
+            mean, var = gp_c.posterior(x_c)
+            etas.append(bound_c.eta(var.sqrt()))
+            errs.append((d_c(input_map.to_state(x_c)) - mean).abs())
+    return (errs[0], etas[0]) if len(errs) == 1 else (torch.cat(errs), torch.cat(etas))
 
 
 def _prior_mean_report(gp: MultiOutputGP) -> dict[str, object]:
@@ -336,25 +460,45 @@ def _trajectory_bound(setup: MonteCarloSetup, ro: Rollout) -> dict[str, torch.Te
     return {"err": err, "eta": ro.info["eta"], "ratio": ratio, "bound_ok": (ratio <= 1).all(-1)}
 
 
-def _trajectory_report(traj: dict[str, torch.Tensor], ro: Rollout) -> dict[str, object]:
-    """The per-run uniform check along the visited states (learning.coverage.ratio_summary)."""
-    summary = ratio_summary(traj["ratio"], ro.x[:, :-1])
+def _trajectory_reduction(traj: dict[str, torch.Tensor], ro: Rollout) -> dict:
+    """Per-run facts of the bound along the visited states: the worst ratio per run and output
+    ``value (R, m)`` at step ``index (R, m)`` and the state there ``state (R, m, n)``
+    (learning.coverage.WorstRatio), and ``ok_steps (R,)`` of ``steps`` with the bound held."""
+    ratio = traj["ratio"]
+    acc = WorstRatio(ro.runs, ratio.shape[-1], ratio.dtype, ratio.device)
+    acc.update(ratio, 0)
+    return {
+        "runs": ro.runs,
+        "value": acc.value,
+        "index": acc.index,
+        "state": acc.inputs_at_worst(ro.x[:, :-1]),
+        "ok_steps": traj["bound_ok"].sum(1),
+        "steps": traj["bound_ok"].shape[1],
+    }
+
+
+def _trajectory_report(red: dict, t: torch.Tensor) -> dict[str, object]:
+    """The per-run uniform check along the visited states (learning.coverage.ratio_summary)
+    from the :func:`_trajectory_reduction` of all runs."""
+    acc = WorstRatio.from_maxima(red["value"], red["index"])
+    summary = acc.summary(worst_inputs=red["state"])
     worst = summary["worst"]
-    worst["state"], worst["time"] = worst.pop("input"), float(ro.t[worst.pop("point")])
+    worst["state"], worst["time"] = worst.pop("input"), float(t[worst.pop("point")])
     return {
         "uniform_coverage": summary["coverage"],
         "uniform_coverage_per_output": summary["coverage_per_output"],
         "worst_ratio": worst,
-        "pointwise_coverage": float(traj["bound_ok"].double().mean()),
+        "pointwise_coverage": int(red["ok_steps"].sum()) / (red["runs"] * red["steps"]),
     }
 
 
 def _between_samples(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> dict:
-    """The PTSf rates of a rollout re-checked on a ``setup.fine_substeps`` times finer time grid
-    of the same held inputs (simulate.between_samples): does h >= 0 hold between the samples?
-    Evaluated in chunks of runs (the fine barrier record is ``substeps`` times the rollout's);
-    the rates of the chunks are combined through their run counts (exact)."""
-    s, R = setup.fine_substeps, h.shape[0]
+    """Per-run facts of the PTSf rates re-checked on a ``setup.fine_substeps`` times finer time
+    grid of the same held inputs (simulate.between_samples): does h >= 0 hold between the
+    samples? ``ptsf`` (metrics.window_reduction on the fine grid), ``after_w1 (R,)`` (each run's
+    smallest h between samples after the first window, NaN: none) and ``end_error (R,)``.
+    Evaluated in chunks of runs (the fine barrier record is ``substeps`` times the rollout's)."""
+    R = h.shape[0]
     subset = getattr(setup.d_true, "subset", None)  # the per-run d of a chunk of runs
     chunk = R if subset is None else min(setup.batch_size or R, BETWEEN_SAMPLES_CHUNK)
     u_all = ro.info.get("u_sub", ro.u)  # the inputs actually held (several per step near T)
@@ -364,32 +508,12 @@ def _between_samples(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> di
         idx = slice(i, min(i + chunk, R))
         d = setup.d_true if chunk >= R else subset(torch.arange(idx.start, idx.stop))
         ft = None if fault_time is None else fault_time[idx]
-        part = _between_samples_chunk(setup, d, ro.t, ro.x[idx], u_all[idx], h[idx], ft)
-        parts.append((idx.stop - idx.start, part))
-
-    def combine(key: str) -> list:
-        """Rates of the chunks -> rate of all runs, via the integer run counts (exact)."""
-        cols = zip(*(p[key] for _, p in parts))
-        return [
-            None if None in c else sum(round(v * n) for v, (n, _) in zip(c, parts)) / R
-            for c in cols
-        ]
-
-    def lowest(values) -> float | None:
-        values = [v for v in values if v is not None and v == v]
-        return min(values) if values else None
-
-    return {
-        "substeps": s,
-        "ptsf_rate": combine("ptsf_rate"),
-        "ptsf_rate_strict": combine("ptsf_rate_strict"),
-        "min_h": [lowest(c) for c in zip(*(p["min_h"] for _, p in parts))],
-        "min_h_between_samples_after_w1": lowest(p["after_w1"] for _, p in parts),
-        "integrator_end_error_max": max(p["end_error"] for _, p in parts),
-    }
+        parts.append(_between_samples_chunk(setup, d, ro.t, ro.x[idx], u_all[idx], h[idx], ft))
+    return concat_reductions(parts)
 
 
 def _between_samples_chunk(setup, d_true, t, x, u, h, fault_time) -> dict:
+    """:func:`_between_samples` of one chunk of runs ``x (R', T+1, n)``, ``h (R', T+1, d_h)``."""
     s = setup.fine_substeps
     x_mid, end_error = between_samples(Plant(setup.system, d_true), x, u, setup.dt, s, setup.method)
     m = setup.system.block_dim
@@ -398,27 +522,47 @@ def _between_samples_chunk(setup, d_true, t, x, u, h, fault_time) -> dict:
     R, T, d_h = h.shape[0], h.shape[1] - 1, h.shape[-1]
     fine = torch.cat([h[:, :-1].unsqueeze(2), h_mid], dim=2).reshape(R, T * s, d_h)
     fine = torch.cat([fine, h[:, -1:]], dim=1)
-    t_fine = t[0] + (setup.dt / s) * torch.arange(T * s + 1, dtype=t.dtype, device=t.device)
-    rates = ptsf_metrics(fine, t_fine, setup.schedule, setup.tol, fault_time)
     return {
-        "ptsf_rate": rates["ptsf_rate"],
-        "ptsf_rate_strict": rates["ptsf_rate_strict"],
-        "min_h": rates["min_h"],
+        "runs": R,
+        "ptsf": window_reduction(fine, _fine_grid(t, setup), setup.schedule, setup.tol, fault_time),
         "after_w1": _min_after(h_mid, t, setup),
-        "end_error": float(end_error.max()) if end_error.numel() else 0.0,
+        "end_error": end_error,
     }
 
 
-def _min_after(h_mid: torch.Tensor, t: torch.Tensor, setup: MonteCarloSetup) -> float:
-    """Smallest h between samples in hold intervals starting at or after the first window's end
-    (NaN if there is none)."""
+def _fine_grid(t: torch.Tensor, setup: MonteCarloSetup) -> torch.Tensor:
+    """The ``fine_substeps`` times finer time grid ``(T s + 1,)`` of ``t (T+1,)``."""
+    s, T = setup.fine_substeps, t.numel() - 1
+    return t[0] + (setup.dt / s) * torch.arange(T * s + 1, dtype=t.dtype, device=t.device)
+
+
+def _min_after(h_mid: torch.Tensor, t: torch.Tensor, setup: MonteCarloSetup) -> torch.Tensor:
+    """Each run's smallest h between samples ``(R,)`` in hold intervals starting at or after the
+    first window's end (NaN if there is none)."""
     t0, T = setup.schedule.windows[0]
     k = int((t[:-1] < t0 + T - 0.5 * setup.dt).sum())
-    tail = h_mid[:, k:]
-    return float(tail.amin()) if tail.numel() else float("nan")
+    tail = h_mid[:, k:].reshape(h_mid.shape[0], -1)
+    if not tail.shape[1]:
+        return torch.full((h_mid.shape[0],), float("nan"), dtype=h_mid.dtype)
+    return tail.amin(1)
 
 
-def _gp_controllers(rollouts: dict, specs: dict | None) -> list[str]:
+def _between_samples_summary(red: dict, t: torch.Tensor, setup: MonteCarloSetup) -> dict:
+    """metrics.json ``between_samples`` from the :func:`_between_samples` facts of all runs."""
+    rates = summarise_windows(red["ptsf"], _fine_grid(t, setup), setup.schedule)
+    after = red["after_w1"][~torch.isnan(red["after_w1"])]
+    end_error = red["end_error"]
+    return {
+        "substeps": setup.fine_substeps,
+        "ptsf_rate": rates["ptsf_rate"],
+        "ptsf_rate_strict": rates["ptsf_rate_strict"],
+        "min_h": rates["min_h"],
+        "min_h_between_samples_after_w1": float(after.amin()) if after.numel() else None,
+        "integrator_end_error_max": float(end_error.amax()) if end_error.numel() else 0.0,
+    }
+
+
+def _gp_controllers(rollouts, specs: dict | None) -> list[str]:
     """Names of the controllers that use the offline GP (spec.model == "gp"; a model that also
     learns online checks its own bound along its trajectory, learning.online)."""
     if specs is not None:
@@ -430,7 +574,7 @@ def _gp_controllers(rollouts: dict, specs: dict | None) -> list[str]:
 
 def write_results(
     setup: MonteCarloSetup,
-    rollouts: dict[str, Rollout],
+    rollouts: dict[str, Rollout] | BatchedRollouts,
     out_dir: Path,
     meta: dict,
     gp_report: dict | None,
@@ -442,72 +586,300 @@ def write_results(
     specs: dict[str, ControllerSpec] | None = None,
     bound_map: dict | None = None,
 ) -> dict:
-    """metrics.json, rollouts.npz and figures of a finished study. ``specs`` tells which
+    """The metrics dict (for metrics.json), rollouts.npz and figures of a finished study. ``specs`` tells which
     controllers use the learned model (their error bound is checked along their trajectories and
-    enters their certified rate); ``bound_map`` is gp_quality's ``uniform_map`` (ratio figure)."""
+    enters their certified rate); ``bound_map`` is gp_quality's ``uniform_map`` (ratio figure).
+
+    Phases: every controller's rollout, batch by batch (:class:`BatchedRollouts`; one batch
+    for a dict of rollouts), is reduced to per-run facts (metrics.reduce_rollout, the
+    between-samples and along-trajectory checks), its arrays written and its figure runs kept;
+    the facts of all runs are then summarised (metrics.summarise_rollout): the same metrics for
+    every batch size, with memory bounded by the batch."""
     out_dir = Path(out_dir)
-    t = next(iter(rollouts.values())).t
-    q_ref = setup.reference.derivative(t).to(setup.x0)
-    metrics: dict[str, object] = {**meta, "tol": setup.tol}
-    arrays: dict[str, np.ndarray] = {"t": t.cpu().numpy(), "q_ref": q_ref.cpu().numpy()}
     learned = _gp_controllers(rollouts, specs) if setup.gp is not None else []
-    traj = {name: _trajectory_bound(setup, rollouts[name]) for name in learned}
-    metrics["controllers"], hs = _controller_metrics(
-        setup, rollouts, q_ref, traj, specs, arrays if save_arrays else None
-    )
+    batched = isinstance(rollouts, BatchedRollouts)
+    arrays = _Arrays(out_dir, batched) if save_arrays else None
+    shown = _FigureRuns(plot_runs, learned, bound_map) if figures else None
+    outputs = _Outputs(specs, learned, arrays, shown, gp_arrays=gp_report is not None)
+    reduced, t = _reduce_study(setup, rollouts, outputs)
+    metrics: dict[str, object] = {**meta, "tol": setup.tol}
+    metrics["controllers"] = {
+        name: _controller_metrics(setup, red, t) for name, red in reduced.items()
+    }
     if gp_report is not None:
-        metrics["gp"] = _with_trajectory_checks(gp_report, traj, rollouts)
-        if save_arrays:
-            arrays.update(_gp_arrays(gp_report, traj, bound_map))
+        traj = {name: _trajectory_report(reduced[name]["trajectory"], t) for name in learned}
+        metrics["gp"] = _with_trajectory_checks(gp_report, traj)
+        if arrays is not None:
+            for key, value in _gp_arrays(gp_report, bound_map).items():
+                arrays.add(key, value, per_run=False, tail=True)
     metrics["timings_s"] = dict(setup.timings)
     metrics["barrier_names"] = setup.barrier.names
     metrics["windows"] = setup.schedule.windows
     metrics["windows_described"] = [
         setup.schedule.describe(k, setup.horizon) for k in range(len(setup.schedule))
     ]
-    if save_arrays:
-        atomic_savez(out_dir / "rollouts.npz", **arrays)
+    if arrays is not None:
+        arrays.finish()
     if figures:
         start = time.perf_counter()
-        first_learned = next(iter(traj.values()), None)
-        metrics["figures"] = _figures(
-            setup, rollouts, hs, first_learned, q_ref, out_dir, formats, plot_runs
-        )
+        q_ref = setup.reference.derivative(t).to(setup.x0)
+        metrics["figures"] = _figures(setup, shown, t, q_ref, out_dir, formats, plot_runs)
         if bound_map is not None and bound_map["points"].shape[-1] == 2:
             metrics["figures"] += _ratio_figure(
-                setup, bound_map, rollouts, learned, out_dir, formats, plot_runs
+                setup, bound_map, shown, out_dir, formats, plot_runs
             )
         setup.timings["plotting"] = time.perf_counter() - start
         metrics["timings_s"] = dict(setup.timings)
-    atomic_write_json(out_dir / "metrics.json", metrics)
-    return metrics
+    return metrics  # train.run writes metrics.json once, complete, at the very end
 
 
-def _controller_metrics(setup, rollouts, q_ref, traj, specs, arrays) -> tuple[dict, dict]:
-    """(metrics per controller, barrier values ``h (R, T+1, d_h)`` per controller); with
-    ``arrays`` (a dict) the rollouts and barrier values are added to it for rollouts.npz."""
-    m = setup.system.block_dim
-    out, hs = {}, {}
-    for name, ro in rollouts.items():
-        with torch.no_grad():
-            h = setup.barrier(ro.x[..., :m])
-        hs[name] = h
-        bound_ok = traj[name]["bound_ok"] if name in traj else None
-        out[name] = rollout_summary(ro, h, q_ref, m, setup.schedule, setup.tol, bound_ok)
-        if setup.fine_substeps > 1 and (specs is None or specs[name].filter):
-            out[name]["between_samples"] = _between_samples(setup, ro, h)
-        if arrays is not None:
-            arrays.update(ro.to_numpy(prefix=f"{name}/"))
-            arrays[f"{name}/h_all"] = h.cpu().numpy()
-    return out, hs
+@dataclass
+class _Outputs:
+    """What the reduction of each rollout feeds besides the per-run facts: the controllers'
+    specs, the learned ones (bound checked along their trajectories), rollouts.npz (None: no
+    arrays; ``gp_arrays``: with the GP's) and the figure runs (None: no figures)."""
+
+    specs: dict | None
+    learned: list[str]
+    arrays: _Arrays | None
+    shown: _FigureRuns | None
+    gp_arrays: bool
 
 
-def _with_trajectory_checks(gp_report: dict, traj: dict, rollouts: dict) -> dict:
+def _reduce_study(setup, rollouts, out: _Outputs) -> tuple[dict, torch.Tensor]:
+    """(per-run facts of every controller, concatenated over the batches; the time grid
+    ``t (T+1,)``). Each batch's rollouts are reduced one controller at a time and dropped."""
+    batched = isinstance(rollouts, BatchedRollouts)
+    batches = rollouts.batches() if batched else [(0, setup, iter(rollouts.items()))]
+    parts: dict[str, list] = {name: [] for name in rollouts}
+    t = q_ref = None
+    for j, (offset, part, items) in enumerate(batches):
+        start = time.perf_counter()
+        if out.arrays is not None:
+            out.arrays.begin(j, offset)
+        for name, ro in items:
+            if t is None:
+                t, q_ref = ro.t, setup.reference.derivative(ro.t).to(setup.x0)
+                if out.arrays is not None:
+                    out.arrays.add("t", t.cpu().numpy(), per_run=False)
+                    out.arrays.add("q_ref", q_ref.cpu().numpy(), per_run=False)
+            parts[name].append(_reduce_controller(part, name, ro, offset, q_ref, out))
+            del ro
+        if out.arrays is not None:
+            out.arrays.end()
+        if batched:
+            _log_batch(rollouts, j, offset, time.perf_counter() - start)
+    if batched:
+        for name in rollouts:
+            _log_rollout(setup, name, t.numel() - 1)
+    return {name: concat_reductions(p) for name, p in parts.items()}, t
+
+
+def _log_batch(rollouts: BatchedRollouts, j: int, offset: int, seconds: float) -> None:
+    last = min(offset + rollouts.batch_size, rollouts.runs) - 1
+    log.info(
+        "batch %d/%d (runs %d..%d) simulated and reduced in %.1f s; peak RSS %.2f GiB",
+        j + 1,
+        len(rollouts.starts),
+        offset,
+        last,
+        seconds,
+        _peak_rss_gib(),
+    )
+
+
+def _reduce_controller(part, name, ro, offset: int, q_ref, out: _Outputs) -> dict:
+    """Per-run facts of one controller's rollout of one batch (setup ``part``, runs from
+    ``offset``): ``summary`` (metrics.reduce_rollout), ``between`` (between-samples re-check;
+    None: off or not a filter) and ``trajectory`` (the error bound along the visited states;
+    None: no learned model). Adds the batch's arrays and figure runs to ``out``."""
+    m = part.system.block_dim
+    with torch.no_grad():
+        h = part.barrier(ro.x[..., :m])
+    traj = _trajectory_bound(part, ro) if name in out.learned else None
+    bound_ok = None if traj is None else traj["bound_ok"]
+    check_between = part.fine_substeps > 1 and (out.specs is None or out.specs[name].filter)
+    red = {
+        "runs": ro.runs,
+        "summary": reduce_rollout(ro, h, q_ref, m, part.schedule, part.tol, bound_ok),
+        "between": _between_samples(part, ro, h) if check_between else None,
+        "trajectory": None if traj is None else _trajectory_reduction(traj, ro),
+    }
+    if out.arrays is not None:
+        _add_arrays(out.arrays, name, ro, h, traj if out.gp_arrays else None)
+    if out.shown is not None:
+        out.shown.add(name, offset, ro, h, traj)
+    return red
+
+
+def _add_arrays(arrays: _Arrays, name: str, ro: Rollout, h: torch.Tensor, traj) -> None:
+    """One controller's arrays of rollouts.npz (its records, h and, with ``traj``, the GP's
+    error and eta along the trajectories)."""
+    for key, value in ro.to_numpy(prefix=f"{name}/").items():
+        arrays.add(key, value, per_run=key != f"{name}/t")
+    arrays.add(f"{name}/h_all", h.cpu().numpy())
+    if traj is not None:
+        arrays.add(f"{name}/gp_abs_error", traj["err"].cpu().numpy(), tail=True)
+        arrays.add(f"{name}/gp_eta", traj["eta"].cpu().numpy(), tail=True)
+
+
+def _controller_metrics(setup: MonteCarloSetup, red: dict, t: torch.Tensor) -> dict:
+    """metrics.json entry of one controller from its per-run facts of all runs."""
+    out = summarise_rollout(red["summary"], t, setup.schedule)
+    if red["between"] is not None:
+        out["between_samples"] = _between_samples_summary(red["between"], t, setup)
+    return out
+
+
+def _peak_rss_gib() -> float:
+    """Peak resident memory of this process so far [GiB] (NaN where not measurable)."""
+    try:
+        import resource
+    except ImportError:  # not on Windows
+        return math.nan
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+_SPOOLED = object()  # placeholder of an array kept in the batch spool files
+
+
+class _Arrays:
+    """The arrays of rollouts.npz, added batch by batch (:meth:`begin`, :meth:`add`,
+    :meth:`end`, then :meth:`finish`), in the order they are added (``tail`` ones last).
+
+    Unbatched, they are collected and written at the end by io.atomic_savez, as ever. In
+    batches, each batch's per-run arrays go to ``rollouts/batch-NNNN.npz`` as they come
+    (uncompressed, with its ``run_offset``) and :meth:`finish` joins them into rollouts.npz key
+    by key (memory: one batch's array of one key) and removes the spool: the same rollouts.npz
+    for every batch size. Arrays that are not per run (``per_run=False``) are kept once."""
+
+    def __init__(self, out_dir: Path, batched: bool) -> None:
+        self.out_dir, self.batched = out_dir, batched
+        self.spool_dir = out_dir / "rollouts"
+        self.head: dict[str, object] = {}
+        self.tail: dict[str, object] = {}
+        self.shapes: dict[str, tuple] = {}  # spooled key -> (dtype, rows, trailing shape)
+        self.files: list[Path] = []
+        self._zip = None
+
+    def begin(self, index: int, run_offset: int) -> None:
+        if not self.batched:
+            return
+        self.spool_dir.mkdir(parents=True, exist_ok=True)
+        self.files.append(self.spool_dir / f"batch-{index:04d}.npz")
+        self._zip = zipfile.ZipFile(self.files[-1], "w", zipfile.ZIP_STORED, allowZip64=True)
+        self._write(self._zip, "run_offset", np.asarray(run_offset, dtype=np.int64))
+
+    def add(self, key: str, value: np.ndarray, *, per_run: bool = True, tail: bool = False):
+        store = self.tail if tail else self.head
+        if not (self.batched and per_run):
+            store.setdefault(key, value)
+            return
+        store.setdefault(key, _SPOOLED)
+        dtype, rows, rest = self.shapes.get(key, (value.dtype, 0, value.shape[1:]))
+        self.shapes[key] = (dtype, rows + value.shape[0], rest)
+        self._write(self._zip, key, value)
+
+    def end(self) -> None:
+        if self._zip is not None:
+            self._zip.close()
+            self._zip = None
+
+    def finish(self) -> None:
+        path = self.out_dir / "rollouts.npz"
+        if not self.batched:
+            atomic_savez(path, **self.head, **self.tail)
+            return
+        start = time.perf_counter()
+        _atomic(path, self._join)
+        for f in self.files:
+            f.unlink()
+        if not any(self.spool_dir.iterdir()):
+            self.spool_dir.rmdir()
+        log.info(
+            "rollouts.npz joined from %d batches in %.1f s",
+            len(self.files),
+            time.perf_counter() - start,
+        )
+
+    def _join(self, fh) -> None:
+        """rollouts.npz (compressed, as numpy.savez_compressed writes it) into ``fh``."""
+        spools = [np.load(f) for f in self.files]
+        try:
+            with zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+                for key, value in (*self.head.items(), *self.tail.items()):
+                    if value is not _SPOOLED:
+                        self._write(zf, key, np.asanyarray(value))
+                        continue
+                    dtype, rows, rest = self.shapes[key]
+                    header = {
+                        "descr": np.lib.format.dtype_to_descr(dtype),
+                        "fortran_order": False,
+                        "shape": (rows, *rest),
+                    }
+                    with zf.open(f"{key}.npy", "w", force_zip64=True) as out:
+                        np.lib.format.write_array_header_1_0(out, header)
+                        for spool in spools:
+                            out.write(np.ascontiguousarray(spool[key]).reshape(-1).view(np.uint8))
+        finally:
+            for spool in spools:
+                spool.close()
+
+    @staticmethod
+    def _write(zf: zipfile.ZipFile, key: str, value: np.ndarray) -> None:
+        with zf.open(f"{key}.npy", "w", force_zip64=True) as out:
+            np.lib.format.write_array(out, np.asanyarray(value), allow_pickle=False)
+
+
+class _FigureRuns:
+    """The runs the figures show, kept while the rollouts stream past (copies: a batch's records
+    are freed): per controller the first ``plot_runs`` runs' x, u and h; the GP error and eta
+    of the first learned controller, and its x of the ratio figure's worst run."""
+
+    def __init__(self, plot_runs: int, learned: list[str], bound_map: dict | None) -> None:
+        self.plot_runs = max(int(plot_runs), 0)
+        self.learned = learned[0] if learned else None
+        self.worst_run = None if bound_map is None else int(bound_map["run"])
+        self.t, self.worst_x = None, None
+        self.parts: dict[str, dict[str, list]] = {}
+
+    def add(self, name: str, offset: int, ro: Rollout, h: torch.Tensor, traj) -> None:
+        self.t = ro.t
+        n = min(max(self.plot_runs - offset, 0), ro.runs)
+        if n or offset == 0:
+            kept = self.parts.setdefault(name, {"x": [], "u": [], "h": [], "err": [], "eta": []})
+            for key, value in (("x", ro.x), ("u", ro.u), ("h", h)):
+                kept[key].append(value[:n].clone())
+            if traj is not None and name == self.learned:
+                kept["err"].append(traj["err"][:n].clone())
+                kept["eta"].append(traj["eta"][:n].clone())
+        if name == self.learned and self.worst_run is not None:
+            if offset <= self.worst_run < offset + ro.runs:
+                self.worst_x = ro.x[self.worst_run - offset].clone()
+
+    def rollouts(self) -> dict[str, Rollout]:
+        """Per controller the kept runs as a Rollout (x, u only)."""
+        return {
+            n: Rollout(self.t, torch.cat(p["x"]), torch.cat(p["u"])) for n, p in self.parts.items()
+        }
+
+    def h(self) -> dict[str, torch.Tensor]:
+        return {n: torch.cat(p["h"]) for n, p in self.parts.items()}
+
+    def traj(self) -> dict[str, torch.Tensor] | None:
+        """``err`` and ``eta`` of the kept runs of the first learned controller (None: none)."""
+        p = self.parts.get(self.learned) if self.learned is not None else None
+        if p is None or not p["err"]:
+            return None
+        return {"err": torch.cat(p["err"]), "eta": torch.cat(p["eta"])}
+
+
+def _with_trajectory_checks(gp_report: dict, per_ctrl: dict[str, dict]) -> dict:
     """gp_quality's report plus the bound checked along the learned controllers' trajectories
-    (the first one's figures at the top level, every controller's under ``trajectory``)."""
-    if not traj:
+    (``per_ctrl``: :func:`_trajectory_report` per controller; the first one's figures at the
+    top level, every controller's under ``trajectory``)."""
+    if not per_ctrl:
         return gp_report
-    per_ctrl = {name: _trajectory_report(tr, rollouts[name]) for name, tr in traj.items()}
     first = per_ctrl[next(iter(per_ctrl))]
     return {
         **gp_report,
@@ -518,31 +890,28 @@ def _with_trajectory_checks(gp_report: dict, traj: dict, rollouts: dict) -> dict
     }
 
 
-def _gp_arrays(gp_report: dict, traj: dict, bound_map: dict | None) -> dict[str, np.ndarray]:
-    """The GP's arrays of rollouts.npz: |d - mu| and eta along the trajectories, the per-run
-    worst ratios and the worst run's ratio map."""
-    arrays = {}
-    for name, tr in traj.items():
-        arrays[f"{name}/gp_abs_error"] = tr["err"].cpu().numpy()
-        arrays[f"{name}/gp_eta"] = tr["eta"].cpu().numpy()
-    arrays["gp/uniform_ratio_per_run"] = np.asarray(gp_report["uniform_ratio_per_run"])
+def _gp_arrays(gp_report: dict, bound_map: dict | None) -> dict[str, np.ndarray]:
+    """The GP's arrays of rollouts.npz that are not along trajectories: the per-run worst
+    ratios and the worst run's ratio map."""
+    arrays = {"gp/uniform_ratio_per_run": np.asarray(gp_report["uniform_ratio_per_run"])}
     if bound_map is not None:
         arrays["gp/uniform_map_ratio"] = bound_map["ratio"].cpu().numpy()
         arrays["gp/uniform_map_points"] = bound_map["points"].cpu().numpy()
     return arrays
 
 
-def _ratio_figure(setup, bound_map, rollouts, learned, out_dir, formats, plot_runs) -> list[str]:
+def _ratio_figure(setup, bound_map, shown, out_dir, formats, plot_runs) -> list[str]:
     """|d - mu| / eta over the GP input box for the worst run, with that run's trajectories (and
     up to ``plot_runs`` others in grey) of the first learned controller."""
     from . import plots
 
     run = bound_map["run"]
-    name = learned[0] if learned else None
+    name = shown.learned
     paths = None
-    if name is not None:
-        x1 = setup.input_map(rollouts[name].x).cpu().numpy()
-        paths = {"worst": x1[run], "others": x1[:plot_runs]}
+    if name is not None and shown.worst_x is not None:
+        worst = setup.input_map(shown.worst_x.unsqueeze(0))[0].cpu().numpy()
+        others = setup.input_map(shown.rollouts()[name].x).cpu().numpy()
+        paths = {"worst": worst, "others": others[:plot_runs]}
     fig = plots.bound_ratio_figure(
         bound_map["points"].cpu().numpy(),
         bound_map["ratio"].cpu().numpy(),
@@ -553,17 +922,18 @@ def _ratio_figure(setup, bound_map, rollouts, learned, out_dir, formats, plot_ru
     return [Path(p).name for p in plots.save_figure(fig, out_dir, "gp_bound_ratio", formats)]
 
 
-def _figures(setup, rollouts, hs, traj_gp, q_ref, out_dir, formats, plot_runs) -> list[str]:
+def _figures(setup, shown: _FigureRuns, t, q_ref, out_dir, formats, plot_runs) -> list[str]:
     from . import plots
 
     m = setup.system.block_dim
-    t = next(iter(rollouts.values())).t.cpu().numpy()
-    shown = [n for n in ("ptsc", "ptsgpc") if n in rollouts] or list(rollouts)
+    rollouts, hs, traj_gp = shown.rollouts(), shown.h(), shown.traj()
+    t = t.cpu().numpy()
+    shown_names = [n for n in ("ptsc", "ptsgpc") if n in rollouts] or list(rollouts)
     paths = []
     if m == 2:
         fig = plots.joint_space_figure(
             q_ref.cpu().numpy(),
-            {n: rollouts[n].x[:plot_runs, :, :m].cpu().numpy() for n in shown},
+            {n: rollouts[n].x[:plot_runs, :, :m].cpu().numpy() for n in shown_names},
             plot_runs,
         )
         paths += plots.save_figure(fig, out_dir, "joint_space", formats)
@@ -572,7 +942,7 @@ def _figures(setup, rollouts, hs, traj_gp, q_ref, out_dir, formats, plot_runs) -
         ref = plots.robot_frames(setup.system, q_ref, stride)
         fr = {
             n: plots.robot_frames(setup.system, rollouts[n].x[:plot_runs, :, :m], stride)
-            for n in shown
+            for n in shown_names
         }
         planar = float(np.ptp(ref[..., 2])) < 1e-9  # arm in the x-y plane: top view, else x-z
         geometry = plots.task_space_geometry(setup.barrier)
@@ -580,7 +950,7 @@ def _figures(setup, rollouts, hs, traj_gp, q_ref, out_dir, formats, plot_runs) -
         paths += plots.save_figure(fig, out_dir, "task_space", formats)
     fig = plots.barrier_figure(
         t,
-        {n: hs[n][:plot_runs].cpu().numpy() for n in shown},
+        {n: hs[n][:plot_runs].cpu().numpy() for n in shown_names},
         setup.barrier.names,
         setup.schedule.windows,
     )
@@ -592,7 +962,7 @@ def _figures(setup, rollouts, hs, traj_gp, q_ref, out_dir, formats, plot_runs) -
             traj_gp["eta"][:plot_runs].cpu().numpy(),
         )
         paths += plots.save_figure(fig, out_dir, "gp_error_bound", formats)
-    name = "ptsgpc" if "ptsgpc" in rollouts else shown[-1]
+    name = "ptsgpc" if "ptsgpc" in rollouts else shown_names[-1]
     fig = plots.control_figure(
         t[:-1], rollouts[name].u[:plot_runs].cpu().numpy(), f"{name.upper()} control inputs"
     )
@@ -711,12 +1081,26 @@ def _gp_lines(g: dict) -> list[str]:
             f"GP bound along the visited states: held in {g['trajectory_uniform_coverage']:.2f} "
             f"of runs; worst ratio {tw['value']:.3g} (run {tw['run']}, t = {tw['time']:.4g} s)"
         )
+    health = g.get("health")
+    if health is not None:
+        failed = health["failed"]
+        lines.append(
+            "GP health: ok (coverage, fit, limits, finite)"
+            if not failed
+            else "GP health: FAILED, results kept under health.on_failure=warn: "
+            + "; ".join(f"{n}: {health['checks'][n]['message']}" for n in failed)
+        )
     return lines
 
 
 def seeded(seed: int, stream: int) -> torch.Generator:
-    """Independent generator per purpose (offsets, x0, data noise, ...) derived from the seed."""
-    return torch.Generator().manual_seed(int(seed) * 1_000_003 + stream)
+    """Independent generator per purpose (offsets, x0, data noise, ...) derived from the seed:
+    ``seed * 1_000_003 + stream`` where torch's generators accept it (every seed up to ~9e12,
+    so earlier results are unchanged), else that number modulo 2^64 (any int up to 2^63 - 1)."""
+    value = int(seed) * 1_000_003 + stream
+    if not -(2**63) <= value < 2**64:
+        value %= 2**64
+    return torch.Generator().manual_seed(value)
 
 
 __all__ += ["seeded"]

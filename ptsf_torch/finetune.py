@@ -39,6 +39,7 @@ from tqdm.auto import tqdm
 from .controllers import ControllerSpec
 from .exceptions import ConfigError, expected
 from .experiment import MonteCarloSetup, gp_quality, run_controllers, seeded
+from .integrity import seal
 from .io import atomic_torch_save, atomic_write_json
 from .learning.bound import ErrorBound
 from .metrics import rollout_summary
@@ -260,12 +261,14 @@ def run_finetune(cfg: DictConfig, out_dir: Path) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out_dir / "finetune.json", result)
     held.gp.commit_hyperparameters()
-    atomic_torch_save(
-        {
-            "format": "ptsf_torch.finetune/1",
-            "params": {k: v.detach().cpu() for k, v in params.state_dict().items()},
-            "gp": held.gp.state(),
-        },
+    atomic_torch_save(  # sealed: integrity.load_state(path) verifies it (incl. the GP state)
+        seal(
+            {
+                "format": "ptsf_torch.finetune/1",
+                "params": {k: v.detach().cpu() for k, v in params.state_dict().items()},
+                "gp": held.gp.state(),
+            }
+        ),
         out_dir / "finetuned.pt",
     )
     _loss_figure(result, out_dir, tuple(cfg.output.formats))

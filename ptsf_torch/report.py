@@ -6,7 +6,8 @@ by ``ptsf_torch.train.main``); a job folder with neither, or a job of the sweep 
 (expanded from ``multirun.yaml``), is *missing*. ``collect`` returns one flat dict per job:
 
 - ``job`` (folder relative to the sweep dir, or the job number of a job that never started),
-  ``status`` (``finished`` | ``failed`` | ``missing``), ``error`` (``Type: message`` of a failed job);
+  ``status`` (``finished`` | ``failed`` | ``missing`` | ``incomplete``: a metrics.json without
+  the ``complete`` marker written last), ``error`` (``Type: message`` of a failed job);
 - one column per swept key (override keys that take several values, or that the sweep declared
   as a sweep), value parsed as int / float / string;
 - per controller ``<name>.ptsf_rate_w<k>``, ``<name>.ptsf_rate_strict_w<k>`` and
@@ -35,9 +36,12 @@ from pathlib import Path
 
 import yaml
 
-__all__ = ["collect", "swept_keys", "columns", "write_report", "main"]
+__all__ = ["collect", "swept_keys", "columns", "compact_table", "write_report", "main"]
 
 FINISHED, FAILED, MISSING = "finished", "failed", "missing"
+#: a metrics.json without the ``complete`` marker that ptsf_torch.train writes last (or, from
+#: older versions, the job record): an interrupted write, not a finished job
+INCOMPLETE = "incomplete"
 META = ("overrides", "filtered_controllers")  # row keys that are no table column
 DEFAULT_METRIC = "ptsf_rate_last"
 _PER_CONTROLLER = ("ptsf_rate_w", "min_h", "tracking_rmse", "qp_infeasible_steps")
@@ -137,8 +141,10 @@ def _read_job(root: Path, job_dir: Path) -> dict:
         row["status"] = FAILED
         row["error"] = f"{error.get('error_type', 'Error')}: {error.get('message', '')}"
     elif isinstance(metrics, dict) and "controllers" in metrics:
-        row["status"] = FINISHED
-        row.update(_metric_columns(metrics))
+        complete = metrics.get("complete") is True or "job" in metrics
+        row["status"] = FINISHED if complete else INCOMPLETE
+        if complete:
+            row.update(_metric_columns(metrics))
     row["filtered_controllers"] = _filtered(job_dir, metrics if isinstance(metrics, dict) else None)
     return row
 
@@ -240,7 +246,9 @@ def _md_cell(value) -> str:
 
 
 def _write_md(path: Path, rows: list[dict], cols: list[str], title: str) -> None:
-    counts = {s: sum(r["status"] == s for r in rows) for s in (FINISHED, FAILED, MISSING)}
+    counts = {
+        s: sum(r["status"] == s for r in rows) for s in (FINISHED, FAILED, MISSING, INCOMPLETE)
+    }
     lines = [
         f"# Sweep report: {title}",
         "",
@@ -326,17 +334,20 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._=-]+", "_", name)
 
 
-def write_report(path, metric: str = DEFAULT_METRIC, plots: bool = True) -> dict:
-    """Collect the sweep in ``path`` and write report.csv, report.md and report_<key>.png there.
+def write_report(path, metric: str = DEFAULT_METRIC, plots: bool = True, *, out_dir=None) -> dict:
+    """Collect the sweep in ``path`` and write report.csv, report.md and report_<key>.png into
+    ``out_dir`` (default: ``path``).
 
     ``metric``: a table column (e.g. ``gp.uniform_coverage``, ``gp.trajectory_uniform_coverage``, ``gp.pointwise_coverage``) or a per-controller metric plotted for
     every filtered controller (``ptsf_rate_last`` = last window, ``ptsf_rate_w1``, ``min_h``,
     ``tracking_rmse``, ``qp_infeasible_steps``). Returns ``{"rows", "columns", "files"}``.
     """
     root = Path(path)
+    dest = root if out_dir is None else Path(out_dir)
+    dest.mkdir(parents=True, exist_ok=True)
     rows = collect(root)
     cols = columns(rows)
-    files = [root / "report.csv", root / "report.md"]
+    files = [dest / "report.csv", dest / "report.md"]
     _write_csv(files[0], rows, cols)
     _write_md(files[1], rows, cols, root.as_posix())
     if plots:
@@ -346,10 +357,32 @@ def write_report(path, metric: str = DEFAULT_METRIC, plots: bool = True) -> dict
         if done:
             series = _series(done, metric)
             for key in keys:
-                png = root / f"report_{_safe(key)}.png"
+                png = dest / f"report_{_safe(key)}.png"
                 _plot(png, done, key, metric, series)
                 files.append(png)
     return {"rows": rows, "columns": cols, "files": files}
+
+
+def compact_table(rows: list[dict], kind: str = "ptsf_rate_strict") -> str:
+    """The console view of a sweep: one line per job with its status, swept keys and, per
+    filtered controller, the ``kind`` rate of every window joined by '/' (the wide table with
+    every column is report.md / report.csv)."""
+    keys = [k for k in columns(rows) if k in _keys_of(rows)]
+    ctrls: list[str] = []
+    for r in rows:
+        ctrls += [c for c in r.get("filtered_controllers") or [] if c not in ctrls]
+    head = ["job", "status", *keys, *(f"{c} {kind.replace('ptsf_rate', 'rate')}" for c in ctrls)]
+    body = []
+    for r in rows:
+        cells = [str(r["job"]), r["status"], *(_fmt(r.get(k)) for k in keys)]
+        for c in ctrls:
+            found = [re.fullmatch(rf"{re.escape(c)}\.{kind}_w(\d+)", k) for k in r]
+            rates = [r[m.group(0)] for m in sorted(filter(None, found), key=lambda m: int(m[1]))]
+            cells.append("/".join(f"{v:.2f}" for v in rates) if rates else "")
+        body.append(cells)
+    widths = [max(len(x) for x in col) for col in zip(head, *body)]
+    fmt = lambda cells: "  ".join(x.rjust(w) for x, w in zip(cells, widths))  # noqa: E731
+    return "\n".join([fmt(head), "  ".join("-" * w for w in widths), *map(fmt, body)])
 
 
 def _keys_of(rows: list[dict]) -> set[str]:
@@ -375,18 +408,34 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--no-plots", action="store_true", help="tables only")
     parser.add_argument(
+        "--out", type=Path, default=None, help="folder for the report files (default: sweep_dir)"
+    )
+    parser.add_argument(
         "--strict", action="store_true", help="exit with status 1 if a job failed or is missing"
     )
     args = parser.parse_args(argv)
     if not args.sweep_dir.is_dir():
         parser.error(f"sweep_dir: expected an existing folder (got {str(args.sweep_dir)!r})")
+    dest = args.out if args.out is not None else args.sweep_dir
     try:
-        out = write_report(args.sweep_dir, args.metric, plots=not args.no_plots)
+        out = write_report(args.sweep_dir, args.metric, plots=not args.no_plots, out_dir=dest)
     except ValueError as err:
         parser.error(str(err))
-    print((args.sweep_dir / "report.md").read_text(), end="")
-    for f in out["files"]:
-        print(f"wrote {f}")
+    except OSError as err:
+        parser.error(
+            f"--out: expected a folder the report can be written into (got {str(dest)!r}: "
+            f"{err.strerror or err}); pass --out DIR for a read-only sweep folder"
+        )
+    rows = out["rows"]
+    counts = {
+        s: sum(r["status"] == s for r in rows) for s in (FINISHED, FAILED, MISSING, INCOMPLETE)
+    }
+    print(compact_table(rows))
+    print(f"{len(rows)} jobs: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+    for r in rows:
+        if r.get("error"):
+            print(f"job {r['job']}: {r['error'].splitlines()[0][:200]}")
+    print("strict PTSf rate per window; every column: " + ", ".join(str(f) for f in out["files"]))
     return int(args.strict and any(r["status"] != FINISHED for r in out["rows"]))
 
 

@@ -34,6 +34,15 @@ __all__ = [
 #: noise variance 1e-4 has condition numbers near 1e6..1e8, too many for float32.
 DEFAULT_DTYPE = torch.float64
 
+#: the QP (SafetyQP) and the error bound (ErrorBound) refuse other dtypes. Measured on the paper
+#: experiment with dtype=float32, runs=10: 23-24k of 30k steps infeasible for every filtered
+#: controller (float64: 0-36), 4.7x slower; the dense GP path gave eta up to 25% too small near
+#: training points.
+FLOAT64_ONLY = (
+    "torch.float64 (float32 breaks the QP and the GP error bound: 23-24k of 30k steps "
+    "infeasible per filtered controller, eta up to 25% too small near training points)"
+)
+
 #: Added to the Gram matrix diagonal on top of the noise variance before the Cholesky
 #: factorisation; small against the smallest noise variance we allow (1e-8) so the posterior is
 #: unchanged to ~1e-10 relative, large enough to absorb round-off asymmetry.

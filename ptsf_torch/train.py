@@ -8,10 +8,10 @@ Hydra run directory.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -19,13 +19,14 @@ from pathlib import Path
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import CompactHydraException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from . import __version__
 from .config import config_dir, validate_top_level
 from .controllers import ControllerSpec
-from .exceptions import ConfigError, ShapeError, expected
+from .exceptions import ConfigError, PTSFError, ShapeError, expected
 from .experiment import (
     MonteCarloSetup,
     gp_quality,
@@ -34,10 +35,21 @@ from .experiment import (
     summary_table,
     write_results,
 )
+from .health import HealthError, enforce, gp_health
+from .jobs import (
+    RunFolderLock,
+    clean_stale_temp_files,
+    is_finished,
+    job_record,
+    provenance,
+    set_aside_previous,
+    write_error,
+)
 from .learning.bound import ErrorBound, build_bound
 from .learning.data import InputMap, make_dataset, paper_box
 from .reference import LinearFeedbackController
 from .safety.blowup import PhiCap, WindowSchedule
+from .safety.chain import BarrierChain
 from .safety.gains import GainPolicy
 from .simulate import initial_states
 from .uncertainty import sample_offsets
@@ -76,9 +88,7 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
     """Config -> (setup, controller specs, extra). Cheap: validates everything, trains nothing."""
     validate_top_level(cfg)
     dtype = getattr(torch, cfg.dtype)
-    device = torch.device(cfg.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(expected("device", "an available device (no CUDA here)", cfg.device))
+    device = torch.device(cfg.device)  # config.check_device: valid and available
     kw = dict(dtype=dtype, device=device)
     robot = _instantiate(cfg.robot, "robot", **kw)
     m, n = robot.block_dim, robot.order
@@ -101,8 +111,11 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
         )
     nominal = LinearFeedbackController(reference, gains, **kw)
     barrier = _instantiate(cfg.barrier, "barrier", robot=robot, **kw)
+    _probe_barrier(barrier, robot, reference.derivative(0.0)[:m].to(**kw))
     schedule = WindowSchedule(_plain(cfg.safety.windows), cfg.safety.alpha)
     gains = GainPolicy(**OmegaConf.to_container(cfg.safety.gains))
+    # one chain now so that gain lengths and the like fail before any work (safety.chain)
+    BarrierChain(barrier, n, m, schedule, gains, cfg.sim.dt, cap=_phi_cap(cfg))
     if gains.kind == "feasible" and n != 2:  # safety.feasibility: c_1 enters affinely for n = 2
         raise ConfigError(
             expected(
@@ -132,6 +145,9 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
     from .safety.filter import SafetyQP
 
     SafetyQP(m, barrier.dim, **qp_kwargs, **kw)
+    input_map = InputMap(cfg.data.input, m, robot.state_dim)
+    _check_learning_config(cfg, m, input_map.dim)
+    _check_memory(cfg, robot, barrier, specs, input_map.dim)
     width = float(cfg.uncertainty.offset_width)
     offsets = sample_offsets(cfg.runs, m, width, seeded(cfg.seed, 1), **kw)
     d_true = family.with_offset(offsets)
@@ -143,8 +159,6 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
         seeded(cfg.seed, 2),
         cfg.initial_state.randomize,
     )
-    input_map = InputMap(cfg.data.input, m, robot.state_dim)
-    _check_learning_config(cfg, m, input_map.dim)
     setup = MonteCarloSetup(
         system=robot,
         d_true=d_true,
@@ -169,6 +183,57 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
         fine_substeps=OmegaConf.select(cfg, "metrics.fine_substeps", default=10),
     )
     return setup, specs, {"offsets": offsets, "dtype": dtype, "device": device}
+
+
+def _check_memory(cfg: DictConfig, robot, barrier, specs: dict, d_in: int) -> None:
+    """Refuse a study whose estimated memory exceeds the machine's (ptsf_torch.memory)."""
+    from .memory import StudySize, check_fits
+
+    batch = OmegaConf.select(cfg, "sim.batch_size", default=None) or cfg.runs
+    res = cfg.bound.check_resolution
+    size = StudySize(
+        runs=cfg.runs,
+        batch=min(batch, cfg.runs),
+        steps=round(cfg.sim.horizon / cfg.sim.dt),
+        controllers=len(specs),
+        order=robot.order,
+        dof=robot.block_dim,
+        rows=barrier.dim,
+        gp=any(s.model == "gp" for s in specs.values()),
+        d_in=d_in,
+        points=cfg.data.num_points,
+        dense=cfg.data.sampling != "grid",
+        test_points=cfg.bound.test_points,
+        check_points=res**d_in if d_in <= 3 else cfg.bound.check_points,
+    )
+    terms = check_fits(size)
+    log.debug("memory estimate [GiB]: %s", {k: round(v / 2**30, 3) for k, v in terms.items()})
+
+
+def _probe_barrier(barrier, robot, q: torch.Tensor) -> None:
+    """The barrier must evaluate on this robot's joint coordinates ``(1, m)`` to finite values
+    ``(1, d_h)`` (a barrier built for another arm used to fail as a raw IndexError later)."""
+    name = type(robot).__name__
+    try:
+        with torch.no_grad():
+            h = barrier(q.unsqueeze(0))
+    except Exception as err:  # noqa: BLE001 - any failure means: not a barrier for this robot
+        raise ConfigError(
+            expected(
+                "barrier",
+                f"a barrier for the robot {name} (m = {q.shape[-1]} joint coordinates); "
+                f"evaluating it at q_d(0) failed with {type(err).__name__}: {err}",
+                type(barrier).__name__,
+            )
+        ) from None
+    if h.shape != (1, barrier.dim) or not bool(torch.isfinite(h).all()):
+        raise ConfigError(
+            expected(
+                "barrier",
+                f"finite values of shape (1, {barrier.dim}) at q_d(0) for the robot {name}",
+                h.tolist(),
+            )
+        )
 
 
 def _phi_cap(cfg: DictConfig) -> PhiCap:
@@ -327,7 +392,7 @@ def _train_gp(cfg: DictConfig, setup: MonteCarloSetup, dtype, device):
     if cached is not None:
         gp, losses = cached
     elif cfg.gp.optimize:
-        losses = gp.fit(cfg.gp.iterations, cfg.gp.lr, cfg.gp.optimizer, progress=cfg.progress)
+        losses = _fit(gp, cfg)
         log.info(
             "GP marginal likelihood: final loss %.6g after %d steps",
             losses[-1] if losses else math.nan,
@@ -344,6 +409,21 @@ def _train_gp(cfg: DictConfig, setup: MonteCarloSetup, dtype, device):
             "path": str(cache_path(cache_dir, key)),
         }
     return gp, _error_bound(cfg, gp), losses
+
+
+def _fit(gp, cfg: DictConfig) -> list[float]:
+    """The marginal-likelihood fit; a fit that breaks down numerically (NaN or a non-positive
+    definite Gram matrix: e.g. gp.lr=1000 diverged) is a HealthError naming the settings."""
+    from linear_operator.utils.errors import NanError, NotPSDError
+
+    try:
+        return gp.fit(cfg.gp.iterations, cfg.gp.lr, cfg.gp.optimizer, progress=cfg.progress)
+    except (NanError, NotPSDError, torch.linalg.LinAlgError) as err:
+        raise HealthError(
+            f"GP health check failed: the marginal-likelihood fit broke down ({type(err).__name__}"
+            f": {str(err)[:120]}); it diverged with gp.optimizer={cfg.gp.optimizer}, "
+            f"gp.lr={cfg.gp.lr}: lower gp.lr or gp.iterations"
+        ) from None
 
 
 def _error_bound(cfg: DictConfig, gp) -> ErrorBound:
@@ -366,51 +446,9 @@ def _error_bound(cfg: DictConfig, gp) -> ErrorBound:
     )
 
 
-#: distributions whose versions metrics.json records under meta "libraries" (numerics depend on them)
-LIBRARIES = (
-    "torch",
-    "gpytorch",
-    "linear_operator",
-    "cvxpy",
-    "cvxpylayers",
-    "moreau",
-    "diffcp",
-    "pytorch_kinematics",
-    "hydra-core",
-    "omegaconf",
-    "numpy",
-)
-
-
-def library_versions() -> dict[str, str | None]:
-    """Installed version of each of LIBRARIES (None where not installed)."""
-    from importlib import metadata
-
-    out: dict[str, str | None] = {}
-    for name in LIBRARIES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
-def _git_revision() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            cwd=Path(__file__).parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-        )
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
-def run(cfg: DictConfig, out_dir: Path) -> dict:
-    """The whole experiment for a composed config; returns the metrics dict."""
+def run(cfg: DictConfig, out_dir: Path, *, job: dict | None = None) -> dict:
+    """The whole experiment for a composed config; writes metrics.json once, at the end (with
+    ``job``, the record of train.main, and ``complete: true``), and returns the metrics dict."""
     start = time.perf_counter()
     apply_threads(cfg)
     setup, specs, extra = build_setup(cfg)
@@ -418,48 +456,13 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
     needs_gp = any(s.model == "gp" for s in specs.values())
     gp_report, bound_map = None, None
     if needs_gp:
-        t0 = time.perf_counter()
-        gp, bound, losses = _train_gp(cfg, setup, extra["dtype"], extra["device"])
-        setup.gp, setup.bound = gp, bound
-        setup.timings["gp_training"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        gp_report = gp_quality(
-            gp,
-            bound,
-            setup.d_true,
-            setup.input_map,
-            cfg.bound.test_points,
-            seeded(cfg.seed, 5),
-            check_resolution=cfg.bound.check_resolution,
-            check_points=cfg.bound.check_points,
-            check_seed=cfg.seed,
-            keep_map=bool(cfg.output.figures or cfg.output.save_arrays),
-        )
-        bound_map = gp_report.pop("uniform_map", None)
-        setup.timings["bound_check"] = time.perf_counter() - t0
-        gp_report["fit_losses"] = losses
-        if getattr(gp, "cache_info", None) is not None:
-            gp_report["cache"] = gp.cache_info
-        gp.save(out_dir / "gp.pt")
+        gp_report, bound_map = _learn(cfg, setup, extra, out_dir)
     rollouts = run_controllers(setup, specs)
-    meta = {
-        "experiment": cfg.get("experiment_name", None),
-        "runs": cfg.runs,
-        "seed": cfg.seed,
-        "version": __version__,
-        "git_revision": _git_revision(),
-        "device": str(extra["device"]),
-        "dtype": cfg.dtype,
-        "python": sys.version.split()[0],
-        "torch": torch.__version__,
-        "platform": platform.platform(),
-        "libraries": library_versions(),
-    }
     metrics = write_results(
         setup,
         rollouts,
         out_dir,
-        meta,
+        _meta(cfg, extra),
         gp_report,
         cfg.output.save_arrays,
         cfg.output.figures,
@@ -469,129 +472,138 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
         bound_map=bound_map,
     )
     metrics["timings_s"]["total"] = time.perf_counter() - start
-    try:
-        import resource
-
-        metrics["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    except ImportError:  # not on Windows
-        pass
+    metrics["peak_rss_gib"] = _peak_rss_gib()
+    if job is not None:
+        metrics["job"] = job
+    metrics["complete"] = True  # written last: report and skip_finished require it
     from .io import atomic_write_json
 
     atomic_write_json(out_dir / "metrics.json", metrics)
-    print(summary_table(metrics))
-    print(f"results: {out_dir}")
+    _show(f"{summary_table(metrics)}\nresults: {out_dir}")
     return metrics
+
+
+def _show(text: str) -> None:
+    """The summary on the console and in the job's log (train.log, Hydra's handlers) in a
+    Hydra job; printed otherwise (plain Python use)."""
+    if HydraConfig.initialized():
+        log.info("summary\n%s", text)
+    else:
+        print(text)
+
+
+def _learn(cfg: DictConfig, setup: MonteCarloSetup, extra: dict, out_dir: Path):
+    """Train the GP and its bound into ``setup``, check its quality and health (before any
+    rollout), save gp.pt; returns (gp report, ratio map or None)."""
+    log.info(
+        "GP: %d run(s) x %d points (%s) x %d outputs",
+        cfg.runs,
+        cfg.data.num_points,
+        cfg.data.sampling,
+        setup.system.block_dim,
+    )
+    t0 = time.perf_counter()
+    gp, bound, losses = _train_gp(cfg, setup, extra["dtype"], extra["device"])
+    setup.gp, setup.bound = gp, bound
+    setup.timings["gp_training"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    report = gp_quality(
+        gp,
+        bound,
+        setup.d_true,
+        setup.input_map,
+        cfg.bound.test_points,
+        seeded(cfg.seed, 5),
+        check_resolution=cfg.bound.check_resolution,
+        check_points=cfg.bound.check_points,
+        check_seed=cfg.seed,
+        keep_map=bool(cfg.output.figures or cfg.output.save_arrays),
+    )
+    bound_map = report.pop("uniform_map", None)
+    setup.timings["bound_check"] = time.perf_counter() - t0
+    report["fit_losses"] = losses
+    if getattr(gp, "cache_info", None) is not None:
+        report["cache"] = gp.cache_info
+    fitted = bool(cfg.gp.optimize) and not report.get("cache", {}).get("hit", False)
+    report["health"] = gp_health(gp, report, losses, fitted=fitted or bool(losses))
+    enforce(report["health"], on_failure=cfg.health.on_failure)
+    gp.save(out_dir / "gp.pt")
+    return report, bound_map
+
+
+def _meta(cfg: DictConfig, extra: dict) -> dict:
+    prov = provenance()
+    return {
+        "experiment": cfg.get("experiment_name", None),
+        "runs": cfg.runs,
+        "seed": cfg.seed,
+        "version": __version__,
+        "git_revision": prov["git_revision"],
+        "code_hash": prov["code_hash"],
+        "device": str(extra["device"]),
+        "dtype": cfg.dtype,
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "platform": platform.platform(),
+        "libraries": prov["libraries"],
+    }
+
+
+def _peak_rss_gib() -> float | None:
+    try:
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    except ImportError:  # not on Windows
+        return None
+
+
+class StudyError(CompactHydraException):
+    """A ptsf_torch error (bad config, failed health check, busy folder, unusable file) as
+    Hydra shows it: one line, no traceback (``HYDRA_FULL_ERROR=1`` shows the full one)."""
+
+
+@contextlib.contextmanager
+def _compact_errors():
+    """Re-raise the library's own errors (PTSFError) as StudyError so Hydra prints one clear
+    line; anything else (a bug) keeps its traceback."""
+    try:
+        yield
+    except PTSFError as err:
+        raise StudyError(f"{type(err).__name__}: {err}") from err
 
 
 @hydra.main(version_base="1.3", config_path=str(config_dir()), config_name="config")
 def main(cfg: DictConfig) -> None:
-    """One Hydra job (a single run or one job of a ``-m`` sweep).
+    """One Hydra job (a single run or one job of a ``-m`` sweep), holding the folder's lock
+    (ptsf_torch.jobs; the config's Hydra callback takes it before Hydra writes into the folder).
 
-    A job whose directory already holds a metrics.json of the same config is skipped when
-    ``skip_finished`` is true (default); a failing job writes error.json (type, message,
-    traceback, overrides) into its directory and re-raises, so the job still counts as failed.
+    A job whose directory already holds a complete metrics.json of the same config, code and
+    library versions is skipped when ``skip_finished`` is true (default); a failing job writes
+    error.json (type, message, traceback, overrides) into its directory and re-raises, so the
+    job still counts as failed.
     """
-    from .io import atomic_write_json
-
     hc = HydraConfig.get()
     out_dir = Path(hc.runtime.output_dir)
     overrides = [str(o) for o in hc.overrides.task]
-    try:
-        job = _job_record(cfg, overrides)
-        if _is_finished(cfg, out_dir, job):
-            return
-        _set_aside_previous(out_dir)
-        if isinstance(cfg.get("seed"), int):  # jobs run in one process share no global RNG state
-            torch.manual_seed(cfg.seed)
-        if cfg.get("finetune") is not None and cfg.finetune.get("enabled", False):
-            from .finetune import run_finetune
+    with _compact_errors(), RunFolderLock(out_dir):
+        try:
+            job = job_record(cfg, overrides)
+            if is_finished(cfg, out_dir, job):
+                return
+            clean_stale_temp_files(out_dir)
+            set_aside_previous(out_dir)
+            if isinstance(cfg.get("seed"), int):  # jobs in one process share no global RNG
+                torch.manual_seed(cfg.seed)
+            if cfg.get("finetune") is not None and cfg.finetune.get("enabled", False):
+                from .finetune import run_finetune
 
-            run_finetune(cfg, out_dir)
-            return
-        metrics = run(cfg, out_dir)
-        metrics["job"] = job
-        atomic_write_json(out_dir / "metrics.json", metrics)
-    except Exception as err:
-        _write_error(out_dir, err, overrides)
-        raise
-
-
-# --- sweep helpers of main(): skip_finished, stale results and error.json ---------------------
-# config keys that do not change a job's results (ignored when comparing with a finished job)
-_NOT_RESULT_KEYS = ("skip_finished", "progress", "feasibility")
-
-
-def _job_record(cfg: DictConfig, overrides: list[str]) -> dict:
-    """Overrides and resolved config of this job (JSON-normalised), recorded in metrics.json."""
-    import json
-
-    config = OmegaConf.to_container(cfg, resolve=True)
-    for key in _NOT_RESULT_KEYS:
-        config.pop(key, None)
-    return {"overrides": overrides, "config": json.loads(json.dumps(config))}
-
-
-def _is_finished(cfg: DictConfig, out_dir: Path, job: dict) -> bool:
-    """True (and a log line) if skip_finished is on and out_dir holds this config's metrics.json."""
-    import json
-
-    skip = cfg.get("skip_finished", True)
-    if not isinstance(skip, bool):
-        raise ConfigError(expected("skip_finished", "true or false", skip))
-    path = out_dir / "metrics.json"
-    if not (skip and path.is_file()):
-        return False
-    try:
-        recorded = json.loads(path.read_text()).get("job", {}).get("config")
-    except (OSError, ValueError, AttributeError):
-        return False
-    if recorded != job["config"]:
-        return False
-    log.info(
-        "skip_finished: %s already holds metrics.json of this config; skipping the job "
-        "(skip_finished=false re-runs it)",
-        out_dir,
-    )
-    return True
-
-
-def _set_aside_previous(out_dir: Path) -> None:
-    """Before a job (re-)runs: keep an older metrics.json as metrics.previous.json (never a
-    silent overwrite) and drop error.json of an earlier failed attempt."""
-    old = out_dir / "metrics.json"
-    if old.is_file():
-        log.warning(
-            "%s holds metrics.json of another config (or skip_finished=false): moved to "
-            "metrics.previous.json; the job's other result files are overwritten",
-            out_dir,
-        )
-        old.replace(out_dir / "metrics.previous.json")
-    stale = out_dir / "error.json"
-    if stale.is_file():
-        log.info("removing error.json of an earlier failed attempt in %s", out_dir)
-        stale.unlink()
-
-
-def _write_error(out_dir: Path, err: BaseException, overrides: list[str]) -> None:
-    import datetime
-    import traceback
-
-    from .io import atomic_write_json
-
-    record = {
-        "status": "failed",
-        "error_type": type(err).__name__,
-        "error_module": type(err).__module__,
-        "message": str(err),
-        "traceback": "".join(traceback.format_exception(type(err), err, err.__traceback__)),
-        "overrides": overrides,
-        "time": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-    }
-    try:
-        atomic_write_json(out_dir / "error.json", record)
-        log.error("job failed: %s: %s (details in %s)", record["error_type"], err, out_dir)
-    except OSError as io_err:  # never mask the job's own error
-        log.error("job failed (%s); error.json could not be written: %s", err, io_err)
+                run_finetune(cfg, out_dir)
+                return
+            run(cfg, out_dir, job=job)
+        except Exception as err:
+            write_error(out_dir, err, overrides)
+            raise
 
 
 if __name__ == "__main__":

@@ -21,3 +21,27 @@ def test_bench_quick_mode_writes_results(tmp_path):
     assert saved["baseline"]["step_ms"] > 0 and saved["speedup"]["control_step"] > 0
     assert {r["structure"] for r in saved["gp_training"]} <= {"kronecker", "dense"}
     assert res["targets"] and all("met" in r for r in res["targets"])
+
+
+def test_bench_streaming_item_alone(tmp_path):
+    """Item 7 (streaming memory) alone, on two tiny child studies: one batch, then batches."""
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+        cfg = compose(
+            config_name="bench",
+            overrides=[
+                "bench.streaming.only=true",
+                "bench.streaming.horizon=0.02",
+                "bench.streaming.studies=[[3,null],[6,3]]",
+            ],
+        )
+    cfg.bench.experiment_overrides += [
+        "data.num_points=100",
+        "bound.test_points=20",
+        "bound.check_resolution=21",
+    ]
+    res = run_bench(cfg, tmp_path)
+    saved = json.loads((tmp_path / "bench.json").read_text())["streaming"]
+    assert [(r["runs"], r["batch_size"]) for r in saved["studies"]] == [(3, None), (6, 3)]
+    assert all("error" not in r and r["peak_rss_gib"] > 0 for r in saved["studies"])
+    assert saved["peak_ratio"] == res["streaming"]["peak_ratio"] > 0
+    assert "peak / first" in (tmp_path / "bench.md").read_text()

@@ -152,12 +152,75 @@ BAD = [
     ("initial_state.spread=-1", "initial_state.spread", "a finite number >= 0", "-1"),
     ("metrics.tol=-1", "metrics.tol", "a finite number >= 0", "-1"),
     ("qp.slack_weight=0", "qp.slack_weight", "a finite number > 0", "0"),
-    ("output.plot_runs=-1", "output.plot_runs", "an integer >= 0", "-1"),
+    ("output.plot_runs=-1", "output.plot_runs", "an integer >= 1", "-1"),
     # unknown keys (added with '+': Hydra itself rejects a plain misspelt override)
     ("+sim.dtt=0.1", "sim.dtt", "a known key of 'sim'", "0.1"),
     ("+gp.iters=5", "gp.iters", "a known key of 'gp'", "5"),
     ("+bound.detla=0.01", "bound.detla", "a known key of 'bound'", "0.01"),
     ("+safety.gains.c1=2", "safety.gains.c1", "a known key of 'safety.gains'", "2"),
+    # --- issue 18: the adversarial pass (each used to run silently, or fail after the work) ---
+    # typos in the open sections and the top level, with the closest valid key suggested
+    ("+dtyp=float32", "dtyp", "top level (did you mean 'dtype'?", "'float32'"),
+    ("+uncertainty.offset_widht=100", "uncertainty.offset_widht", "'offset_width'?", "100"),
+    ("+finetune.epocs=1", "finetune.epocs", "(did you mean 'epochs'?", "1"),
+    ("+bench.quik=true", "bench.quik", "(did you mean 'quick'?", "True"),
+    ("+kernel.lenghtscale=1", "kernel.lenghtscale", "(did you mean 'lengthscale'?", "1"),
+    ("+robot.masss=[1,1]", "robot.masss", "(did you mean 'masses'?", "[1, 1]"),
+    (
+        "+uncertainty.model.constnt=[0,30]",
+        "uncertainty.model.constnt",
+        "(did you mean 'constant'?",
+        "[0, 30]",
+    ),
+    ("+foo.bar=1", "foo", "a known key of the top level", "{'bar': 1}"),
+    # non-finite numbers anywhere (RANGES keys name their range, others 'a finite number')
+    ("robot.gravity=nan", "robot.gravity", "a finite number", "nan"),
+    ("reference.amplitude=[inf,1.0]", "reference.amplitude[0]", "a finite number", "inf"),
+    ("qp.u_max=nan", "qp.u_max", "null or a finite number", "nan"),
+    # errors that used to come after the work
+    ("output.formats=[svgx]", "output.formats", "a non-empty list from ['png'", "['svgx']"),
+    ("output.formats=[]", "output.formats", "a non-empty list from ['png'", "[]"),
+    ("output.plot_runs=0", "output.plot_runs", "an integer >= 1", "0"),
+    (
+        "safety.gains.c_last=[1,2,3]",
+        "safety.gains.c_last",
+        "4 numbers (one per barrier",
+        "[1, 2, 3]",
+    ),
+    ("safety.gains.fixed=[1,2]", "safety.gains.fixed", "1 numbers (c_1..c_(n-1)", "[1, 2]"),
+    ("barrier=planar3_task", "barrier", "a barrier for the robot TwoLinkArm", "'TaskSpaceBarrier'"),
+    ("+finetune.trainable=[foo]", "finetune.trainable", "a non-empty list from", "['foo']"),
+    # float32: refused for the GP bound and QP path, with the measured reason
+    (
+        "dtype=float32",
+        "dtype",
+        "float64 (float32 breaks the QP and the GP error bound",
+        "'float32'",
+    ),
+    # steps, seeds, devices, sizes
+    (
+        "sim.dt=1e-300",
+        "sim.horizon / sim.dt",
+        "at most 1e+08 integration steps",
+        "3 / 1e-300 = 3e+300 steps",
+    ),
+    ("sim.horizon=1e6", "sim.horizon / sim.dt", "at most 1e+08", "1e+06 / 0.001 = 1e+09 steps"),
+    ("sim.horizon=3.0005", "sim.horizon", "a whole number of steps of sim.dt = 0.001", "3.0005"),
+    ("seed=9223372036854775808", "seed", "|seed| <= 2^63 - 1", "9223372036854775808"),
+    ("device=tpu", "device", "a torch device such as 'cpu'", "'tpu'"),
+    ("device=meta", "device", "(one that holds data)", "'meta'"),
+    ("runs=10000000", "runs (or sim.batch_size) x sim.horizon / sim.dt", "fits in memory", "runs="),
+    ("bound.test_points=100000000", "runs x bound.test_points", "fits in memory", "runs=100"),
+    (
+        ["data.num_points=40000", "data.sampling=uniform"],
+        "runs x data.num_points^2 (data.sampling=uniform)",
+        "fits in memory",
+        "runs=100, batch=100",
+    ),
+    ("health.on_failure=maybe", "health.on_failure", "one of ['raise', 'warn']", "'maybe'"),
+    # bench and fine-tuning keys name themselves (used to say sim.horizon / runs)
+    ("+bench.latency_steps=-5", "bench.latency_steps", "an integer >= 1", "-5"),
+    ("+bench.batch_sizes=[0]", "bench.batch_sizes", "an integer >= 1", "[0]"),
 ]
 
 
@@ -189,7 +252,7 @@ def test_bad_config_fails_before_any_work(compose_cfg, tmp_path, no_training, ca
     msg = str(info.value)
     assert msg.startswith(f"{key}: expected "), msg
     assert form in msg, msg
-    assert f"(got {given})" in msg, msg
+    assert f"(got {given}" in msg or f"(got '{given}" in msg, msg
     assert not (out / "gp.pt").exists() and not (out / "metrics.json").exists()
 
 
@@ -217,3 +280,33 @@ def test_feasible_gain_policy_needs_order_two(compose_cfg, tmp_path, no_training
     assert str(info.value).startswith(
         "safety.gains.kind: expected theorem1 for a system of order n = 3"
     )
+
+
+def test_seeds_up_to_2_63_minus_1_are_accepted_and_small_seeds_keep_their_streams():
+    """Before: seed=9223372036854775807 -> 'Overflow when unpacking long long'."""
+    from ptsf_torch.experiment import seeded
+
+    assert seeded(5, 2).initial_seed() == 5 * 1_000_003 + 2  # earlier results unchanged
+    assert seeded(-7, 1).initial_seed() == (-7 * 1_000_003 + 1) % 2**64
+    big = [seeded(2**63 - k, 3).initial_seed() for k in (1, 2)]
+    assert big[0] != big[1] and all(0 <= v < 2**64 for v in big)
+    assert seeded(2**63 - 1, 3).initial_seed() == ((2**63 - 1) * 1_000_003 + 3) % 2**64
+
+
+def test_qp_and_error_bound_refuse_float32():
+    """Before: dtype=float32 gave 23-24k infeasible steps of 30k for every filtered controller."""
+    import torch
+
+    from ptsf_torch.learning.bound import build_bound
+    from ptsf_torch.learning.data import InputMap, make_dataset, paper_box
+    from ptsf_torch.safety.filter import SafetyQP
+    from ptsf_torch.uncertainty import SinusoidalUncertainty
+
+    with pytest.raises(ConfigError, match=r"^dtype: expected torch.float64 \(float32 breaks"):
+        SafetyQP(2, 4, dtype=torch.float32)
+    d = SinusoidalUncertainty([[5.0, 0.0], [0.0, 5.0]], [[0.0, 3.0], [3.0, 0.0]], [0.0, 30.0])
+    d = d.with_offset(torch.zeros(1, 2, dtype=torch.float32))
+    data = make_dataset(d, 1, InputMap("x1", 2, 4), paper_box(), 16, dtype=torch.float32)
+    gp = MultiOutputGP(data)
+    with pytest.raises(ConfigError, match=r"^gp dtype: expected torch.float64"):
+        build_bound("lederer", gp, delta=0.01)

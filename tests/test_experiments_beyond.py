@@ -109,7 +109,10 @@ def test_online_controller_through_the_config(compose_cfg, tmp_path):
     # identical until the first online point arrives, then the online model's eta differs
     np.testing.assert_allclose(eta_on[:, :5], eta_off[:, :5], rtol=0, atol=1e-9)
     assert (eta_on[:, -1] < 0.9 * eta_off[:, -1]).all()  # measured points shrink the bound
-    assert off["qp_infeasible_steps"] >= 0
+    # 50 steps, 2 runs: no infeasible step for either model (the counts are those of the flags)
+    for name, c in (("ptsgpc", off), ("ptsgpc_online", on)):
+        assert c["qp_infeasible_steps"] == int(arrays[f"{name}/infeasible"].sum()) == 0, name
+        assert c["qp_infeasible_runs"] == 0 and c["qp_failed_steps"] == 0, name
 
 
 @pytest.mark.slow

@@ -78,7 +78,11 @@ def test_maps_shapes_tightening_and_independent_check(compose_cfg):
     assert not (ptsc & ~ptsgpc).any() and ptsgpc.any()
     for name, stats in result["stats"].items():
         assert stats[0]["spot_check"]["agreement"] == 1.0, name
-        assert 0 <= stats[0]["safe_points"] <= r * r
+        # the safe points of the slice (zero velocity): every barrier >= 0 at q = (a0_i, a1_j)
+        a0, a1 = (torch.as_tensor(a) for a in result["axes"])
+        q = torch.stack(torch.meshgrid(a0, a1, indexing="ij"), -1).reshape(-1, 2)
+        n_safe = int((setup.barrier(q) >= 0).all(-1).sum())
+        assert 0 < n_safe < r * r and stats[0]["safe_points"] == n_safe, name
     a0, a1 = (torch.as_tensor(a) for a in result["axes"])
     specs = {"ptsc": "none", "ptsgpc": "gp", "oracle": "oracle"}
     for c, name in enumerate(names):
@@ -126,10 +130,11 @@ def test_entry_point_end_to_end(tmp_path):
     assert arrays["infeasible"].shape == (3, 2, 11, 11)
     assert list(arrays["controllers"]) == ["ptsc", "ptsgpc", "oracle"]
     saved = json.loads((out / "feasibility.json").read_text())
-    for name in ("ptsc", "ptsgpc", "oracle"):
+    for c, name in enumerate(("ptsc", "ptsgpc", "oracle")):
         assert [s["time"] for s in saved["controllers"][name]] == [0.0, 1.0]
-        for s in saved["controllers"][name]:
-            assert 0.0 <= s["infeasible_fraction"] <= 1.0 and s["points"] == 121
+        for k, s in enumerate(saved["controllers"][name]):
+            assert s["points"] == 121
+            assert s["infeasible_fraction"] == float(arrays["infeasible"][c, k].mean())
     assert "infeasible fraction" in proc.stdout and "ptsgpc" in proc.stdout
 
 

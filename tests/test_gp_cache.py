@@ -4,6 +4,7 @@ data / hyperparameter key misses, a bad cache file is ignored with a warning and
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 import shutil
 
@@ -165,3 +166,120 @@ def test_cache_off_by_default_and_metrics_have_no_cache_entry(tmp_path, compose_
     assert "cache" not in metrics["gp"]
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert "cache" not in saved["gp"]
+
+
+# ------------------------------------------------------------------- integrity (issue 18)
+RAW_LS = "covar_module.base_kernel.raw_lengthscale"
+
+
+def _rewrite_member(path: pathlib.Path, needle: bytes, bit: int) -> None:
+    """Flip ``bit`` of the zip member holding ``needle``, keeping every CRC correct (only the
+    integrity hash can tell)."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as archive:
+        members = [(i.filename, archive.read(i.filename)) for i in archive.infolist()]
+    assert sum(data == needle for _, data in members) == 1
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as archive:
+        for name, data in members:
+            if data == needle:
+                data = bytearray(data)
+                data[bit // 8] ^= 1 << (bit % 8)
+            archive.writestr(name, bytes(data))
+
+
+def _same_gp(a: MultiOutputGP, b: MultiOutputGP) -> None:
+    for name in ("lengthscale", "outputscale", "noise"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    xq = a.data.inputs[:, :7]
+    with torch.no_grad():
+        assert all(torch.equal(x, y) for x, y in zip(a.posterior(xq), b.posterior(xq)))
+
+
+@pytest.mark.parametrize("bit", [42, 62])  # a low mantissa bit (silently other value); exponent
+@pytest.mark.parametrize("how", ["in_file", "crc_rewritten"])
+def test_cache_entry_with_a_flipped_bit_is_retrained(tmp_path, count_fits, how, bit):
+    cache = tmp_path / "cache"
+    gp0, losses0 = _train(cache)
+    path = _entry(cache)
+    needle = gp0.model.covar_module.base_kernel.raw_lengthscale.detach().numpy().tobytes()
+    if how == "in_file":  # the bit as a disk would flip it: the member's CRC is now wrong
+        raw = bytearray(path.read_bytes())
+        at = raw.find(needle)
+        raw[at + bit // 8] ^= 1 << (bit % 8)
+        path.write_bytes(bytes(raw))
+    else:
+        _rewrite_member(path, needle, bit)
+    assert torch.load(path, weights_only=True)["model"][RAW_LS].numpy().tobytes() != needle
+    fits = count_fits["n"]
+    with pytest.warns(RuntimeWarning, match=r"GP cache: ignoring .*integrity check failed"):
+        gp, losses = _train(cache)
+    assert count_fits["n"] == fits + 1 and gp.cache_info["hit"] is False  # retrained
+    assert losses == losses0
+    _same_gp(gp, gp0)  # the run's GP is a fresh fit, not the damaged entry
+    again, _ = _train(cache)  # the entry was rewritten and is usable again
+    assert again.cache_info["hit"] is True
+    _same_gp(again, gp0)
+
+
+@pytest.mark.parametrize(
+    ("sampling", "value", "reason"),
+    [
+        # huge outputscale and lengthscale: K = s^2 11^T + tiny I is not positive definite
+        ("uniform", 1e30, "not positive-definite"),
+        ("grid", math.nan, "NonFiniteError|LinAlgError"),  # Kronecker path: non-finite posterior
+    ],
+)
+def test_cache_entry_that_loads_but_cannot_be_used_is_retrained(
+    tmp_path, count_fits, sampling, value, reason
+):
+    """An intact, correctly sealed entry whose model fails (Cholesky / non-finite posterior) is a
+    miss too: the cache never fails a run."""
+    from ptsf_torch.integrity import load_state, seal
+
+    over = f"data.sampling={sampling}"
+    cache = tmp_path / "cache"
+    gp0, losses0 = _train(cache, over)
+    path = _entry(cache)
+    state = load_state(path, what="GP cache entry")
+    for key in (RAW_LS, "covar_module.raw_outputscale"):
+        state["model"][key] = torch.full_like(state["model"][key], value)
+    torch.save(seal(state), path)
+    fits = count_fits["n"]
+    with pytest.warns(RuntimeWarning, match=rf"GP cache: ignoring .*({reason})"):
+        gp, losses = _train(cache, over)
+    assert count_fits["n"] == fits + 1 and gp.cache_info["hit"] is False
+    assert losses == losses0
+    _same_gp(gp, gp0)
+    again, _ = _train(cache, over)
+    assert again.cache_info["hit"] is True
+
+
+def test_cache_entry_without_hash_is_retrained(tmp_path, count_fits):
+    """An entry written before entries were sealed cannot be checked: retrained and rewritten."""
+    cache = tmp_path / "cache"
+    gp0, _ = _train(cache)
+    path = _entry(cache)
+    state = torch.load(path, weights_only=True)
+    del state["sha256"]
+    torch.save(state, path)
+    fits = count_fits["n"]
+    with pytest.warns(RuntimeWarning, match="GP cache: ignoring .*no integrity hash"):
+        gp, _ = _train(cache)
+    assert count_fits["n"] == fits + 1 and gp.cache_info["hit"] is False
+    _same_gp(gp, gp0)
+    assert "sha256" in torch.load(path, weights_only=True)  # rewritten sealed
+    assert _train(cache)[0].cache_info["hit"] is True
+
+
+def test_unwritable_entry_state_only_warns(tmp_path, monkeypatch):
+    """Whatever goes wrong while writing an entry (here: sealing) only warns."""
+    import ptsf_torch.learning.cache as cache_module
+
+    def broken(state):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(cache_module, "seal", broken)
+    with pytest.warns(RuntimeWarning, match="GP cache: could not write .*boom"):
+        gp, _ = _train(tmp_path / "cache")
+    assert gp.cache_info["hit"] is False and not list((tmp_path / "cache").glob("*.pt"))

@@ -369,3 +369,134 @@ def test_rollout_summary_with_bound_ok_and_fault():
     ]
     assert s["tracking_rmse"] == pytest.approx(0.5, abs=1e-15)
     assert s["faulted_runs"] == [{"run": 2, "time": 0.3, "what": "non-finite state 'x'"}]
+
+
+# ----------------------------------------------------------------------------- hand-made PTSf
+# Window [0.5, 1.5): start sample 5, end sample 15 (t0 + T), half-open samples 5..14, steps 5..14.
+# Barrier histories that are not constant; each run is described by the case it exercises.
+def _k():
+    return torch.arange(N, dtype=D)
+
+
+def _ptsf_histories():
+    k = _k()
+    h = torch.empty(8, N, dtype=D)
+    h[0] = (k - 15) / 10  # unsafe at t0 (-1), reaches h = 0 exactly at t0 + T: Def 2 holds
+    h[1] = (k - 16) / 10  # unsafe at t0, safe one step too late (h(t0 + T) = -0.1): fails
+    h[2] = torch.where(k <= 14, (k - 14) / 10, 0.5)  # unsafe, safe at t = 1.4 (one step early),
+    h[2, 15] = -0.25  # ... unsafe again at t0 + T: fails Def 2
+    h[3] = (14.5 - k) / 10  # safe, h(1.4) = 0.05, h(t0 + T) = -0.05: strict ok (half-open),
+    #                         tolerant fails (closed window)
+    h[4] = (15 - k) / 20  # safe, h = 0 exactly at t0 + T (and < 0 only after the window)
+    h[5] = 0.3  # h(t0) = -5e-4: tolerant initially safe; strict initially unsafe, Def 2 holds
+    h[5, 5] = -5e-4
+    h[6] = 0.3  # safe, interior dip -5e-4 at t = 0.9: tolerant ok, strict fails (Def 1)
+    h[6, 9] = -5e-4
+    h[7] = 0.5  # unsafe at t0, far deeper inside, safe at t0 + T: Def 2 looks at t0 + T only
+    h[7, 5], h[7, 10], h[7, 15] = -0.2, -2.0, 0.1
+    return h.unsqueeze(-1)
+
+
+def _one_window(t0=0.5, T=1.0):
+    return WindowSchedule([(t0, T)], 1.0)
+
+
+def test_hand_computed_definitions_1_and_2_tolerant_and_strict():
+    m = ptsf_metrics(_ptsf_histories(), _t(), _one_window(), TOL)
+    # tolerant: runs 0, 4, 5, 6, 7 satisfied; 1, 2 fail Def 2, 3 fails Def 1 at t = 1.5
+    assert m["ptsf_rate"] == [5 / 8]
+    assert m["violation_rate_per_barrier"] == [[3 / 8]]
+    # strict: runs 0, 3, 4, 5, 7 satisfied; 1, 2 fail Def 2, 6 fails Def 1 at t = 0.9
+    assert m["ptsf_rate_strict"] == [5 / 8]
+    assert m["strict_failed_runs"] == [[1, 2, 6]]
+    assert m["ptsf_rate_certified"] == [5 / 8]  # no checks: certified = strict
+    assert m["initially_safe_fraction"] == [4 / 8]  # runs 3, 4, 5, 6
+    assert m["initially_safe_fraction_strict"] == [3 / 8]  # runs 3, 4, 6
+    assert m["min_h_per_window"] == [[-2.0]]  # run 7 at t = 1.0
+    assert m["min_h"] == [pytest.approx(-0.55, abs=1e-15)]  # run 3 at t = 2, after the window
+    assert m["notes"] == [] and m["windows_described"] == ["[0.5, 1.5)"]
+
+
+def test_hand_computed_certified_rate():
+    """Strictly satisfied: runs 0, 3, 4, 5, 7. Checks (steps 5..14 belong to the window):"""
+    R = 8
+    inf, gv = _flags(R), _flags(R, 1)
+    bound_ok = torch.ones(R, STEPS, dtype=torch.bool)
+    inf[0, 5] = True  # first step of the window: removed
+    inf[4, 14] = True  # last step of the window: removed
+    inf[5, 15] = True  # step at t0 + T, after the window: kept
+    inf[1, 7] = True  # run 1 already fails strict: not counted as removed
+    gv[7, 5, 0] = True  # gain condition at the window start: removed
+    gv[3, 6, 0] = True  # not the window's first step: kept
+    bound_ok[4, 10] = False  # run 4 fails a second condition: removed once
+    bound_ok[5, 4] = False  # before the window: kept
+    checks = {"infeasible": inf, "gain_violated": gv, "bound_ok": bound_ok}
+    m = ptsf_metrics(_ptsf_histories(), _t(), _one_window(), TOL, checks=checks)
+    assert m["ptsf_rate_strict"] == [5 / 8]
+    assert m["ptsf_rate_certified"] == [2 / 8]  # runs 3 and 5
+    assert m["uncertified_runs"] == [[0, 4, 7]]
+    assert m["certified_removed"] == [
+        {"qp_infeasible": 2, "gain_condition": 1, "bound_violated": 1}
+    ]
+    assert m["ptsf_rate"] == [5 / 8]  # the tolerant rate ignores the checks
+
+
+def test_definition_2_is_checked_exactly_at_t0_plus_T():
+    """Moving the window by one step moves the Def 2 sample: window [0.4, 1.4) checks t = 1.4
+    (run 0: -0.1 fails, run 2: 0 holds), window [0.6, 1.6) checks t = 1.6 (both hold, run 1 too)."""
+    h = _ptsf_histories()[:3]
+    assert ptsf_metrics(h, _t(), _one_window(0.5), TOL)["ptsf_rate_strict"] == [1 / 3]
+    early = ptsf_metrics(h, _t(), _one_window(0.4), TOL)
+    assert early["ptsf_rate_strict"] == [1 / 3] and early["strict_failed_runs"] == [[0, 1]]
+    late = ptsf_metrics(h, _t(), _one_window(0.6), TOL)
+    assert late["ptsf_rate_strict"] == [1.0] and late["ptsf_rate"] == [1.0]
+
+
+def test_def2_worst_h_at_end_is_read_at_t0_plus_T():
+    """rollout_summary's Definition 2 diagnostic: the strictly initially unsafe runs 0, 1, 2, 5, 7
+    have h(t0 + T) = 0, -0.1, -0.25, 0.3, 0.1 -> worst -0.25; a cut window gives None."""
+    h = _ptsf_histories()
+    ro = Rollout(_t(), torch.zeros(8, N, 4, dtype=D), torch.zeros(8, STEPS, 2, dtype=D), {})
+    sched = WindowSchedule([(0.5, 1.0), (1.5, 1.0)], 1.0)
+    s = rollout_summary(ro, h, torch.zeros(N, 2, dtype=D), 2, sched, TOL)
+    assert s["def2_worst_h_at_end"] == [-0.25, None]
+    assert s["ptsf_rate_strict"][0] == 5 / 8
+
+
+# ----------------------------------------------------------------------------- horizon (hand)
+def _horizon_histories():
+    k = _k()
+    h = torch.empty(3, N, 1, dtype=D)
+    h[0, :, 0] = (k - 17) / 10  # unsafe until t = 1.7, safe at the horizon t = 2 (h = 0.3)
+    h[1] = 0.5  # always safe
+    h[2] = 0.5  # safe, dips at the last simulated sample t = 2
+    h[2, 20] = -0.5
+    return h
+
+
+@pytest.mark.parametrize(
+    "t0, described, tolerant, strict, cut",
+    [
+        # [1.5, 2.5): run 0 unsafe at t0 with t0 + T beyond the horizon: not satisfied even though
+        # h(2) >= 0; run 2 is initially safe and fails at t = 2 (closed and half-open)
+        (1.5, "[1.5, 2.5) (cut by the horizon at t = 2)", 1 / 3, 1 / 3, True),
+        # [1.1, 2.1): the end is one step past the horizon: the same
+        (1.1, "[1.1, 2.1) (cut by the horizon at t = 2)", 1 / 3, 1 / 3, True),
+        # [1, 2): the end is the horizon: run 0 satisfies Def 2 at t = 2; run 2 fails the closed
+        # window, not the half-open one
+        (1.0, "[1, 2)", 2 / 3, 1.0, False),
+    ],
+)
+def test_window_end_beyond_the_horizon_is_not_checked_at_the_horizon(
+    t0, described, tolerant, strict, cut
+):
+    m = ptsf_metrics(_horizon_histories(), _t(), _one_window(t0), TOL)
+    assert m["windows_described"] == [described]
+    assert m["ptsf_rate"] == [tolerant]
+    assert m["ptsf_rate_strict"] == [strict]
+    assert m["ptsf_rate_certified"] == [strict]
+    assert m["initially_safe_fraction"] == [2 / 3]
+    assert len(m["notes"]) == int(cut)
+    if cut:
+        assert "its 1 (tolerant) / 1 (strict) initially unsafe run(s)" in m["notes"][0]
+    assert window_indices(_t(), t0, 1.0).end_reached is not cut

@@ -110,6 +110,9 @@ def test_qp_is_the_closest_feasible_point_and_slack_only_when_infeasible(problem
         assert (res.slack == 0).all()
     else:
         assert bool(res.infeasible)
+        # the reported slack is the violation b - A u in each row's own (unnormalised) units
+        slack = np.maximum(b - A @ u, 0.0)
+        assert np.allclose(res.slack.numpy(), slack, rtol=1e-9, atol=1e-9)
         assert (res.slack > 0).any()
 
 
@@ -248,4 +251,38 @@ def test_gp_posterior_variance_between_zero_and_prior(
         mean, var = gp.posterior(x)
     prior = signal_std**2
     assert torch.isfinite(mean).all()
-    assert (var >= 0).all() and (var <= prior * (1 + 1e-9)).all()
+    # eq. (4) recomputed independently, with the variance *before* any clamp at zero
+    ref = torch.stack(
+        [
+            _closed_form_variance(kernel, inputs[r], x[r], lengthscale, prior, noise_std**2)
+            for r in range(R)
+        ]
+    )
+    assert (ref >= -1e-9 * prior).all()  # the closed form itself is non-negative up to round-off
+    torch.testing.assert_close(var, ref.unsqueeze(-1).expand_as(var), rtol=0, atol=1e-9 * prior)
+    assert (var <= prior * (1 + 1e-9)).all()
+
+
+def _closed_form_variance(name, X, xq, ls, signal_var, noise_var):
+    """sigma^2 - k*^T (K + (sigma_n^2 + jitter) I)^-1 k* for one GP, textbook kernel formulas
+    (rq with alpha = 1, the default)."""
+    from ptsf_torch.settings import GP_JITTER
+
+    def k(a, b):
+        r2 = ((a[:, None, :] - b[None, :, :]) / ls).pow(2).sum(-1)
+        r = torch.sqrt(r2 + 1e-300)
+        return (
+            signal_var
+            * {
+                "rbf": lambda: torch.exp(-0.5 * r2),
+                "rq": lambda: 1.0 / (1.0 + r2 / 2.0),
+                "matern32": lambda: (1 + math.sqrt(3) * r) * torch.exp(-math.sqrt(3) * r),
+                "matern52": lambda: (
+                    (1 + math.sqrt(5) * r + 5 * r2 / 3) * torch.exp(-math.sqrt(5) * r)
+                ),
+            }[name]()
+        )
+
+    K = k(X, X) + (noise_var + GP_JITTER) * torch.eye(X.shape[0], dtype=X.dtype)
+    ks = k(X, xq)
+    return signal_var - (ks * torch.linalg.solve(K, ks)).sum(0)

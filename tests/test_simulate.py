@@ -113,6 +113,44 @@ def test_rk4_integrator_chain_matches_closed_form():
     torch.testing.assert_close(out.u, u.expand(3, steps, 1), rtol=0, atol=0)
 
 
+def test_rk4_on_linear_system_is_the_fourth_order_taylor_polynomial_of_expm():
+    """x' = A x, A non-nilpotent (damped oscillator, eigenvalues -0.2 +- 1.99i). One RK4 step is
+    exactly P(hA) = I + hA + (hA)^2/2 + (hA)^3/6 + (hA)^4/24, so k steps give P(hA)^k x0, and
+    expm(hA) - P(hA) = sum_{j >= 5} (hA)^j / j!. Weights other than (1, 2, 2, 1)/6 or other stage
+    points change the h^2..h^4 terms (the constant-acceleration test cannot see them)."""
+    A = torch.tensor([[0.0, 1.0], [-4.0, -0.4]], dtype=F64)
+    x0 = torch.tensor([[1.0, 0.0], [-0.5, 2.0]], dtype=F64)
+
+    def linear(x, u):
+        return x @ A.T + 0 * u
+
+    zero = ConstantController(torch.zeros(1, dtype=F64))
+    final_error = []
+    for dt in (0.1, 0.05):
+        steps = int(round(3.0 / dt))
+        out = rollout(linear, zero, x0, horizon=3.0, dt=dt)
+        hA = dt * A
+        P = torch.eye(2, dtype=F64)
+        for j in range(1, 5):
+            P = P + torch.linalg.matrix_power(hA, j) / math.factorial(j)
+        x = x0.clone()
+        for k in range(steps + 1):
+            torch.testing.assert_close(out.x[:, k], x, rtol=0, atol=1e-13)
+            x = x @ P.T
+        exact = x0 @ torch.linalg.matrix_exp(3.0 * A).T
+        final_error.append(float((out.x[:, -1] - exact).abs().max()))
+    # global error O(h^4): halving dt divides it by 16 (measured 9.0e-5 -> 5.5e-6)
+    assert abs(math.log2(final_error[0] / final_error[1]) - 4) < 0.1, final_error
+    # one step: the error against expm is the tail of the exponential series from h^5 on
+    dt = 0.1
+    hA = dt * A
+    one = integrator_step(linear, x0, torch.zeros(2, 1, dtype=F64), dt)
+    tail = sum(torch.linalg.matrix_power(hA, j) / math.factorial(j) for j in range(5, 10))
+    torch.testing.assert_close(
+        x0 @ torch.linalg.matrix_exp(hA).T - one, x0 @ tail.T, rtol=0, atol=1e-12
+    )
+
+
 def test_euler_integrator_chain_matches_its_recursion():
     """Explicit Euler on x'' = u: p_k = p0 + k dt v0 + u dt^2 k (k - 1) / 2, v_k = v0 + k dt u."""
     chain = IntegratorChain(2, 1)

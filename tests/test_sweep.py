@@ -10,6 +10,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
@@ -170,4 +171,6 @@ def test_one_ci_job_of_a_sensitivity_experiment(compose_cfg, tmp_path):
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["experiment"] == "sensitivity_delta" and saved["controllers"]
     assert saved["gp"]["required_coverage"] == pytest.approx(1 - 2 * 0.1)
-    assert 0 <= metrics["gp"]["uniform_coverage"] <= 1
+    gp = metrics["gp"]
+    ratios = np.asarray(gp["uniform_ratio_per_run"])
+    assert gp["uniform_coverage"] == float(np.mean(ratios <= 1)) == 1.0  # every run covered

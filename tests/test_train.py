@@ -4,7 +4,10 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
+from ptsf_torch.metrics import ptsf_metrics
+from ptsf_torch.safety import WindowSchedule
 from ptsf_torch.train import run
 
 
@@ -34,18 +37,37 @@ def test_short_end_to_end_run(compose_cfg, tmp_path, capsys):
         assert (tmp_path / name).is_file(), name
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["runs"] == 3 and saved["seed"] == 0 and saved["tol"] == 1e-3
-    for name in ("nominal", "ptsc", "ptsgpc", "oracle"):
+    arrays = np.load(tmp_path / "rollouts.npz")
+    schedule = WindowSchedule([(0.0, 1.0), (1.0, 3.0)], 400.0)
+    # exact rates (3 runs: multiples of 1/3). The paper's x(0) is unsafe in every run, window 2
+    # [1, 4) is cut at t = 1.1: a run counts there only if safe at t = 1 and on [1, 1.1].
+    # nominal never reaches the safe set; ptsc (no model) ends window 1 within the tolerance
+    # but not strictly safe and leaves the set after t = 1; ptsgpc and oracle are safe (measured)
+    expected = {
+        "nominal": ([0.0, 0.0], [0.0, 0.0]),
+        "ptsc": ([1.0, 0.0], [0.0, 0.0]),
+        "ptsgpc": ([1.0, 1.0], [1.0, 1.0]),
+        "oracle": ([1.0, 1.0], [1.0, 1.0]),
+    }
+    for name, (tolerant, strict) in expected.items():
         c = saved["controllers"][name]
-        assert len(c["ptsf_rate"]) == 2 and all(0 <= r <= 1 for r in c["ptsf_rate"])
+        assert (c["ptsf_rate"], c["ptsf_rate_strict"]) == (tolerant, strict), name
+        assert c["initially_safe_fraction"][0] == 0.0, name
         assert len(c["violation_rate_per_barrier"][0]) == 4 and len(c["min_h"]) == 4
-        for key in ("tracking_rmse", "qp_infeasible_steps", "max_abs_u"):
+        # the saved rates are those of the saved barrier values (recomputed here)
+        h = torch.from_numpy(arrays[f"{name}/h_all"])
+        again = ptsf_metrics(h, torch.from_numpy(arrays[f"{name}/t"]), schedule, 1e-3)
+        assert again["ptsf_rate"] == c["ptsf_rate"], name
+        assert again["ptsf_rate_strict"] == c["ptsf_rate_strict"], name
+        flags = arrays[f"{name}/infeasible"] if f"{name}/infeasible" in arrays else np.zeros(1)
+        assert c["qp_infeasible_steps"] == int(flags.sum()) == 0, name
+        for key in ("tracking_rmse", "max_abs_u"):
             assert key in c
     # the paper's x(0) is unsafe; the nominal PD controller never reaches the safe set by t = 1
     assert saved["controllers"]["nominal"]["ptsf_rate"][0] == 0.0
     assert saved["controllers"]["oracle"]["ptsf_rate"][0] == 1.0
-    assert 0.0 <= saved["gp"]["uniform_coverage"] <= 1.0 and len(saved["gp"]["test_rmse"]) == 2
+    assert saved["gp"]["uniform_coverage"] == 1.0 and len(saved["gp"]["test_rmse"]) == 2
     _assert_guarantee_reports(saved, capsys.readouterr().out)
-    arrays = np.load(tmp_path / "rollouts.npz")
     assert arrays["gp/uniform_ratio_per_run"].shape == (3,)
     assert arrays["gp/uniform_map_ratio"].shape == (21 * 21,)
     assert arrays["ptsgpc/x"].shape == (3, 1101, 4) and arrays["ptsgpc/u"].shape == (3, 1100, 2)

@@ -10,3 +10,7 @@ hydra:
   sweeper:
     params:
       safety.alpha: 0,100,400,1600
+
+# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/health.py)
+health:
+  on_failure: warn

@@ -10,3 +10,7 @@ hydra:
   sweeper:
     params:
       kernel: rbf,matern32,matern52,rq
+
+# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/health.py)
+health:
+  on_failure: warn

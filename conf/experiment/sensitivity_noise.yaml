@@ -10,3 +10,7 @@ hydra:
   sweeper:
     params:
       data.noise_std: 0.001,0.01,0.1
+
+# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/health.py)
+health:
+  on_failure: warn

@@ -50,7 +50,7 @@ import torch
 
 from .._validation import as_vector
 from ..exceptions import ConfigError, ValueRangeError, expected
-from ..settings import GP_JITTER, LIPSCHITZ_SAFETY_FACTOR, LIPSCHITZ_SAMPLES
+from ..settings import FLOAT64_ONLY, GP_JITTER, LIPSCHITZ_SAFETY_FACTOR, LIPSCHITZ_SAMPLES
 from .gp import MultiOutputGP
 from .kernels import lipschitz_constant
 
@@ -253,6 +253,10 @@ def _gradient_points(gp: MultiOutputGP, samples: int, generator) -> torch.Tensor
     return torch.cat([pts, train], dim=1).detach()
 
 
+#: (run, point) pairs per chunk of the gradient-norm maximisation (memory ~ this x N x 8 bytes)
+GRADIENT_CHUNK_POINTS = 512 * 250
+
+
 def _max_gradient_norm(fn, pts: torch.Tensor, gp: MultiOutputGP, factor: float) -> torch.Tensor:
     """``factor`` times the largest gradient norm of ``fn: (R, Q, d_in) -> (R, Q, m)`` over
     ``pts (R, Q, d_in)``, per run and output ``(R, m)``, by central differences (no autograd
@@ -261,8 +265,11 @@ def _max_gradient_norm(fn, pts: torch.Tensor, gp: MultiOutputGP, factor: float) 
     step = 1e-6 * float(gp.lengthscale.detach().min())
     d = pts.shape[-1]
     norms = torch.zeros(gp.runs, gp.num_outputs, dtype=pts.dtype, device=pts.device)
+    # bounded memory: at most GRADIENT_CHUNK_POINTS (run, point) pairs of (.., N) kernel rows at
+    # once (512 points per run up to R = 250: unchanged there; 8.7 GiB at R = 10000 before)
+    size = min(512, max(1, GRADIENT_CHUNK_POINTS // gp.runs))
     with torch.no_grad():
-        for chunk in pts.split(512, dim=1):  # bounded memory: (R, 512, N) kernel rows
+        for chunk in pts.split(size, dim=1):
             sq = torch.zeros(
                 gp.runs, chunk.shape[1], gp.num_outputs, dtype=pts.dtype, device=pts.device
             )
@@ -293,4 +300,6 @@ def build_bound(kind: str, gp: MultiOutputGP, **kwargs) -> ErrorBound:
     """The error bound ``kind`` (one of ``BOUNDS``) of a trained GP."""
     if kind not in BOUNDS:
         raise ConfigError(expected("kind", f"one of {list(BOUNDS)}", kind))
+    if gp.data.targets.dtype != torch.float64:
+        raise ConfigError(expected("gp dtype", FLOAT64_ONLY, gp.data.targets.dtype))
     return BOUNDS[kind](gp, **kwargs)

@@ -33,6 +33,7 @@ from .gp import MultiOutputGP
 
 __all__ = [
     "GRID_MAX_DIM",
+    "RUN_CHUNK",
     "WorstRatio",
     "check_points",
     "bound_ratio",
@@ -42,6 +43,11 @@ __all__ = [
 
 #: a full grid is used up to this GP input dimension (301^3 = 27M points is the practical limit)
 GRID_MAX_DIM = 3
+
+#: runs per chunk of uniform_check for more runs (issue 18): the posterior on one 301-point
+#: slab of the grid and its ratios are ~10 tensors (R, 301, m), 0.5 GB for 10000 runs at once
+#: (measured), ~50 MB per chunk of 1000
+RUN_CHUNK = 1000
 
 
 def check_points(
@@ -97,11 +103,28 @@ class WorstRatio:
         self.value = torch.where(better, value, self.value)
         self.index = torch.where(better, index + offset, self.index)
 
-    def summary(self, inputs: torch.Tensor | None = None) -> dict:
+    @classmethod
+    def from_maxima(cls, value: torch.Tensor, index: torch.Tensor) -> WorstRatio:
+        """The accumulator of known maxima ``value (R, m)`` at points ``index (R, m)``, e.g. the
+        per-run maxima of consecutive run batches concatenated (exact: each run's is its own)."""
+        out = cls.__new__(cls)
+        out.value, out.index = value, index
+        return out
+
+    def inputs_at_worst(self, inputs: torch.Tensor) -> torch.Tensor:
+        """``(R, m, d)``: the input of ``inputs (R, Q, d)`` at each run's and output's worst
+        point (what :meth:`summary` needs of the inputs, to keep instead of all of them)."""
+        R, m = self.index.shape
+        index = self.index.unsqueeze(-1).expand(R, m, inputs.shape[-1])
+        return torch.gather(inputs, 1, index)
+
+    def summary(
+        self, inputs: torch.Tensor | None = None, worst_inputs: torch.Tensor | None = None
+    ) -> dict:
         """``per_run (R,)`` worst ratio, ``coverage`` (fraction of runs with ratio <= 1 at every
         point and output: the quantity of eq. 5 with the union bound), ``coverage_per_output``,
-        ``worst`` (value, run, output, point index and, with ``inputs (R or 1, Q, d)``, the
-        input)."""
+        ``worst`` (value, run, output, point index and, with ``inputs (R or 1, Q, d)`` or
+        ``worst_inputs (R, m, d)`` of :meth:`inputs_at_worst`, the input)."""
         per_run = self.value.amax(-1)
         flat = int(torch.argmax(self.value.reshape(-1)))
         run, output = divmod(flat, self.value.shape[1])
@@ -110,6 +133,8 @@ class WorstRatio:
         worst["point"] = point
         if inputs is not None:
             worst["input"] = inputs[min(run, inputs.shape[0] - 1), point].tolist()
+        elif worst_inputs is not None:
+            worst["input"] = worst_inputs[run, output].tolist()
         return {
             "per_run": per_run,
             "coverage": float((per_run <= 1).double().mean()),
@@ -161,13 +186,18 @@ def uniform_check(
     ``map`` = the worst run's ratio (max over outputs) at the check points ``ratio (Q,)`` and the
     points ``(Q, d_in)`` (the figure of 2-D inputs; recomputed for that run, or, for a d_true
     without ``subset``, kept as float32 ``(R, Q)`` during the check).
-    Evaluated in chunks of COVERAGE_CHUNK points: memory is bounded for any resolution.
+    Evaluated in chunks of COVERAGE_CHUNK points, and for more than RUN_CHUNK runs (with a
+    ``d_true.subset``) in chunks of RUN_CHUNK runs: memory is bounded for any resolution and any
+    number of runs.
     """
     x, description = check_points(gp.data.box, resolution=resolution, points=points, seed=seed)
     # the map of the worst run: recomputed for that run alone afterwards when d_true can be
     # restricted to one run; otherwise kept for all runs while the check runs
     keep_all = keep_maps and getattr(d_true, "subset", None) is None
-    acc, maps = _ratios(gp, bound, d_true, input_map, x, description, keep_all)
+    if keep_all or gp.runs <= RUN_CHUNK:
+        acc, maps = _ratios(gp, bound, d_true, input_map, x, description, keep_all)
+    else:
+        acc, maps = _ratios_in_run_chunks(gp, bound, d_true, input_map, x, description), None
     out = acc.summary(x.unsqueeze(0))
     out["check"] = description
     if keep_maps:
@@ -188,6 +218,20 @@ def uniform_check(
             maps = maps[run : run + 1]
         out["map"] = {"run": run, "ratio": maps[0], "points": x}
     return out
+
+
+def _ratios_in_run_chunks(gp, bound, d_true, input_map, x, description) -> WorstRatio:
+    """:func:`_ratios` (no maps) of consecutive chunks of RUN_CHUNK runs (the GP, bound and d
+    restricted to the chunk: bit-identical per run), joined: the posterior's intermediates per
+    check-point chunk are the run chunk's, not ``(R, chunk, m)`` of all R runs."""
+    values, indices = [], []
+    for i in range(0, gp.runs, RUN_CHUNK):
+        idx = torch.arange(i, min(i + RUN_CHUNK, gp.runs))
+        sub = (gp.subset(idx), bound.subset(idx), d_true.subset(idx))
+        acc, _ = _ratios(*sub, input_map, x, description, False)
+        values.append(acc.value)
+        indices.append(acc.index)
+    return WorstRatio.from_maxima(torch.cat(values), torch.cat(indices))
 
 
 def _ratios(gp, bound, d_true, input_map, x, description, keep_maps):

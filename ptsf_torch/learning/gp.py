@@ -715,12 +715,30 @@ class MultiOutputGP(torch.nn.Module):
         return mean.transpose(1, 2), var.transpose(1, 2)
 
     # ---------------------------------------------------------------------------- persistence
+    #: the constructor arguments that files written before ``constructor_args`` was saved hold
+    #: at the top level (format /1 lacks the prior-mean ones: their defaults apply)
+    _LEGACY_CONSTRUCTOR_ARGS = (
+        "kernel",
+        "ard",
+        "learn_noise",
+        "variance_mode",
+        "structure",
+        "prior_mean",
+        "mean_estimate",
+        "mean_value",
+    )
+
     def state(self) -> dict:
+        """Everything :meth:`load` needs: every constructor argument (:meth:`_constructor_kwargs`,
+        at the top level as in format /2, their names in ``constructor_args``) except the
+        mean function's code, the training data and the GPyTorch state dict (the hyperparameter
+        values). Plain tensors and builtins; :meth:`save` seals it (ptsf_torch.integrity)."""
         kwargs = self._constructor_kwargs()
         kwargs.pop("mean_function")  # code is never saved: load() takes it again
         return {
             "format": _FORMAT,
             **kwargs,
+            "constructor_args": list(kwargs),
             "has_mean_function": self.prior_mean.function is not None,
             "prior_mean_std": None
             if self.prior_mean_std is None
@@ -733,24 +751,50 @@ class MultiOutputGP(torch.nn.Module):
         }
 
     def save(self, path: str | Path) -> None:
+        """Write :meth:`state` with its integrity hash, atomically."""
+        from ..integrity import seal
         from ..io import atomic_torch_save
 
-        atomic_torch_save(self.state(), path)
+        atomic_torch_save(seal(self.state()), path)
 
     @classmethod
     def load(
         cls, path: str | Path, device: str | torch.device = "cpu", *, mean_function=None
     ) -> MultiOutputGP:
-        """Load a saved model; never executes code (``weights_only=True``). A model saved with
-        ``prior_mean="function"`` needs its ``mean_function`` again (code is not saved)."""
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        if not isinstance(state, dict) or state.get("format") not in (_FORMAT, _FORMAT_V1):
-            raise ConfigError(expected("path", f"a {_FORMAT} checkpoint", str(path)))
-        model_state = {k: v.to(device) for k, v in state["model"].items()}
-        if state["format"] == _FORMAT_V1:  # 0.1: zero prior mean, no mean parameter
-            R, m = state["targets"].shape[0], state["targets"].shape[-1]
-            model_state["mean_module.constant"] = torch.zeros(
-                R, m, dtype=state["targets"].dtype, device=device
+        """Load a saved model; never executes code (``weights_only=True``) and checks the file's
+        CRCs and integrity hash first (ptsf_torch.integrity). A model saved with
+        ``prior_mean="function"`` needs its ``mean_function`` again (code is not saved).
+
+        Raises:
+            ArtifactError: the file is missing, damaged, corrupted, unsafe or not a GP
+                checkpoint (one line naming the file and the reason).
+            ConfigError: ``mean_function`` does not match the saved model.
+        """
+        from ..integrity import load_state
+
+        state = load_state(path, what="GP checkpoint", formats=(_FORMAT, _FORMAT_V1))
+        return cls._from_state(state, path=path, device=device, mean_function=mean_function)
+
+    @classmethod
+    def _from_state(
+        cls,
+        state: dict,
+        *,
+        path: str | Path,
+        device: str | torch.device = "cpu",
+        mean_function=None,
+        what: str = "GP checkpoint",
+    ) -> MultiOutputGP:
+        """The model of a verified :meth:`state` read from ``path`` (named in errors); the one
+        place that rebuilds a model from its saved constructor arguments."""
+        from ..exceptions import ArtifactError, PTSFError
+        from ..integrity import artifact_error
+
+        if state.get("format") not in (_FORMAT, _FORMAT_V1):
+            raise artifact_error(
+                path,
+                expected("format", f"{_FORMAT} or {_FORMAT_V1}", state.get("format")),
+                what=what,
             )
         if state.get("has_mean_function", False) != (mean_function is not None):
             raise ConfigError(
@@ -762,29 +806,62 @@ class MultiOutputGP(torch.nn.Module):
                     mean_function,
                 )
             )
-        data = TrainingData(
-            state["inputs"].to(device),
-            state["targets"].to(device),
-            state["noise_std"].to(device),
-            state["box"].to(device),
-        )
-        gp = cls(
-            data,
-            kernel=state["kernel"],
-            ard=state["ard"],
-            learn_noise=state["learn_noise"],
-            variance_mode=state["variance_mode"],
-            structure=state.get("structure", "auto"),
-            prior_mean=state.get("prior_mean", "zero"),
-            mean_estimate=state.get("mean_estimate", "ml"),
-            mean_value=state.get("mean_value"),
-            mean_function=mean_function,
-            _estimate_mean=False,
-        )
-        gp.model.load_state_dict(model_state)
-        gp.model.eval()
-        if state.get("prior_mean_std") is not None:
-            gp.prior_mean_std = state["prior_mean_std"].to(device)
+        if "constructor_args" in state:
+            names = state["constructor_args"]
+            needed = names
+        else:  # written before: the keys it has (/1 has the first four)
+            names = [n for n in cls._LEGACY_CONSTRUCTOR_ARGS if n in state]
+            needed = cls._LEGACY_CONSTRUCTOR_ARGS[:4]
+        if not (
+            isinstance(names, (list, tuple))
+            and all(isinstance(n, str) for n in names)
+            and not {"mean_function", "_estimate_mean"} & set(names)
+        ):
+            raise artifact_error(
+                path, expected("constructor_args", "a list of argument names", names), what=what
+            )
+        fields = ("inputs", "targets", "noise_std", "box")
+        missing = [k for k in (*needed, *fields, "model") if k not in state]
+        if missing:
+            raise artifact_error(
+                path, expected("keys", "a GP state", f"missing {missing}"), what=what
+            )
+        wrong = [k for k in fields if not isinstance(state[k], torch.Tensor)]
+        if not isinstance(state["model"], dict):
+            wrong.append("model")
+        else:
+            wrong += [
+                f"model[{k!r}]"
+                for k, v in state["model"].items()
+                if not isinstance(v, torch.Tensor)
+            ]
+        if wrong:
+            raise artifact_error(
+                path, expected(", ".join(wrong), "tensors", "other values"), what=what
+            )
+        kwargs = {name: state[name] for name in names}
+        model_state = {k: v.to(device) for k, v in state["model"].items()}
+        tensors = {k: state[k].to(device) for k in fields}
+        try:
+            if state["format"] == _FORMAT_V1:  # 0.1: zero prior mean, no mean parameter
+                R, m = tensors["targets"].shape[0], tensors["targets"].shape[-1]
+                model_state["mean_module.constant"] = torch.zeros(
+                    R, m, dtype=tensors["targets"].dtype, device=device
+                )
+            data = TrainingData(**tensors)
+            gp = cls(data, **kwargs, mean_function=mean_function, _estimate_mean=False)
+            gp.model.load_state_dict(model_state)
+            gp.model.eval()
+            if state.get("prior_mean_std") is not None:
+                gp.prior_mean_std = state["prior_mean_std"].to(device)
+        except (PTSFError, TypeError, ValueError, RuntimeError, LookupError, AttributeError) as err:
+            if isinstance(err, ArtifactError):
+                raise
+            raise artifact_error(
+                path,
+                f"its content does not rebuild a GP ({type(err).__name__}: {err})",
+                what=what,
+            ) from None
         return gp
 
     def check_inputs(self, x: torch.Tensor) -> None:

@@ -53,11 +53,9 @@ def pybullet_data_path(relative: str) -> Path:
         import pybullet_data
     except ImportError as err:
         raise ConfigError(
-            expected(
-                "robot.urdf",
-                "pybullet installed for a 'pybullet_data:' path (pip install pybullet)",
-                PYBULLET_DATA_PREFIX + relative,
-            )
+            f"pybullet is needed for robot.urdf {PYBULLET_DATA_PREFIX + relative!r} (a URDF from "
+            "pybullet's data package, e.g. +experiment=iiwa7); install it with "
+            'pip install -e ".[robots]" (or pip install "ptsf_torch[robots]")'
         ) from err
     path = Path(pybullet_data.getDataPath()) / relative
     if not path.is_file():

@@ -89,6 +89,7 @@ class BarrierChain:
             )
         if not kappa > 0:
             raise ConfigError(expected("safety.kappa", "a number > 0", kappa))
+        _check_gain_lengths(gains, order, barrier.dim)
         self.barrier = barrier
         self.n, self.m = order, block_dim
         self.schedule = schedule
@@ -289,3 +290,27 @@ class BarrierChain:
         R = x.shape[0]
         tt = torch.full((R, 1), float(t), dtype=x.dtype, device=x.device)
         return [fn(tt, x) for fn in self.links(self.n)]
+
+
+def _check_gain_lengths(gains: GainPolicy, order: int, rows: int) -> None:
+    """c_n: one number or one per barrier row; fixed c_1..c_{n-1}: one number or n - 1 of them
+    (a wrong length used to fail as a raw broadcast error at the first window start)."""
+    c_last = torch.as_tensor(gains.c_last, dtype=torch.float64)
+    if c_last.ndim > 1 or (c_last.ndim == 1 and c_last.numel() not in (1, rows)):
+        raise ConfigError(
+            expected(
+                "safety.gains.c_last",
+                f"a number or {rows} numbers (one per barrier row)",
+                gains.c_last,
+            )
+        )
+    if gains.fixed is not None:
+        fixed = torch.as_tensor(gains.fixed, dtype=torch.float64)
+        if fixed.ndim > 1 or (fixed.ndim == 1 and fixed.numel() != order - 1):
+            raise ConfigError(
+                expected(
+                    "safety.gains.fixed",
+                    f"null, a number or {order - 1} numbers (c_1..c_(n-1), order n = {order})",
+                    gains.fixed,
+                )
+            )

@@ -51,7 +51,13 @@ import torch
 from cvxpylayers.torch import CvxpyLayer
 
 from ..exceptions import ConfigError, ShapeError, expected
-from ..settings import QP_ACTIVE_TOL, QP_FEASIBILITY_TOL, QP_MULTIPLIER_TOL, QP_SLACK_WEIGHT
+from ..settings import (
+    FLOAT64_ONLY,
+    QP_ACTIVE_TOL,
+    QP_FEASIBILITY_TOL,
+    QP_MULTIPLIER_TOL,
+    QP_SLACK_WEIGHT,
+)
 
 __all__ = ["SafetyQP", "QPResult"]
 
@@ -102,6 +108,8 @@ class SafetyQP:
             raise ConfigError(expected("qp.gradient", "'layer' when qp.polish is false", gradient))
         if not slack_weight > 0:
             raise ConfigError(expected("qp.slack_weight", "a number > 0", slack_weight))
+        if dtype != torch.float64:
+            raise ConfigError(expected("dtype", FLOAT64_ONLY, dtype))
         m, k = int(num_inputs), int(num_constraints)
         self.m, self.k = m, k
         self.solver, self.polish, self.gradient = solver, polish, gradient

@@ -5,12 +5,22 @@ from __future__ import annotations
 import math
 import os
 import pickle
+import random
+import re
+import warnings
+import zipfile
 
 import pytest
 import torch
 from learning_helpers import F64, dataset, make_data
 
-from ptsf_torch.exceptions import ConfigError, NonFiniteError, ShapeError, ValueRangeError
+from ptsf_torch.exceptions import (
+    ArtifactError,
+    ConfigError,
+    NonFiniteError,
+    ShapeError,
+    ValueRangeError,
+)
 from ptsf_torch.learning import InputMap, MultiOutputGP, TrainingData, make_dataset, paper_box
 from ptsf_torch.uncertainty import SinusoidalUncertainty, sample_offsets
 
@@ -220,10 +230,10 @@ def test_save_load_round_trip(tmp_path):
 def test_load_rejects_foreign_checkpoint(tmp_path):
     path = tmp_path / "other.pt"
     torch.save({"format": "something/else", "model": {}}, path)
-    with pytest.raises(ConfigError, match=r"^path:"):
+    with pytest.raises(ArtifactError, match=rf"^GP checkpoint {re.escape(str(path))}: format"):
         MultiOutputGP.load(path)
     torch.save([1, 2, 3], path)
-    with pytest.raises(ConfigError, match=r"^path:"):
+    with pytest.raises(ArtifactError, match=r"expected a dict \(got 'list'\)"):
         MultiOutputGP.load(path)
 
 
@@ -246,9 +256,10 @@ def test_load_refuses_malicious_pickle(tmp_path, writer):
     else:
         with open(path, "wb") as fh:
             pickle.dump(payload, fh)
-    with pytest.raises(pickle.UnpicklingError, match="weights_only"):
+    with pytest.raises(ArtifactError, match=re.escape(str(path))) as info:
         MultiOutputGP.load(path)
     assert not marker.exists()
+    assert "weights_only" not in str(info.value) and "\n" not in str(info.value)
     # the payload is live: an unsafe load would have run it (proves the check above can fail)
     if writer == "torch.save":
         torch.load(path, weights_only=False)
@@ -262,3 +273,200 @@ def test_training_data_dataclass_properties():
     data = make_data(x, y, s, box)
     assert isinstance(data, TrainingData)
     assert (data.runs, data.num_points, data.shared_inputs) == (3, 10, True)
+
+
+# ------------------------------------------------------------- integrity of saved GPs (issue 18)
+RAW_LS = "covar_module.base_kernel.raw_lengthscale"
+
+
+def _ls_bytes(gp) -> bytes:
+    return gp.model.covar_module.base_kernel.raw_lengthscale.detach().contiguous().numpy().tobytes()
+
+
+def _flip_in_file(path, needle: bytes, bit: int) -> None:
+    """Flip ``bit`` of ``needle`` where it lies in the file (the zip member's CRC is now wrong)."""
+    raw = bytearray(path.read_bytes())
+    at = raw.find(needle)
+    assert at >= 0 and raw.find(needle, at + 1) < 0
+    raw[at + bit // 8] ^= 1 << (bit % 8)
+    path.write_bytes(bytes(raw))
+
+
+def _flip_in_member(path, needle: bytes, bit: int) -> None:
+    """Rewrite the zip with ``bit`` of the member holding ``needle`` flipped and every CRC
+    correct: only the integrity hash can tell."""
+    with zipfile.ZipFile(path) as archive:
+        members = [(i.filename, archive.read(i.filename)) for i in archive.infolist()]
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as archive:
+        for name, data in members:
+            if data == needle:
+                data = bytearray(data)
+                data[bit // 8] ^= 1 << (bit % 8)
+            archive.writestr(name, bytes(data))
+
+
+def _one_line_naming(err: pytest.ExceptionInfo, path) -> str:
+    text = str(err.value)
+    assert str(path) in text and "\n" not in text and "weights_only" not in text, text
+    return text
+
+
+@pytest.mark.parametrize("bit", [42, 62])  # a low mantissa bit; the exponent (was: Cholesky fail)
+@pytest.mark.parametrize("how", ["in_file", "crc_rewritten", "altered_after_sealing"])
+def test_load_refuses_a_flipped_lengthscale_bit(tmp_path, how, bit):
+    from ptsf_torch.integrity import seal
+
+    gp = MultiOutputGP(dataset("grid", runs=2, num_points=36, noise=0.05), lengthscale=0.4883)
+    path = tmp_path / "gp.pt"
+    needle = _ls_bytes(gp)
+    if how == "altered_after_sealing":
+        state = seal(gp.state())
+        flipped = state["model"][RAW_LS].clone()
+        flipped.view(torch.int64).bitwise_xor_(1 << bit)
+        state["model"][RAW_LS] = flipped  # after sealing: the hash no longer matches
+        torch.save(state, path)
+    else:
+        gp.save(path)
+        (_flip_in_file if how == "in_file" else _flip_in_member)(path, needle, bit)
+    # the damage is real: a plain safe load reads another lengthscale without any error
+    tampered = torch.load(path, weights_only=True)["model"][RAW_LS]
+    assert tampered.numpy().tobytes() != needle
+    with pytest.raises(ArtifactError, match="integrity check failed") as info:
+        MultiOutputGP.load(path)
+    _one_line_naming(info, path)
+
+
+def test_load_refuses_200_flipped_bytes(tmp_path):
+    """200 random bytes flipped in a 0.7 MB checkpoint (the first damage of a few seeds that a
+    plain safe torch.load reads without an error, with training data off)."""
+    gp = MultiOutputGP(dataset("grid", runs=50, num_points=900, noise=0.05))
+    path = tmp_path / "gp.pt"
+    gp.save(path)
+    intact = path.read_bytes()
+    for seed in range(20):
+        raw = bytearray(intact)
+        rng = random.Random(seed)
+        for i in rng.sample(range(len(raw)), 200):
+            raw[i] ^= rng.randrange(1, 256)
+        path.write_bytes(bytes(raw))
+        try:
+            silent = torch.load(path, weights_only=True)
+        except Exception:  # noqa: BLE001 - this damage torch notices; look for a silent one
+            continue
+        break
+    else:
+        pytest.fail("no silent damage among the seeds")
+    off = (silent["targets"] - gp.data.targets).abs().nan_to_num(nan=float("inf")).max()
+    assert off > 0.01  # torch.load alone would have given wrong training data
+    with pytest.raises(ArtifactError, match="integrity check failed") as info:
+        MultiOutputGP.load(path)
+    _one_line_naming(info, path)
+
+
+@pytest.mark.parametrize(
+    ("damage", "reason"),
+    [
+        ("missing", "no such file"),
+        ("directory", "got a directory"),
+        ("empty", "got an empty file"),
+        ("truncated_half", "expected a zip archive"),
+        ("truncated_tail", "expected a zip archive"),
+        ("raw_pickle", "expected a zip archive"),
+        ("garbage", "expected a zip archive"),
+        ("list", "expected a dict"),
+        ("missing_key", "missing \\['inputs'\\]"),
+    ],
+)
+def test_load_damaged_file_raises_artifact_error(tmp_path, damage, reason):
+    from ptsf_torch.integrity import seal
+
+    gp = MultiOutputGP(dataset("grid", runs=2, num_points=36, noise=0.05))
+    path = tmp_path / "gp.pt"
+    gp.save(path)
+    raw = path.read_bytes()
+    if damage == "missing":
+        path.unlink()
+    elif damage == "directory":
+        path.unlink()
+        path.mkdir()
+    elif damage == "empty":
+        path.write_bytes(b"")
+    elif damage == "truncated_half":
+        path.write_bytes(raw[: len(raw) // 2])
+    elif damage == "truncated_tail":
+        path.write_bytes(raw[:-10])
+    elif damage == "raw_pickle":  # a valid state, pickled without torch's zip container
+        path.write_bytes(pickle.dumps(seal(gp.state())))
+    elif damage == "garbage":
+        path.write_bytes(b"definitely not a checkpoint")
+    elif damage == "list":
+        torch.save([1, 2, 3], path)
+    else:
+        state = gp.state()
+        del state["inputs"]
+        torch.save(seal(state), path)
+    with pytest.raises(ArtifactError, match=reason) as info:
+        MultiOutputGP.load(path)
+    _one_line_naming(info, path)
+
+
+@pytest.mark.parametrize("version", ["gp/2", "gp/1"])
+def test_load_file_without_hash_warns_and_loads(tmp_path, version):
+    """Files written before sealing (no "sha256") still load, with a warning."""
+    from ptsf_torch.integrity import UnsealedFileWarning
+
+    gp = MultiOutputGP(dataset("uniform", runs=2, num_points=30, noise=0.05), lengthscale=0.7)
+    state = gp.state()
+    del state["constructor_args"]  # as written before this key existed
+    if version == "gp/1":  # 0.1: zero mean, no prior-mean keys, no mean parameter
+        state["format"] = "ptsf_torch.gp/1"
+        for key in ("structure", "prior_mean", "mean_estimate", "mean_value"):
+            del state[key]
+        del state["model"]["mean_module.constant"]
+    path = tmp_path / "old.pt"
+    torch.save(state, path)
+    with pytest.warns(UnsealedFileWarning, match="no integrity hash"):
+        loaded = MultiOutputGP.load(path)
+    xq = -2 + 4 * torch.rand(2, 20, 2, generator=torch.Generator().manual_seed(3), dtype=F64)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.posterior(xq), gp.posterior(xq), rtol=0, atol=1e-12)
+
+
+def test_sealed_file_loads_without_warning(tmp_path):
+    gp = MultiOutputGP(dataset("grid", runs=2, num_points=36, noise=0.05))
+    gp.save(tmp_path / "gp.pt")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        MultiOutputGP.load(tmp_path / "gp.pt")
+    assert isinstance(torch.load(tmp_path / "gp.pt", weights_only=True)["sha256"], str)
+
+
+@pytest.mark.parametrize("structure", ["auto", "dense"])
+def test_save_load_keeps_structure_and_posterior(tmp_path, structure):
+    """On a shared grid with rbf, "auto" takes the Kronecker path and "dense" the Cholesky one:
+    the loaded model takes the same one."""
+    gp = MultiOutputGP(dataset("grid", runs=2, num_points=36, noise=0.05), structure=structure)
+    gp.save(tmp_path / "gp.pt")
+    loaded = MultiOutputGP.load(tmp_path / "gp.pt")
+    assert loaded.structure == structure
+    assert loaded._constructor_kwargs() == gp._constructor_kwargs()
+    xq = -2 + 4 * torch.rand(2, 20, 2, generator=torch.Generator().manual_seed(3), dtype=F64)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.posterior(xq), gp.posterior(xq), rtol=0, atol=1e-12)
+        assert ("kron" in loaded.posterior_cache()) == (structure == "auto")
+
+
+def test_state_saves_every_constructor_argument():
+    """Each constructor argument is saved by name (``constructor_args``), restored from the
+    GPyTorch state dict (hyperparameter values), from the data, or given again (code)."""
+    import inspect
+
+    gp = _custom_gp()
+    state = gp.state()
+    saved = set(state["constructor_args"])
+    assert saved == set(gp._constructor_kwargs()) - {"mean_function"}
+    assert all(name in state for name in saved)
+    in_state_dict = {"lengthscale", "signal_std", "noise_std", "rq_alpha"}
+    other = {"self", "data", "mean_function", "_estimate_mean"}
+    params = set(inspect.signature(MultiOutputGP.__init__).parameters)
+    assert params == saved | in_state_dict | other, params - saved - in_state_dict - other

@@ -260,7 +260,11 @@ def test_posterior_variance_between_zero_and_prior(layout, kernel):
     with torch.no_grad():
         _, var = gp.posterior(xq)
     prior = SIGNAL**2
-    assert (var >= 0).all()
+    # eq. (4) recomputed independently at every query, training inputs included (where the code
+    # clamps round-off below zero): a check of var >= 0 after that clamp could not fail
+    _, ref_var = _reference(data, kernel, xq, LS, prior, NOISE**2)
+    torch.testing.assert_close(var, ref_var, rtol=0, atol=1e-10)
+    assert (ref_var[:, : train.shape[1]] > 0.1 * NOISE**2).all()  # far from the clamp at 0
     assert (var <= prior * (1 + 1e-12)).all()
     # at training inputs the variance is below the noise variance, far away it is the prior
     assert (var[:, : train.shape[1]] < NOISE**2).all()

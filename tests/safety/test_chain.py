@@ -187,11 +187,20 @@ def test_start_window_gains_satisfy_theorem1():
     c1, c2 = chain.gains
     h = bar(x[:, :2])
     dh = x[:, 2:] @ bar.normals.T
+    # Theorem 1 by hand (h != 0 here): bound = max{0, -dh/h}; the documented rule with the
+    # default margin 0.1, floor 1 and ceiling kappa / dt = 0.5 / 1e-3 = 500, independent of the
+    # code's gain_violated flag (which is itself checked against the hand-computed ceiling hits)
+    assert (h.abs() > 1e-3).all()
     bound = (-dh / h).clamp_min(0)
-    ok = ~chain.gain_violated
-    assert (c1[ok] > bound[ok]).all()
-    assert (c1 >= chain.policy.floor).all() and torch.allclose(c2, torch.ones_like(c2))
-    assert (c1 <= chain.kappa / chain.dt + 1e-12).all()
+    rule = 1.1 * bound + 0.1
+    assert (rule > 1.0).sum() >= 6  # enough entries above the floor for the margin to matter
+    capped = rule > 500.0
+    expected = rule.clamp(1.0, 500.0)
+    torch.testing.assert_close(c1, expected, rtol=1e-12, atol=0)
+    assert torch.equal(chain.gain_violated, capped)
+    ok = ~capped
+    assert (c1[ok] - bound[ok] >= 0.1 * (1 + bound[ok]) - 1e-12).all()
+    assert torch.allclose(c2, torch.ones_like(c2))
     # at t0 the capped phi is 1 and h2(t0) = dh1 + c1 h1
     vals = chain.values(1.0, x)
     assert torch.allclose(vals[1], dh + c1 * h)

@@ -33,6 +33,21 @@ def _reference(A, b, u_nom, u_min=None, u_max=None):
     return torch.tensor(np.stack(out)), torch.tensor(feasible)
 
 
+def _relaxed_reference(A, b, u_nom, rho=1e6):
+    """Independent Clarabel solve of the relaxation min ||u - u_nom||^2 + rho ||s||^2 s.t.
+    A_n u + s >= b_n on the unit-norm rows (safety.filter's docstring)."""
+    out = []
+    for i in range(A.shape[0]):
+        u, s = cp.Variable(A.shape[-1]), cp.Variable(A.shape[-2])
+        scale = np.linalg.norm(A[i].numpy(), axis=1)
+        cons = [(A[i].numpy() / scale[:, None]) @ u + s >= b[i].numpy() / scale]
+        cp.Problem(
+            cp.Minimize(cp.sum_squares(u - u_nom[i].numpy()) + rho * cp.sum_squares(s)), cons
+        ).solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+        out.append(u.value)
+    return torch.tensor(np.stack(out))
+
+
 def _problems(seed, B=120, k=4, m=2):
     gen = torch.Generator().manual_seed(seed)
     A = (
@@ -57,10 +72,15 @@ def test_agrees_with_independent_cvxpy_solve(seed):
     viol = b[feasible] - (A[feasible] @ res.u[feasible].unsqueeze(-1)).squeeze(-1)
     assert (viol <= 1e-6 * (1 + b[feasible].abs())).all()
     assert (res.slack[feasible] == 0).all()
-    # infeasible: flagged with positive slack, finite input, never silently zero
-    assert (res.slack[~feasible].amax(-1) > 0).all()
+    # infeasible: flagged; the input is the relaxed problem's solution (independent solve) and
+    # the slack its violation b - A u in the original (unnormalised) units of each row
     assert torch.isfinite(res.u).all()
-    assert (res.u[~feasible].abs().sum(-1) > 0).all()
+    relaxed = _relaxed_reference(A[~feasible], b[~feasible], u_nom[~feasible])
+    err = (res.u[~feasible] - relaxed).abs() / (1 + relaxed.abs())
+    assert err.max() < 1e-6
+    viol = (b - (A @ res.u.unsqueeze(-1)).squeeze(-1)).clamp_min(0)[~feasible]
+    torch.testing.assert_close(res.slack[~feasible], viol, rtol=1e-12, atol=1e-12)
+    assert (res.slack[~feasible].amax(-1) > 0).all()
 
 
 def test_minimal_distance_and_inactive_passthrough():
@@ -164,3 +184,39 @@ def test_warm_start_changes_no_answer_and_skips_the_solver():
     # after the first step only the infeasible problems (plus rare active-set changes) hit the solver
     infeasible = int(rc.infeasible.sum())
     assert calls["n"] <= 60 + 4 * (infeasible + 6)
+
+
+def test_infeasible_1d_relaxed_solution_and_slack_in_closed_form():
+    """2 u >= 2 and -3 u >= 3 (u >= 1 and u <= -1: infeasible), rows of norm 2 and 3.
+
+    Normalised: u >= 1, -u >= 1. With slack weight rho the relaxation is, for u in (-1, 1),
+    min (u - u_nom)^2 + rho ((1 - u)^2 + (1 + u)^2): u = u_nom / (1 + 2 rho), normalised slacks
+    (1 - u, 1 + u), reported in the rows' own units: (2 (1 - u), 3 (1 + u)) = b - A u.
+    rho = 1, u_nom = 1.5: u = 0.5, slack (1, 4.5); rho = 1e6 (default): slack ~ (2, 3)."""
+    A = torch.tensor([[[2.0], [-3.0]]], dtype=D)
+    b = torch.tensor([[2.0, 3.0]], dtype=D)
+    u_nom = torch.tensor([[1.5]], dtype=D)
+    res = SafetyQP(1, 2, slack_weight=1.0)(A, b, u_nom)
+    assert res.infeasible.tolist() == [True] and not res.failed.any()
+    torch.testing.assert_close(res.u, torch.tensor([[0.5]], dtype=D), rtol=0, atol=1e-7)
+    torch.testing.assert_close(res.slack, torch.tensor([[1.0, 4.5]], dtype=D), rtol=0, atol=1e-6)
+    res = SafetyQP(1, 2)(A, b, u_nom)
+    u = 1.5 / (1 + 2e6)
+    torch.testing.assert_close(res.u, torch.tensor([[u]], dtype=D), rtol=0, atol=1e-8)
+    torch.testing.assert_close(
+        res.slack, torch.tensor([[2 * (1 - u), 3 * (1 + u)]], dtype=D), rtol=0, atol=1e-7
+    )
+
+
+def test_infeasible_2d_row_against_input_bounds_slack_in_original_units():
+    """3 u1 + 4 u2 >= 20 (norm 5) with |u_i| <= 1: at most 7 is reachable. The relaxation moves
+    to the corner u = (1, 1) (the bounds are hard; rho s a_i = 1e6 * 2.6 * (0.6, 0.8) outweighs
+    the pull to u_nom = 0), normalised slack 4 - 7/5 = 2.6, reported as 20 - 7 = 13. A second,
+    satisfied row (norm 2) has zero slack."""
+    A = torch.tensor([[[3.0, 4.0], [0.0, -2.0]]], dtype=D)
+    b = torch.tensor([[20.0, -10.0]], dtype=D)  # -2 u2 >= -10: u2 <= 5, inactive
+    u_nom = torch.zeros(1, 2, dtype=D)
+    res = SafetyQP(2, 2, u_min=-1.0, u_max=1.0)(A, b, u_nom)
+    assert res.infeasible.tolist() == [True]
+    torch.testing.assert_close(res.u, torch.ones(1, 2, dtype=D), rtol=0, atol=1e-7)  # ipm
+    torch.testing.assert_close(res.slack, torch.tensor([[13.0, 0.0]], dtype=D), rtol=0, atol=1e-6)
