@@ -12,9 +12,12 @@ figures are those of one batch, bit for bit.
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import functools
 import logging
 import math
+import shutil
 import time
 import zipfile
 from collections.abc import Callable, Mapping
@@ -668,6 +671,7 @@ def _reduce_study(setup, rollouts, out: _Outputs) -> tuple[dict, torch.Tensor]:
         if out.arrays is not None:
             out.arrays.end()
         if batched:
+            _release_freed_memory()
             _log_batch(rollouts, j, offset, time.perf_counter() - start)
     if batched:
         for name in rollouts:
@@ -803,8 +807,10 @@ class _Arrays:
         )
 
     def _join(self, fh) -> None:
-        """rollouts.npz (compressed, as numpy.savez_compressed writes it) into ``fh``."""
-        spools = [np.load(f) for f in self.files]
+        """rollouts.npz (compressed, as numpy.savez_compressed writes it) into ``fh``: a spooled
+        key's .npy header for all runs, then the raw data of each batch copied in 1 MiB pieces
+        (C order: the batches' rows follow each other)."""
+        spools = [zipfile.ZipFile(f) for f in self.files]
         try:
             with zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
                 for key, value in (*self.head.items(), *self.tail.items()):
@@ -820,7 +826,7 @@ class _Arrays:
                     with zf.open(f"{key}.npy", "w", force_zip64=True) as out:
                         np.lib.format.write_array_header_1_0(out, header)
                         for spool in spools:
-                            out.write(np.ascontiguousarray(spool[key]).reshape(-1).view(np.uint8))
+                            _copy_npy_data(spool, key, out)
         finally:
             for spool in spools:
                 spool.close()
@@ -829,6 +835,36 @@ class _Arrays:
     def _write(zf: zipfile.ZipFile, key: str, value: np.ndarray) -> None:
         with zf.open(f"{key}.npy", "w", force_zip64=True) as out:
             np.lib.format.write_array(out, np.asanyarray(value), allow_pickle=False)
+
+
+def _copy_npy_data(spool: zipfile.ZipFile, key: str, out) -> None:
+    """The raw data of the .npy member ``key`` of an uncompressed spool file into ``out``."""
+    readers = {
+        (1, 0): np.lib.format.read_array_header_1_0,
+        (2, 0): np.lib.format.read_array_header_2_0,
+    }
+    with spool.open(f"{key}.npy") as src:
+        readers[np.lib.format.read_magic(src)](src)
+        shutil.copyfileobj(src, out, 1 << 20)
+
+
+@functools.cache
+def _libc():
+    """glibc (None elsewhere), for :func:`_release_freed_memory`."""
+    try:
+        return ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+
+
+def _release_freed_memory() -> None:
+    """Hand the heap's free pages back to the system after a batch (glibc ``malloc_trim``):
+    without it the RSS of a batched study crept up with every batch (heap fragmentation by the
+    batch's large temporaries: ~7 MB per 250-run batch at 4000 runs, flat with it; measured),
+    so with the number of runs. No-op without glibc."""
+    libc = _libc()
+    if libc is not None and hasattr(libc, "malloc_trim"):
+        libc.malloc_trim(0)
 
 
 class _FigureRuns:
