@@ -303,11 +303,14 @@ def _streaming_options(b: DictConfig, quick: bool) -> dict:
     horizon (null: the config's), save_arrays, studies ([[runs, batch_size or null], ...])."""
     node = OmegaConf.select(b, "streaming", default=None)
     opts = OmegaConf.to_container(node) if node is not None else {}
-    studies = opts.get("studies") or (STREAMING_QUICK if quick else STREAMING_STUDIES)
+    studies = opts.get("studies") or STREAMING_STUDIES
+    horizon = opts.get("horizon")
+    if quick:  # seconds-long smoke mode: tiny studies whatever the config says
+        studies, horizon = STREAMING_QUICK, 0.02
     return {
         "enabled": bool(opts.get("enabled", False) or opts.get("only", False)),
         "only": bool(opts.get("only", False)),
-        "horizon": opts.get("horizon", 0.02 if quick else None),
+        "horizon": horizon,
         "save_arrays": bool(opts.get("save_arrays", True)),
         "studies": [(int(r), None if s is None else int(s)) for r, s in studies],
     }
