@@ -396,6 +396,7 @@ def _pointwise_quality(gp, bound, d_true, input_map, test_points, generator) -> 
     box = gp.data.box
     u = torch.rand(gp.runs, test_points, box.shape[0], generator=generator, dtype=box.dtype)
     x = box[:, 0] + u.to(box.device) * (box[:, 1] - box[:, 0])
+    del u  # (R, Q, d_in): 80 MB for 10000 runs
     err, eta = _test_errors(gp, bound, d_true, input_map, x)
     return {
         "test_points_per_run": test_points,
@@ -420,13 +421,20 @@ def _test_errors(gp, bound, d_true, input_map, x: torch.Tensor) -> tuple[torch.T
             torch.arange(i, min(i + GP_QUALITY_CHUNK, R)) for i in range(0, R, GP_QUALITY_CHUNK)
         ]
         chunks = ((gp.subset(i), bound.subset(i), subset(i), x[i[0] : i[-1] + 1]) for i in index)
-    errs, etas = [], []
+    err = eta = None
+    start = 0
     with torch.no_grad():
         for gp_c, bound_c, d_c, x_c in chunks:
             mean, var = gp_c.posterior(x_c)
-            etas.append(bound_c.eta(var.sqrt()))
-            errs.append((d_c(input_map.to_state(x_c)) - mean).abs())
-    return (errs[0], etas[0]) if len(errs) == 1 else (torch.cat(errs), torch.cat(etas))
+            eta_c = bound_c.eta(var.sqrt())
+            err_c = (d_c(input_map.to_state(x_c)) - mean).abs()
+            if err is None:  # filled chunk by chunk: no list of chunks joined at the end
+                err = err_c.new_empty(R, *err_c.shape[1:])
+                eta = eta_c.new_empty(R, *eta_c.shape[1:])
+            n = err_c.shape[0]
+            err[start : start + n], eta[start : start + n] = err_c, eta_c
+            start += n
+    return err, eta
 
 
 def _prior_mean_report(gp: MultiOutputGP) -> dict[str, object]:

@@ -73,8 +73,8 @@ def estimate_study_bytes(size: StudySize) -> dict[str, tuple[int, str]]:
         out["GP data"] = (4 * data, "runs x data.num_points")
         cross = s.runs * s.dof * s.test_points * 8 * _F64
     out["GP test points"] = (cross, "runs x bound.test_points")
-    out["uniform bound check"] = (
-        min(s.runs, 64) * s.dof * s.check_points * 4 * _F64,
+    out["uniform bound check"] = (  # chunked over points; float32 ratio maps of a few runs
+        min(s.runs, 8) * s.check_points * 4,
         "bound.check_resolution^d_in (or bound.check_points)",
     )
     return out

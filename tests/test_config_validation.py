@@ -310,3 +310,19 @@ def test_qp_and_error_bound_refuse_float32():
     gp = MultiOutputGP(data)
     with pytest.raises(ConfigError, match=r"^gp dtype: expected torch.float64"):
         build_bound("lederer", gp, delta=0.01)
+
+
+def _experiments() -> list[str]:
+    from ptsf_torch.config import config_dir
+
+    return sorted(p.stem for p in (config_dir() / "experiment").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("name", _experiments())
+def test_every_packaged_experiment_passes_the_start_checks_at_full_size(
+    compose_cfg, no_training, name
+):
+    """The schema, finite, memory and compatibility checks refuse no packaged experiment (the
+    memory estimate once refused planar3's 301^3-point uniform check, which is chunked)."""
+    setup, specs, _ = train.build_setup(compose_cfg([f"+experiment={name}"]))
+    assert specs and setup.x0.shape[0] >= 1
