@@ -6,9 +6,9 @@ work. :func:`estimate_study_bytes` gives the dominant allocations from the sizes
 :func:`check_fits` refuses a study whose estimate exceeds the machine's memory, naming the
 config keys of the largest term.
 
-The per-term formulas are upper estimates of the tensors that exist at the same time (measured
-on the two-link experiment: ~240 bytes per run-step for four controllers' records against the
-368 bytes per run-step of the formula below), not exact accounting.
+The per-term formulas are rough upper estimates of the tensors that exist at the same time (368
+bytes per run-step and controller for the two-link arm's records), meant to refuse absurd sizes
+before any allocation, not exact accounting.
 """
 
 from __future__ import annotations
