@@ -24,6 +24,10 @@ bench:
     horizon: null           # sim.horizon of the child studies (null: the config's)
     save_arrays: true
     studies: [[250, null], [2000, 250], [10000, 250]]   # [runs, sim.batch_size or null]
+  finetune:                 # item 8 (issue 14): the default fine-tuning run, in a child process
+    enabled: true
+    overrides: ["+experiment=two_link_finetune", "progress=false"]
+    target_s: 120.0         # the issue's target on the 2-core development machine
   targets:
     step_median_ms: 1.0
     step_p99_ms: 2.0
@@ -31,3 +35,10 @@ bench:
     experiment_speedup: 10.0
     throughput_r1000: 100000.0
     peak_memory_gib: 4.0
+  robot_dynamics:           # issue 15: one batched M, C, G call per backend and robot (conf/robot)
+    enabled: true
+    robots: [iiwa7, panda, planar3, two_link_urdf]
+    backends: [autograd, pinocchio]   # pinocchio also times pinocchio_loop (all terms in a Python loop)
+    batch_sizes: [1, 100, 1000]
+    repeats: 7
+    target_speedup: 50.0    # pinocchio vs autograd at R = 100 on the iiwa7

@@ -129,9 +129,11 @@ health:             # checks of the trained GP before any rollout (ptsf_torch/he
 
 output:
   save_arrays: true
+  array_dtype: float32   # float32 | float64: floating arrays of rollouts.npz (metrics are float64 either way)
   figures: true
   formats: [png, pdf]
   plot_runs: 100
+  animation: false  # run 0's arm and min h(t) as GIF/MP4 (robots; needs Pillow or ffmpeg)
 
 hydra:
   job:

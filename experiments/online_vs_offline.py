@@ -80,16 +80,20 @@ def _gp(setup, cfg, box, seed_stream):
 def _filter(setup, model):
     chain = BarrierChain(
         setup.barrier,
-        setup.system.order,
-        setup.system.block_dim,
-        setup.schedule,
-        setup.gains,
-        setup.dt,
+        order=setup.system.order,
+        dof=setup.system.block_dim,
+        schedule=setup.schedule,
+        gains=setup.gains,
+        dt=setup.dt,
         cap=setup.cap,
     )
-    qp = SafetyQP(setup.system.block_dim, setup.barrier.dim, **setup.qp_kwargs)
+    qp = SafetyQP(
+        num_inputs=setup.system.block_dim, num_constraints=setup.barrier.dim, **setup.qp_kwargs
+    )
     margin = SampledDataMargin(**setup.sampled_data) if setup.sampled_data else None
-    return SafetyFilterController(setup.system, setup.nominal, chain, qp, model, margin)
+    return SafetyFilterController(
+        setup.system, nominal=setup.nominal, chain=chain, qp=qp, model=model, margin=margin
+    )
 
 
 def _eta_stats(eta: torch.Tensor, t: torch.Tensor, windows) -> dict:

@@ -32,4 +32,14 @@ __all__ = [
     "IntegratorChain",
     "Plant",
     "__version__",
+    "load_run",
 ]
+
+
+def __getattr__(name: str):
+    """``load_run`` (ptsf_torch.runs) on first use: importing the package stays light."""
+    if name == "load_run":
+        from .runs import load_run
+
+        return load_run
+    raise AttributeError(f"module 'ptsf_torch' has no attribute {name!r}")

@@ -37,6 +37,12 @@ def check_last_dim(name: str, tensor: torch.Tensor, size: int) -> torch.Tensor:
 
 
 def check_finite(name: str, tensor: torch.Tensor) -> torch.Tensor:
+    """``tensor`` if all its values are finite, else a NonFiniteError naming ``name`` and the
+    first bad index. A finite sum proves every value finite (NaN and inf propagate) without the
+    element-wise temporaries of ``isfinite`` (three buffers the size of a 10000-run data set);
+    only a non-finite sum (a bad value or an overflow) takes the element-wise check."""
+    if tensor.is_floating_point() and bool(torch.isfinite(tensor.detach().sum())):
+        return tensor
     if not torch.isfinite(tensor).all():
         bad = (~torch.isfinite(tensor)).nonzero()[0].tolist()
         raise NonFiniteError(expected(name, "finite values", f"NaN/inf at index {bad}"))

@@ -16,13 +16,18 @@ Measures on the current machine, in one run:
    R = 100 with the paper's filter (Theorem 1 gains, no margin), with the sampled-data margin,
    and with the margin plus the feasibility-aware gains (an LP per run at each window start),
    each measured in the same run;
-7. streaming memory (issue 18, opt-in: ``bench.streaming.enabled=true``, alone with
+7. robot dynamics (issue 15, ``bench.robot_dynamics``): batched M, C, G per backend and robot;
+8. streaming memory (issue 18, opt-in: ``bench.streaming.enabled=true``, alone with
    ``bench.streaming.only=true``): peak RSS and wall of the two-link experiment as child
    processes for 250 runs unbatched and 2000 and 10000 runs with ``sim.batch_size=250``
    (``bench.streaming.horizon=...`` shortens ``sim.horizon``), and the ratio of the largest
-   study's peak to the first one's.
+   study's peak to the first one's;
+9. fine-tuning (issue 14, ``bench.finetune``): wall time of the default fine-tuning run.
 
-No timing is asserted in the test suite; the smoke test runs ``bench.quick=true``.
+Items run in this order and are numbered as they run (``k/N``; disabled ones are left out).
+``bench.quick=true`` is a seconds-long smoke mode (tiny sizes, the full experiment at 2 runs x
+0.05 s, no fine-tuning): its numbers are not meaningful, and it gives no target verdicts (the
+``met`` column is n/a). No timing is asserted in the test suite; the smoke test runs ``bench.quick=true``.
 """
 
 from __future__ import annotations
@@ -47,6 +52,8 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from .bench_finetune import finetune_item
+from .bench_robots import robot_dynamics_item, robot_dynamics_markdown
 from .config import config_dir
 from .controllers import ControllerSpec
 from .io import atomic_write_bytes, atomic_write_json
@@ -470,91 +477,164 @@ def _targets(res: dict, tg: DictConfig) -> list[dict]:
     return out
 
 
+#: printed first in quick mode and after its table: tiny sizes, no verdicts
+QUICK_NOTE = (
+    "quick mode (bench.quick=true): a seconds-long smoke run on tiny sizes; the numbers are "
+    "not meaningful and no target verdicts are given"
+)
+
+
 def run_bench(cfg: DictConfig, out_dir: Path) -> dict:
+    """The benchmark items in order (numbered as run), then bench.json, bench.md and the
+    console table. ``bench.quick``: tiny sizes, no verdicts (targets reported as n/a)."""
     b = cfg.bench
     quick = bool(b.quick)
-    steps_lat = 30 if quick else int(b.latency_steps)
-    sizes = [1, 4] if quick else list(b.batch_sizes)
-    steps_thr = 10 if quick else int(b.throughput_steps)
-    gp_sizes = [100] if quick else list(b.gp_sizes)
-    base_steps = 5 if quick else int(b.baseline_steps)
+    res = _header(cfg, quick)
+    streaming = _streaming_options(b, quick)
+    if streaming["only"]:
+        return _streaming_only(cfg, res, streaming, out_dir)
+    if quick:
+        print(QUICK_NOTE, flush=True)
     default_threads = torch.get_num_threads()
     torch.set_num_threads(int(b.threads) if b.threads else default_threads)
-    res: dict = {
+    items = _items(cfg, quick, streaming)
+    try:
+        for i, (label, item) in enumerate(items, start=1):
+            print(f"{i}/{len(items)} {label} ...", flush=True)
+            item(res)
+    finally:
+        torch.set_num_threads(default_threads)
+    _speedups(cfg, res)
+    res["targets"] = _targets(res, b.targets)
+    res["finetune"] = res.pop("_finetune", None)
+    if res["finetune"] is not None:
+        res["targets"].append(res.pop("_finetune_target"))
+    if quick:
+        for row in res["targets"]:
+            row["met"] = None
+    res["peak_rss_gib_bench_process"] = _peak_rss_gib()
+    _write_and_print(res, out_dir, quick)
+    return res
+
+
+def _header(cfg: DictConfig, quick: bool) -> dict:
+    return {
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor(),
             "cpus": os.cpu_count(),
             "torch": torch.__version__,
-            "threads": torch.get_num_threads(),
+            "threads": int(cfg.bench.threads) if cfg.bench.threads else torch.get_num_threads(),
             "dtype": cfg.dtype,
             "device": cfg.device,
         },
         "date": time.strftime("%Y-%m-%d"),
         "quick": quick,
     }
-    streaming = _streaming_options(b, quick)
-    if streaming["only"]:
-        return _streaming_only(cfg, res, streaming, out_dir)
-    print("1/6 control-step latency ...", flush=True)
-    res["latency"] = control_step_latency(cfg, steps_lat)
-    print("2/6 batched throughput ...", flush=True)
-    res["throughput"] = batched_throughput(cfg, sizes, steps_thr)
-    print("5/6 baseline ...", flush=True)
-    res["baseline"] = baseline_step(cfg, base_steps)
-    print("6/6 cost of the guarantee features ...", flush=True)
-    res["guarantees"] = guarantee_costs(cfg, steps_lat, steps_thr)
-    torch.set_num_threads(default_threads)
+
+
+def _items(cfg: DictConfig, quick: bool, streaming: dict) -> list:
+    """(label, fn(res)) of every enabled item, in the order they run and are numbered."""
+    b = cfg.bench
+    steps_lat = 30 if quick else int(b.latency_steps)
+    sizes = [1, 4] if quick else list(b.batch_sizes)
+    steps_thr = 10 if quick else int(b.throughput_steps)
+    gp_sizes = [100] if quick else list(b.gp_sizes)
+    base_steps = 5 if quick else int(b.baseline_steps)
+
+    def put(key, fn):
+        return lambda res: res.__setitem__(key, fn())
+
+    items = [
+        ("control-step latency", put("latency", lambda: control_step_latency(cfg, steps_lat))),
+        (
+            "batched throughput",
+            put("throughput", lambda: batched_throughput(cfg, sizes, steps_thr)),
+        ),
+    ]
     if b.full_experiment:
-        print("3/6 full experiment (child process) ...", flush=True)
         overrides = list(b.experiment_overrides)
         if quick:
-            overrides += [
-                "runs=2",
-                "sim.horizon=0.05",
-                "output.figures=false",
-                "bound.test_points=20",
-            ]
-        res["experiment"] = full_experiment(overrides)
-    print("4/6 GP training (child processes) ...", flush=True)
-    res["gp_training"] = [
+            overrides += ["runs=2", "sim.horizon=0.05", "output.figures=false"]
+            overrides += ["bound.test_points=20"]
+        items.append(
+            (
+                "full experiment (child process)",
+                put("experiment", lambda: full_experiment(overrides)),
+            )
+        )
+    gp = lambda: [  # noqa: E731
         _in_child(_gp_training_child, n, opt, int(b.gp_fit_iterations))
         for n in gp_sizes
         for opt in (False, True)
     ]
-    # baseline extrapolation to the full experiment: runs x steps x filtered controllers
+    items += [
+        ("GP training (child processes)", put("gp_training", gp)),
+        ("baseline", put("baseline", lambda: baseline_step(cfg, base_steps))),
+        (
+            "cost of the guarantee features",
+            put("guarantees", lambda: guarantee_costs(cfg, steps_lat, steps_thr)),
+        ),
+        (
+            "robot dynamics (issue 15)",
+            put("robot_dynamics", lambda: robot_dynamics_item(b.get("robot_dynamics"), quick)),
+        ),
+    ]
+    if streaming["enabled"]:
+        items.append(
+            (
+                "streaming memory (child processes)",
+                put("streaming", lambda: _run_streaming(cfg, streaming)),
+            )
+        )
+    if b.finetune.enabled and not quick:
+        items.append(("fine-tuning (child process)", lambda res: _finetune(b, quick, res)))
+    elif b.finetune.enabled:  # quick: not run (a ~1 min child process), row says so
+        items.append(("fine-tuning (skipped in quick mode)", lambda res: _finetune(b, quick, res)))
+    return items
+
+
+def _finetune(b: DictConfig, quick: bool, res: dict) -> None:
+    rows: list[dict] = []
+    res["_finetune"] = finetune_item(b.finetune, quick, rows)
+    res["_finetune_target"] = rows[0] if rows else None
+    if res["_finetune_target"] is None:
+        res.pop("_finetune_target")
+
+
+def _speedups(cfg: DictConfig, res: dict) -> None:
+    """The baseline extrapolated to the full experiment (runs x steps x filtered controllers)
+    and the speed-ups measured in this run."""
     runs, steps = 100, int(round(3.0 / cfg.sim.dt))
     base = res["baseline"]
     qp_only = base["step_ms"] - base["gp_ms"]  # PTSC and oracle need no GP
     baseline_exp_s = runs * steps * (base["step_ms"] + 2 * qp_only) / 1e3
-    res["baseline"]["extrapolated_experiment_s"] = baseline_exp_s
-    res["baseline"]["extrapolation"] = (
+    base["extrapolated_experiment_s"] = baseline_exp_s
+    base["extrapolation"] = (
         f"{runs} runs x {steps} steps x (PTSGPC step + 2 x filter-only step for PTSC and oracle), "
-        f"from {base_steps} measured steps of one run; GP training and plotting not included"
+        f"from {base['steps']} measured steps of one run; GP training and plotting not included"
     )
     res["speedup"] = {"control_step": base["step_ms"] / res["latency"]["median_ms"]}
     exp = res.get("experiment")
-    if exp and "error" not in exp:
-        res["speedup"]["experiment"] = baseline_exp_s / exp["wall_s"]
-    else:
-        res["speedup"]["experiment"] = None
-    if streaming["enabled"]:
-        print("7 streaming memory (child processes) ...", flush=True)
-        res["streaming"] = _run_streaming(cfg, streaming)
-    res["targets"] = _targets(res, b.targets)
-    res["peak_rss_gib_bench_process"] = _peak_rss_gib()
+    ok = exp and "error" not in exp
+    res["speedup"]["experiment"] = baseline_exp_s / exp["wall_s"] if ok else None
+
+
+def _write_and_print(res: dict, out_dir: Path, quick: bool) -> None:
     atomic_write_json(out_dir / "bench.json", res)
-    table = _table(res)
+    table = _table(res) + robot_dynamics_markdown(res)
     atomic_write_bytes(out_dir / "bench.md", (table + "\n").encode())
     print(table)
-    print(
-        f"baseline: {base['step_ms']:.2f} ms/step ({base['gp_ms']:.2f} GP, {base['qp_ms']:.2f} QP); "
-        f"extrapolated experiment {baseline_exp_s:,.0f} s ({res['baseline']['extrapolation']})"
-    )
+    base = res["baseline"]
     if quick:
-        print("(quick mode: sizes are tiny, the numbers are not meaningful)")
+        print(QUICK_NOTE)
+    else:
+        print(
+            f"baseline: {base['step_ms']:.2f} ms/step ({base['gp_ms']:.2f} GP, "
+            f"{base['qp_ms']:.2f} QP); extrapolated experiment "
+            f"{base['extrapolated_experiment_s']:,.0f} s ({base['extrapolation']})"
+        )
     print(f"results: {out_dir}")
-    return res
 
 
 def _run_streaming(cfg: DictConfig, opts: dict) -> dict:
@@ -563,8 +643,8 @@ def _run_streaming(cfg: DictConfig, opts: dict) -> dict:
 
 
 def _streaming_only(cfg: DictConfig, res: dict, opts: dict, out_dir: Path) -> dict:
-    """``bench.streaming.only``: item 7 alone, into bench.json and bench.md."""
-    print("7 streaming memory (child processes) ...", flush=True)
+    """``bench.streaming.only``: the streaming item alone, into bench.json and bench.md."""
+    print("1/1 streaming memory (child processes) ...", flush=True)
     res["streaming"] = _run_streaming(cfg, opts)
     atomic_write_json(out_dir / "bench.json", res)
     table = "\n".join(_streaming_table(res["streaming"])[1:])

@@ -154,16 +154,24 @@ RANGES: dict[str, _Range] = {
     "bench.gp_sizes": _Range(lo=1, integer=True, listable=True),
     "bench.gp_fit_iterations": _Range(lo=1, integer=True),
     "bench.baseline_steps": _Range(lo=1, integer=True),
+    "bench.finetune.target_s": _POS,
     # fine-tuning (conf/experiment/two_link_finetune.yaml)
     "finetune.epochs": _Range(lo=1, integer=True),
     "finetune.lr": _POS,
+    "finetune.lr_decay": _Range(lo=0, hi=1, lo_open=True),
     "finetune.tbptt_steps": _Range(lo=1, integer=True),
-    "finetune.horizon": _POS,
+    "finetune.loss_window": _Range(lo=0, listable=True),
     "finetune.train_seed": _Range(integer=True),
     "finetune.train_runs": _Range(lo=1, integer=True),
     "finetune.eval_seed": _Range(integer=True),
     "finetune.eval_runs": _Range(lo=1, integer=True),
-    "finetune.quality_points": _Range(lo=1, integer=True),
+    "finetune.calibration_seed": _Range(integer=True),
+    "finetune.calibration_runs": _Range(lo=1, integer=True),
+    "finetune.scale_resolution": _Range(lo=2, integer=True),
+    "finetune.eval_every": _Range(lo=1, integer=True),
+    "finetune.weights.tracking": _NONNEG,
+    "finetune.weights.slack": _NONNEG,
+    "finetune.weights.safety": _NONNEG,
 }
 
 CHOICES: dict[str, tuple] = {
@@ -180,6 +188,8 @@ CHOICES: dict[str, tuple] = {
     "safety.gains.kind": ("theorem1", "feasible"),  # safety.gains.GAIN_POLICIES
     "safety.cap.kind": ("relative", "absolute"),  # safety.blowup.CAP_KINDS
     "health.on_failure": ("raise", "warn"),  # health.ON_FAILURE
+    "output.array_dtype": ("float32", "float64"),  # experiment.ARRAY_DTYPES
+    "finetune.scale": ("calibrated", "lemma1"),  # finetune_run.SCALES
 }
 
 BOOLS = (
@@ -191,7 +201,10 @@ BOOLS = (
     "qp.polish",
     "output.save_arrays",
     "output.figures",
+    "output.animation",
     "kernel.ard",
+    "finetune.ablations",
+    "bench.finetune.enabled",
 )
 
 #: node keys that Hydra interprets (not constructor arguments)

@@ -130,6 +130,7 @@ class SafetyFilterController:
     def __init__(
         self,
         system: ControlAffineSystem,
+        *,
         nominal: Callable[[float, torch.Tensor], torch.Tensor],
         chain: BarrierChain,
         qp: SafetyQP,
@@ -151,6 +152,12 @@ class SafetyFilterController:
         )
         #: sampled-data margin on the last link (safety.sampled_data; None: the paper's filter)
         self.margin = margin if margin is not None and margin.active else None
+
+    @property
+    def dt(self) -> float:
+        """The sampling period the filter was built for (its BarrierChain's ``dt``: the gain
+        ceiling kappa / dt and the phi cap depend on it); simulate.rollout requires its dt."""
+        return self.chain.dt
 
     def reset(self, t0: float, x0: torch.Tensor) -> None:
         self.chain.window = -1

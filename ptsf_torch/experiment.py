@@ -78,6 +78,10 @@ BETWEEN_SAMPLES_CHUNK = 50
 #: for 2000 runs at once (measured), ~0.2 GB per 250-run chunk
 GP_QUALITY_CHUNK = 250
 
+#: floating dtypes of rollouts.npz (``output.array_dtype``): float32 halves the file (the
+#: paper experiment: ~40 MB instead of ~90 MB); the metrics are computed in float64 either way
+ARRAY_DTYPES = ("float32", "float64")
+
 
 @dataclass
 class MonteCarloSetup:
@@ -165,22 +169,24 @@ class MonteCarloSetup:
             model = ZeroModel()
         chain = BarrierChain(
             self.barrier,
-            self.system.order,
-            self.system.block_dim,
-            self.schedule,
-            self.gains,
-            self.dt,
+            order=self.system.order,
+            dof=self.system.block_dim,
+            schedule=self.schedule,
+            gains=self.gains,
+            dt=self.dt,
             cap=self.cap,
         )
         qp = SafetyQP(
-            self.system.block_dim,
-            self.barrier.dim,
+            num_inputs=self.system.block_dim,
+            num_constraints=self.barrier.dim,
             dtype=self.x0.dtype,
             device=self.x0.device,
             **self.qp_kwargs,
         )
         margin = SampledDataMargin(**self.sampled_data) if self.sampled_data else None
-        return SafetyFilterController(self.system, self.nominal, chain, qp, model, margin)
+        return SafetyFilterController(
+            self.system, nominal=self.nominal, chain=chain, qp=qp, model=model, margin=margin
+        )
 
 
 def run_controllers(
@@ -392,49 +398,55 @@ def gp_quality(
 
 def _pointwise_quality(gp, bound, d_true, input_map, test_points, generator) -> dict:
     """Held-out RMSE, the pooled pointwise coverage and error statistics on ``test_points``
-    uniform points per run of the GP's input box."""
+    uniform points per run of the GP's input box, accumulated chunk by chunk of runs
+    (:func:`_run_chunks`): memory is one chunk's ``(runs, Q, m)``, not the study's (the points
+    are drawn chunk by chunk from the same generator stream: the same points as one draw)."""
     box = gp.data.box
-    u = torch.rand(gp.runs, test_points, box.shape[0], generator=generator, dtype=box.dtype)
-    x = box[:, 0] + u.to(box.device) * (box[:, 1] - box[:, 0])
-    del u  # (R, Q, d_in): 80 MB for 10000 runs
-    err, eta = _test_errors(gp, bound, d_true, input_map, x)
+    m = gp.num_outputs
+    sq, eta_sum, err_max, covered_out = (box.new_zeros(m) for _ in range(4))
+    covered = 0
+    with torch.no_grad():
+        for gp_c, bound_c, d_c in _run_chunks(gp, bound, d_true):
+            u = torch.rand(
+                gp_c.runs, test_points, box.shape[0], generator=generator, dtype=box.dtype
+            )
+            x = box[:, 0] + u.to(box.device) * (box[:, 1] - box[:, 0])
+            err, eta = _test_errors(gp_c, bound_c, d_c, input_map, x)
+            inside = err <= eta
+            sq += err.pow(2).sum((0, 1))
+            eta_sum += eta.sum((0, 1))
+            err_max = torch.maximum(err_max, err.amax((0, 1)))
+            covered_out += inside.sum((0, 1))
+            covered += int(inside.all(-1).sum())
+    n = gp.runs * test_points
     return {
         "test_points_per_run": test_points,
-        "test_rmse": err.pow(2).mean((0, 1)).sqrt().tolist(),
-        "pointwise_coverage": float((err <= eta).all(-1).double().mean()),
-        "pointwise_coverage_per_output": (err <= eta).double().mean((0, 1)).tolist(),
-        "mean_eta": eta.mean((0, 1)).tolist(),
-        "max_abs_error": err.amax((0, 1)).tolist(),
+        "test_rmse": (sq / n).sqrt().tolist(),
+        "pointwise_coverage": covered / n,
+        "pointwise_coverage_per_output": (covered_out / n).tolist(),
+        "mean_eta": (eta_sum / n).tolist(),
+        "max_abs_error": err_max.tolist(),
     }
 
 
-def _test_errors(gp, bound, d_true, input_map, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """``|d - mu|`` and ``eta`` ``(R, Q, m)`` at the GP inputs ``x (R, Q, d_in)``: in chunks of
-    GP_QUALITY_CHUNK runs (GP, bound and d restricted to the chunk: bit-identical per run) when
-    d can be restricted, so that the posterior's intermediates are the chunk's."""
+def _run_chunks(gp, bound, d_true):
+    """``(gp, bound, d)`` restricted to consecutive chunks of GP_QUALITY_CHUNK runs (each run's
+    arithmetic unchanged), or the whole study when d cannot be restricted or is one chunk."""
     subset = getattr(d_true, "subset", None)
-    R = x.shape[0]
+    R = gp.runs
     if subset is None or R <= GP_QUALITY_CHUNK:
-        chunks = [(gp, bound, d_true, x)]
-    else:
-        index = [
-            torch.arange(i, min(i + GP_QUALITY_CHUNK, R)) for i in range(0, R, GP_QUALITY_CHUNK)
-        ]
-        chunks = ((gp.subset(i), bound.subset(i), subset(i), x[i[0] : i[-1] + 1]) for i in index)
-    err = eta = None
-    start = 0
-    with torch.no_grad():
-        for gp_c, bound_c, d_c, x_c in chunks:
-            mean, var = gp_c.posterior(x_c)
-            eta_c = bound_c.eta(var.sqrt())
-            err_c = (d_c(input_map.to_state(x_c)) - mean).abs()
-            if err is None:  # filled chunk by chunk: no list of chunks joined at the end
-                err = err_c.new_empty(R, *err_c.shape[1:])
-                eta = eta_c.new_empty(R, *eta_c.shape[1:])
-            n = err_c.shape[0]
-            err[start : start + n], eta[start : start + n] = err_c, eta_c
-            start += n
-    return err, eta
+        yield gp, bound, d_true
+        return
+    for i in range(0, R, GP_QUALITY_CHUNK):
+        index = torch.arange(i, min(i + GP_QUALITY_CHUNK, R))
+        yield gp.subset(index), bound.subset(index), subset(index)
+
+
+def _test_errors(gp, bound, d_true, input_map, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """``|d - mu|`` and ``eta`` ``(R, Q, m)`` at the GP inputs ``x (R, Q, d_in)``."""
+    mean, var = gp.posterior(x)
+    eta = bound.eta(var.sqrt())
+    return (d_true(input_map.to_state(x)) - mean).abs(), eta
 
 
 def _prior_mean_report(gp: MultiOutputGP) -> dict[str, object]:
@@ -596,10 +608,13 @@ def write_results(
     *,
     specs: dict[str, ControllerSpec] | None = None,
     bound_map: dict | None = None,
+    array_dtype: str = "float32",
+    animation: bool = False,
 ) -> dict:
     """The metrics dict (for metrics.json), rollouts.npz and figures of a finished study. ``specs`` tells which
     controllers use the learned model (their error bound is checked along their trajectories and
-    enters their certified rate); ``bound_map`` is gp_quality's ``uniform_map`` (ratio figure).
+    enters their certified rate); ``bound_map`` is gp_quality's ``uniform_map`` (ratio figure);
+    ``array_dtype`` the floating dtype of rollouts.npz (:class:`_Arrays`; metrics are float64).
 
     Phases: every controller's rollout, batch by batch (:class:`BatchedRollouts`; one batch
     for a dict of rollouts), is reduced to per-run facts (metrics.reduce_rollout, the
@@ -609,7 +624,7 @@ def write_results(
     out_dir = Path(out_dir)
     learned = _gp_controllers(rollouts, specs) if setup.gp is not None else []
     batched = isinstance(rollouts, BatchedRollouts)
-    arrays = _Arrays(out_dir, batched) if save_arrays else None
+    arrays = _Arrays(out_dir, batched, array_dtype) if save_arrays else None
     shown = _FigureRuns(plot_runs, learned, bound_map) if figures else None
     outputs = _Outputs(specs, learned, arrays, shown, gp_arrays=gp_report is not None)
     reduced, t = _reduce_study(setup, rollouts, outputs)
@@ -634,7 +649,9 @@ def write_results(
     if figures:
         start = time.perf_counter()
         q_ref = setup.reference.derivative(t).to(setup.x0)
-        metrics["figures"] = _figures(setup, shown, t, q_ref, out_dir, formats, plot_runs)
+        metrics["figures"] = _figures(
+            setup, shown, t, q_ref, out_dir, formats, plot_runs, animation=animation
+        )
         if bound_map is not None and bound_map["points"].shape[-1] == 2:
             metrics["figures"] += _ratio_figure(
                 setup, bound_map, shown, out_dir, formats, plot_runs
@@ -713,26 +730,52 @@ def _reduce_controller(part, name, ro, offset: int, q_ref, out: _Outputs) -> dic
     check_between = part.fine_substeps > 1 and (out.specs is None or out.specs[name].filter)
     red = {
         "runs": ro.runs,
-        "summary": reduce_rollout(ro, h, q_ref, m, part.schedule, part.tol, bound_ok),
+        "summary": reduce_rollout(
+            ro, h, q_ref, m, part.schedule, part.tol, bound_ok, u_bounds=_u_bounds(part)
+        ),
         "between": _between_samples(part, ro, h) if check_between else None,
         "trajectory": None if traj is None else _trajectory_reduction(traj, ro),
     }
     if out.arrays is not None:
-        _add_arrays(out.arrays, name, ro, h, traj if out.gp_arrays else None)
+        unfiltered = out.specs is not None and not out.specs[name].filter
+        _add_arrays(out.arrays, name, ro, h, traj if out.gp_arrays else None, unfiltered=unfiltered)
     if out.shown is not None:
         out.shown.add(name, offset, ro, h, traj)
     return red
 
 
-def _add_arrays(arrays: _Arrays, name: str, ro: Rollout, h: torch.Tensor, traj) -> None:
-    """One controller's arrays of rollouts.npz (its records, h and, with ``traj``, the GP's
-    error and eta along the trajectories)."""
-    for key, value in ro.to_numpy(prefix=f"{name}/").items():
-        arrays.add(key, value, per_run=key != f"{name}/t")
-    arrays.add(f"{name}/h_all", h.cpu().numpy())
+#: rollout records that are not written: ``t`` (stored once, top level) and the filter's ``h``
+#: at the step starts (the first T entries of ``<ctrl>/h``, which is h(x) on all T + 1 states)
+_NOT_SAVED = ("t", "h")
+#: records always written (the rest are skipped when all zero / False in every run)
+_ALWAYS_SAVED = ("x", "u", "h")
+
+
+def _u_bounds(part: MonteCarloSetup) -> tuple | None:
+    """The QP's input bounds (u_min, u_max) for the torque-limit activity (None: unbounded)."""
+    lo, hi = part.qp_kwargs.get("u_min"), part.qp_kwargs.get("u_max")
+    return None if lo is None and hi is None else (lo, hi)
+
+
+def _add_arrays(
+    arrays: _Arrays, name: str, ro: Rollout, h: torch.Tensor, traj, *, unfiltered: bool
+) -> None:
+    """One controller's arrays of rollouts.npz: its records without duplicates (no ``u_nom``
+    for an ``unfiltered`` controller, whose u is u_nom), ``h (R, T+1, rows)`` and, with
+    ``traj``, the GP's error along the trajectories (its eta is the record ``eta``)."""
+    records = {"x": ro.x, "u": ro.u, **ro.info}
+    if unfiltered:
+        records.pop("u_nom", None)
+    for key, value in records.items():
+        if key not in _NOT_SAVED:
+            arrays.add(f"{name}/{key}", _numpy(value), optional=key not in _ALWAYS_SAVED)
+    arrays.add(f"{name}/h", _numpy(h))
     if traj is not None:
-        arrays.add(f"{name}/gp_abs_error", traj["err"].cpu().numpy(), tail=True)
-        arrays.add(f"{name}/gp_eta", traj["eta"].cpu().numpy(), tail=True)
+        arrays.add(f"{name}/gp_abs_error", _numpy(traj["err"]), tail=True)
+
+
+def _numpy(value: torch.Tensor) -> np.ndarray:
+    return value.detach().cpu().numpy()
 
 
 def _controller_metrics(setup: MonteCarloSetup, red: dict, t: torch.Tensor) -> dict:
@@ -763,10 +806,18 @@ class _Arrays:
     batches, each batch's per-run arrays go to ``rollouts/batch-NNNN.npz`` as they come
     (uncompressed, with its ``run_offset``) and :meth:`finish` joins them into rollouts.npz key
     by key (memory: one batch's array of one key) and removes the spool: the same rollouts.npz
-    for every batch size. Arrays that are not per run (``per_run=False``) are kept once."""
+    for every batch size. Arrays that are not per run (``per_run=False``) are kept once.
 
-    def __init__(self, out_dir: Path, batched: bool) -> None:
+    Floating arrays are stored as ``dtype`` (float32 by default: half the size; the metrics are
+    computed in float64 before). An ``optional`` array that is all zero / False in every run is
+    not stored; ``_skipped`` lists it as ``"key;dtype;shape"`` (``load_run`` restores it)."""
+
+    def __init__(self, out_dir: Path, batched: bool, dtype: str = "float32") -> None:
+        if dtype not in ARRAY_DTYPES:
+            raise ConfigError(expected("array_dtype", f"one of {list(ARRAY_DTYPES)}", dtype))
         self.out_dir, self.batched = out_dir, batched
+        self.dtype = np.dtype(dtype)
+        self.optional: dict[str, bool] = {}  # optional key -> any non-zero value seen
         self.spool_dir = out_dir / "rollouts"
         self.head: dict[str, object] = {}
         self.tail: dict[str, object] = {}
@@ -782,7 +833,19 @@ class _Arrays:
         self._zip = zipfile.ZipFile(self.files[-1], "w", zipfile.ZIP_STORED, allowZip64=True)
         self._write(self._zip, "run_offset", np.asarray(run_offset, dtype=np.int64))
 
-    def add(self, key: str, value: np.ndarray, *, per_run: bool = True, tail: bool = False):
+    def add(
+        self,
+        key: str,
+        value: np.ndarray,
+        *,
+        per_run: bool = True,
+        tail: bool = False,
+        optional: bool = False,
+    ):
+        if value.dtype.kind == "f" and value.dtype != self.dtype:
+            value = value.astype(self.dtype)
+        if optional:
+            self.optional[key] = self.optional.get(key, False) or bool(value.any())
         store = self.tail if tail else self.head
         if not (self.batched and per_run):
             store.setdefault(key, value)
@@ -797,10 +860,30 @@ class _Arrays:
             self._zip.close()
             self._zip = None
 
+    def _drop_empty(self) -> None:
+        """Remove the optional keys that were all zero in every run; list them in ``_skipped``."""
+        skipped = []
+        for key, nonzero in self.optional.items():
+            if nonzero:
+                continue
+            for store in (self.head, self.tail):
+                value = store.pop(key, None)
+                if value is None:
+                    continue
+                if value is _SPOOLED:
+                    dtype, rows, rest = self.shapes[key]
+                    shape = (rows, *rest)
+                else:
+                    dtype, shape = value.dtype, value.shape
+                skipped.append(f"{key};{np.dtype(dtype).str};{','.join(map(str, shape))}")
+        self.tail["_skipped"] = np.asarray(skipped, dtype=np.str_)
+
     def finish(self) -> None:
         path = self.out_dir / "rollouts.npz"
+        self._drop_empty()
         if not self.batched:
-            atomic_savez(path, **self.head, **self.tail)
+            arrays = {k: _time_series_layout(v) for k, v in {**self.head, **self.tail}.items()}
+            atomic_savez(path, **arrays)
             return
         start = time.perf_counter()
         _atomic(path, self._join)
@@ -843,6 +926,16 @@ class _Arrays:
     def _write(zf: zipfile.ZipFile, key: str, value: np.ndarray) -> None:
         with zf.open(f"{key}.npy", "w", force_zip64=True) as out:
             np.lib.format.write_array(out, np.asanyarray(value), allow_pickle=False)
+
+
+def _time_series_layout(value: np.ndarray) -> np.ndarray:
+    """A floating ``(R, T, ...)`` record in Fortran order (runs fastest: neighbouring bytes are
+    the runs' values at one step, which deflate compresses ~11% better; the paper experiment's
+    rollouts.npz 43.6 -> 38.9 MB). Shape and values are unchanged; ``numpy.load`` returns the
+    same array. Batched studies keep C order: their batches are joined by appending rows."""
+    if value.dtype.kind == "f" and value.ndim >= 3:
+        return np.asfortranarray(value)
+    return value
 
 
 def _copy_npy_data(spool: zipfile.ZipFile, key: str, out) -> None:
@@ -966,52 +1059,102 @@ def _ratio_figure(setup, bound_map, shown, out_dir, formats, plot_runs) -> list[
     return [Path(p).name for p in plots.save_figure(fig, out_dir, "gp_bound_ratio", formats)]
 
 
-def _figures(setup, shown: _FigureRuns, t, q_ref, out_dir, formats, plot_runs) -> list[str]:
+def _figures(
+    setup, shown: _FigureRuns, t, q_ref, out_dir, formats, plot_runs, *, animation: bool = False
+) -> list[str]:
+    """The run figures' file names: joint space (2-dof systems, over the configured barrier's
+    safe set), task space (robots), barriers, GP error and bound (a learned controller), control
+    inputs; with ``animation``, run 0's arm with min h(t) as GIF/MP4 (robots only)."""
+    from . import plots
+
+    rollouts, hs, traj_gp = shown.rollouts(), shown.h(), shown.traj()
+    t = t.cpu().numpy()
+    names = [n for n in ("ptsc", "ptsgpc") if n in rollouts] or list(rollouts)
+    windows = setup.schedule.windows
+    paths: list[str] = []
+
+    def save(fig, key: str) -> None:
+        paths.extend(plots.save_figure(fig, out_dir, key, formats))
+
+    if setup.system.block_dim == 2:
+        save(_joint_space_figure(setup, rollouts, names, t, q_ref, plot_runs), "joint_space")
+    if callable(getattr(setup.system, "frame_positions", None)):  # a robot: task-space picture
+        save(_task_space_figure(setup, rollouts, names, q_ref, plot_runs, len(t)), "task_space")
+    h = {n: hs[n][:plot_runs].cpu().numpy() for n in names}
+    unit = _barrier_unit(setup.barrier)
+    save(plots.barrier_figure(t, h, setup.barrier.names, windows, unit=unit), "barriers")
+    if traj_gp is not None:
+        err, eta = (traj_gp[k][:plot_runs].cpu().numpy() for k in ("err", "eta"))
+        save(plots.gp_error_figure(t[:-1], err, eta, windows=windows), "gp_error_bound")
+    name = "ptsgpc" if "ptsgpc" in rollouts else names[-1]
+    u = rollouts[name].u[:plot_runs].cpu().numpy()
+    title = f"{plots.controller_styles([name])[name].label} control inputs"
+    save(plots.control_figure(t[:-1], u, title, controller=name, windows=windows), "control_inputs")
+    if animation:
+        paths += _animation(setup, rollouts, hs, names, t, out_dir)
+    return [Path(p).name for p in paths]
+
+
+def _barrier_unit(barrier) -> str | None:
+    """The unit of h for the figure labels: rad for linear joint-space barriers, m for
+    task-space half-planes only; None (no unit shown) for anything else."""
+    from .safety.barriers import LinearBarrier, TaskSpaceBarrier
+
+    if isinstance(barrier, LinearBarrier):
+        return "rad"
+    if isinstance(barrier, TaskSpaceBarrier) and barrier.circles.shape[0] == 0:
+        return "m"
+    return None
+
+
+def _joint_space_figure(setup, rollouts, names, t, q_ref, plot_runs):
+    """Joint-space figure over the safe set of ``setup.barrier`` (evaluated on a grid)."""
     from . import plots
 
     m = setup.system.block_dim
-    rollouts, hs, traj_gp = shown.rollouts(), shown.h(), shown.traj()
-    t = t.cpu().numpy()
-    shown_names = [n for n in ("ptsc", "ptsgpc") if n in rollouts] or list(rollouts)
-    paths = []
-    if m == 2:
-        fig = plots.joint_space_figure(
-            q_ref.cpu().numpy(),
-            {n: rollouts[n].x[:plot_runs, :, :m].cpu().numpy() for n in shown_names},
-            plot_runs,
-        )
-        paths += plots.save_figure(fig, out_dir, "joint_space", formats)
-    if callable(getattr(setup.system, "frame_positions", None)):  # a robot: task-space picture
-        stride = max(1, len(t) // 300)
-        ref = plots.robot_frames(setup.system, q_ref, stride)
-        fr = {
-            n: plots.robot_frames(setup.system, rollouts[n].x[:plot_runs, :, :m], stride)
-            for n in shown_names
-        }
-        planar = float(np.ptp(ref[..., 2])) < 1e-9  # arm in the x-y plane: top view, else x-z
-        geometry = plots.task_space_geometry(setup.barrier)
-        fig = plots.task_space_figure(ref, fr, geometry, (0, 1) if planar else (0, 2), plot_runs)
-        paths += plots.save_figure(fig, out_dir, "task_space", formats)
-    fig = plots.barrier_figure(
-        t,
-        {n: hs[n][:plot_runs].cpu().numpy() for n in shown_names},
-        setup.barrier.names,
-        setup.schedule.windows,
+    return plots.joint_space_figure(
+        q_ref.cpu().numpy(),
+        {n: rollouts[n].x[:plot_runs, :, :m].cpu().numpy() for n in names},
+        plot_runs,
+        barrier=lambda q: setup.barrier(q.to(setup.x0)),
+        t=t,
+        windows=setup.schedule.windows,
     )
-    paths += plots.save_figure(fig, out_dir, "barriers", formats)
-    if traj_gp is not None:
-        fig = plots.gp_error_figure(
-            t[:-1],
-            traj_gp["err"][:plot_runs].cpu().numpy(),
-            traj_gp["eta"][:plot_runs].cpu().numpy(),
-        )
-        paths += plots.save_figure(fig, out_dir, "gp_error_bound", formats)
-    name = "ptsgpc" if "ptsgpc" in rollouts else shown_names[-1]
-    fig = plots.control_figure(
-        t[:-1], rollouts[name].u[:plot_runs].cpu().numpy(), f"{name.upper()} control inputs"
+
+
+def _task_space_figure(setup, rollouts, names, q_ref, plot_runs, steps: int):
+    """Task-space figure of a robot (top view of a planar arm, else x-z)."""
+    from . import plots
+
+    m, stride = setup.system.block_dim, max(1, steps // 300)
+    ref = plots.robot_frames(setup.system, q_ref, stride)
+    fr = {
+        n: plots.robot_frames(setup.system, rollouts[n].x[:plot_runs, :, :m], stride) for n in names
+    }
+    planar = float(np.ptp(ref[..., 2])) < 1e-9  # arm in the x-y plane: top view, else x-z
+    geometry = plots.task_space_geometry(setup.barrier)
+    return plots.task_space_figure(ref, fr, geometry, (0, 1) if planar else (0, 2), plot_runs)
+
+
+def _animation(setup, rollouts, hs, names, t, out_dir) -> list[str]:
+    """output.animation: run 0's arm and min h(t) per shown controller (robots only; skipped
+    with a logged message for other systems or without a writer)."""
+    from . import plots
+
+    if not callable(getattr(setup.system, "frame_positions", None)):
+        log.info("output.animation: the system is not a robot (no forward kinematics); skipped")
+        return []
+    m, stride = setup.system.block_dim, max(1, len(t) // 120)
+    frames = {
+        n: plots.robot_frames(setup.system, rollouts[n].x[:1, :, :m], stride)[0] for n in names
+    }
+    h = {n: hs[n][0, ::stride].cpu().numpy() for n in names}
+    planar = float(np.ptp(next(iter(frames.values()))[..., 2])) < 1e-9
+    axes = (0, 1) if planar else (0, 2)
+    path = plots.write_arm_animation(
+        out_dir, "animation", frames, t[::stride], h, axes=axes, windows=setup.schedule.windows
     )
-    paths += plots.save_figure(fig, out_dir, "control_inputs", formats)
-    return [Path(p).name for p in paths]
+    return [] if path is None else [path]
 
 
 def _num(value, spec: str) -> str:

@@ -45,7 +45,6 @@ import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
-from tqdm.auto import tqdm
 
 from .config import config_dir
 from .controllers import ControllerSpec
@@ -53,6 +52,7 @@ from .exceptions import ConfigError, expected
 from .experiment import MonteCarloSetup
 from .learning.bound import ErrorBound
 from .learning.gp import MultiOutputGP
+from .progress import progress as progress_bar
 from .safety.chain import BarrierChain
 from .safety.feasibility import farkas_certificate, stack_bounds
 from .safety.filter import SafetyQP
@@ -224,7 +224,13 @@ def make_chain(setup: MonteCarloSetup) -> BarrierChain:
     """A fresh chain, built exactly as ``MonteCarloSetup.controller`` builds a filter's."""
     s = setup
     return BarrierChain(
-        s.barrier, s.system.order, s.system.block_dim, s.schedule, s.gains, s.dt, s.kappa
+        s.barrier,
+        order=s.system.order,
+        dof=s.system.block_dim,
+        schedule=s.schedule,
+        gains=s.gains,
+        dt=s.dt,
+        kappa=s.kappa,
     )
 
 
@@ -321,7 +327,9 @@ def make_qp(setup: MonteCarloSetup) -> SafetyQP:
     batched solver that proposes the witnesses."""
     s = setup
     kw = dict(dtype=s.x0.dtype, device=s.x0.device)
-    return SafetyQP(s.system.block_dim, s.barrier.dim, **kw, **s.qp_kwargs)
+    return SafetyQP(
+        num_inputs=s.system.block_dim, num_constraints=s.barrier.dim, **kw, **s.qp_kwargs
+    )
 
 
 def _one_map(sub, qp, terms, spec, t, x, generator) -> dict:
@@ -387,7 +395,7 @@ def feasibility_maps(
     terms, gen = ModelTerms(sub), torch.Generator().manual_seed(seed)
     jobs = [(i, t, c) for i, t in enumerate(opts["times"]) for c in range(len(names))]
     with torch.no_grad():
-        for i, t, c in tqdm(jobs, desc="feasibility", disable=not progress, leave=False):
+        for i, t, c in progress_bar(jobs, desc="feasibility", disable=not progress, leave=False):
             other = fixed_block(sub, opts["slice"], opts["fixed"], t)
             x = grid_states(axes, opts["slice"], other)
             res = _one_map(sub, qp, terms, filters[names[c]], t, x, gen)
@@ -423,15 +431,19 @@ def _draw_zero_levels(ax, a0, a1, h: np.ndarray, style: str, color: str) -> None
 def _draw_panel(ax, result: dict, c: int, i: int) -> None:
     from matplotlib.colors import ListedColormap
 
+    from .plots import COLORS  # the run figures' colour table
+
     a0, a1 = result["axes"]
     mask, h1, h2 = result["infeasible"][c, i], result["h1"][i], result["h2"][c, i]
     safe = (h1 >= 0).all(-1)
     if safe.any() and not safe.all():
-        ax.contourf(a0, a1, safe.T.astype(float), levels=[0.5, 1.5], colors="tab:green", alpha=0.15)
-    cmap = ListedColormap([(1, 1, 1, 0), "tab:red"])
+        ax.contourf(
+            a0, a1, safe.T.astype(float), levels=[0.5, 1.5], colors=COLORS["safe"], alpha=0.15
+        )
+    cmap = ListedColormap([(1, 1, 1, 0), COLORS["infeasible"]])
     ax.pcolormesh(a0, a1, mask.T.astype(float), cmap=cmap, vmin=0, vmax=1, shading="nearest")
-    _draw_zero_levels(ax, a0, a1, h1, "solid", "tab:green")
-    _draw_zero_levels(ax, a0, a1, h2, "dashed", "tab:blue")
+    _draw_zero_levels(ax, a0, a1, h1, "solid", COLORS["safe"])
+    _draw_zero_levels(ax, a0, a1, h2, "dashed", COLORS["h2_zero"])
     name, stats = result["controllers"][c], result["stats"][result["controllers"][c]][i]
     ax.set_title(f"{name}, t = {stats['time']:g} s: {stats['infeasible_fraction']:.1%} infeasible")
 

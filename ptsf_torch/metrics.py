@@ -229,8 +229,11 @@ def reduce_rollout(
     schedule,
     tol,
     bound_ok: torch.Tensor | None = None,
+    u_bounds: tuple | None = None,
 ) -> dict:
-    """Step 1 of :func:`rollout_summary`: its per-run facts (arguments as there).
+    """Step 1 of :func:`rollout_summary`: its per-run facts (arguments as there; ``u_bounds``:
+    the QP's ``(u_min, u_max)``, each None or ``(m,)``, for the torque-limit activity
+    ``saturated (R, m)``, see :func:`input_saturation`).
 
     ``ptsf`` (:func:`window_reduction`), ``keep (R,)`` (not faulted), ``sq_err (R,)`` (sum of
     the squared tracking errors over the ``sq_numel`` = (T+1) m entries of the run), ``faults``
@@ -239,6 +242,8 @@ def reduce_rollout(
     run), ``max_abs_u (R,)``, ``gain_violated (R,)`` and ``diagnostics`` (per window, see
     :func:`_diagnostics_reduction`)."""
     info = ro.info
+    if u_bounds is not None and all(b is None for b in u_bounds):
+        u_bounds = None  # no input bounds: no torque-limit activity to report
     checks = {k: info.get(k) for k in ("infeasible", "qp_failed", "gain_violated")}
     checks["bound_ok"] = bound_ok
     fault = info.get("fault")
@@ -258,7 +263,28 @@ def reduce_rollout(
         "cap_numel": cap[0].numel() if cap is not None and cap.shape[0] else 0,
         "gain_violated": gv.reshape(ro.runs, -1).any(1) if gv is not None else None,
         "diagnostics": _diagnostics_reduction(ro, h, schedule),
+        "saturated": None if u_bounds is None else input_saturation(ro.u, *u_bounds),
+        "saturated_any": None if u_bounds is None else input_saturation(ro.u, *u_bounds, True),
     }
+
+
+#: an input within this relative distance of its bound counts as saturated (the QP's solution on
+#: an active bound is exact to ~1e-12; the polish solves the active set exactly)
+SATURATION_RTOL = 1e-6
+
+
+def input_saturation(u: torch.Tensor, u_min=None, u_max=None, any_joint: bool = False):
+    """Per-run number of steps with input j on a bound, ``(R, m)`` int64 for ``u (R, T, m)``;
+    ``any_joint``: steps with some input on a bound ``(R,)``. u_j saturated where
+    u_j >= u_max,j - eps_j or u_j <= u_min,j + eps_j, eps_j = SATURATION_RTOL max(1, |bound_j|).
+    """
+    sat = torch.zeros(u.shape, dtype=torch.bool, device=u.device)
+    for bound, sign in ((u_max, 1.0), (u_min, -1.0)):
+        if bound is not None:
+            b = torch.as_tensor(bound, dtype=u.dtype, device=u.device).expand(u.shape[-1])
+            eps = SATURATION_RTOL * b.abs().clamp_min(1.0)
+            sat |= sign * (u - b) >= -eps
+    return sat.any(-1).sum(1) if any_joint else sat.sum(1)
 
 
 def _row_sums(x: torch.Tensor) -> torch.Tensor:
@@ -442,8 +468,26 @@ def summarise_rollout(red: dict, t: torch.Tensor, schedule) -> dict:
     )
     gv = red["gain_violated"]
     out["gain_condition_violated_runs"] = int(gv.sum()) if gv is not None else 0
+    out.update(_torque_limit_activity(red, keep, int(t.numel()) - 1))
     out.update(_window_diagnostics(red["diagnostics"], float(t[1] - t[0])))
     return out
+
+
+def _torque_limit_activity(red: dict, keep: torch.Tensor, steps: int) -> dict:
+    """``torque_limit_active_fraction``: the fraction of control steps (runs not faulted) with
+    some input on its bound, ``..._per_joint`` per joint, ``torque_limit_active_runs``: runs
+    with at least one such step (absent when the QP has no input bounds)."""
+    sat, any_ = red.get("saturated"), red.get("saturated_any")
+    if sat is None or any_ is None:
+        return {}
+    n = int(keep.sum()) * steps
+    return {
+        "torque_limit_active_fraction": float(any_[keep].sum()) / n if n else None,
+        "torque_limit_active_fraction_per_joint": (sat[keep].sum(0).double() / n).tolist()
+        if n
+        else None,
+        "torque_limit_active_runs": int((any_[keep] > 0).sum()),
+    }
 
 
 def _window_diagnostics(diag: list[dict | None], dt: float) -> dict[str, list]:

@@ -292,7 +292,15 @@ def _series(rows: list[dict], metric: str) -> dict[str, list]:
 
 
 def _plot(path: Path, rows: list[dict], key: str, metric: str, series: dict) -> None:
+    _plot_figure(rows, key, metric, series).savefig(path, dpi=120, bbox_inches="tight")
+
+
+def _plot_figure(rows: list[dict], key: str, metric: str, series: dict):
+    """``metric`` against the levels of ``key``: per series (controller) the mean over the other
+    keys (line) and every job (dots), in the run figures' styles (plots.STYLES)."""
     from matplotlib.figure import Figure
+
+    from .plots import controller_styles, legend_outside, metric_label
 
     levels = list({repr(r.get(key)): r.get(key) for r in rows}.values())
     numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in levels)
@@ -300,6 +308,7 @@ def _plot(path: Path, rows: list[dict], key: str, metric: str, series: dict) -> 
     pos = {repr(v): i for i, v in enumerate(levels)}
     fig = Figure(figsize=(6.0, 4.0))
     ax = fig.add_subplot()
+    styles = controller_styles(list(series))
     plotted = False
     for label, vals in series.items():
         pts = [
@@ -314,20 +323,30 @@ def _plot(path: Path, rows: list[dict], key: str, metric: str, series: dict) -> 
             for i in range(len(levels))
             if (at := [v for p, v in pts if p == i])
         ]
-        line = ax.plot([i for i, _ in means], [m for _, m in means], marker="o", label=label)[0]
-        ax.scatter([p for p, _ in pts], [v for _, v in pts], color=line.get_color(), alpha=0.35)
+        st = styles[label]
+        ax.plot(
+            [i for i, _ in means],
+            [m for _, m in means],
+            marker=st.marker or "o",
+            color=st.color,
+            ls=st.linestyle,
+            label=f"{st.label} (mean)",
+        )
+        ax.scatter([p for p, _ in pts], [v for _, v in pts], color=st.color, alpha=0.35)
         plotted = True
     ax.set_xticks(range(len(levels)), [_fmt(v) for v in levels])
     ax.set_xlim(-0.5, len(levels) - 0.5)
     ax.set_xlabel(key)
-    ax.set_ylabel(metric)
-    ax.set_title(f"{metric} vs {key} (mean over the other keys; dots: jobs)", fontsize=10)
+    ax.set_ylabel(metric_label(metric))
+    ax.set_title(
+        f"{metric_label(metric)} vs {key} (mean over the other keys; dots: jobs)", fontsize=10
+    )
     ax.grid(alpha=0.3)
     if plotted:
-        ax.legend()
+        legend_outside(ax)
     else:
         ax.text(0.5, 0.5, "no finite values", transform=ax.transAxes, ha="center")
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    return fig
 
 
 def _safe(name: str) -> str:

@@ -26,6 +26,7 @@ __all__ = [
     "LIPSCHITZ_SAFETY_FACTOR",
     "LIPSCHITZ_SAMPLES",
     "COVERAGE_CHUNK",
+    "DATA_CHUNK_RUNS",
     "FARKAS_TOL",
     "GAIN_FEASIBILITY_MARGIN",
 ]
@@ -105,6 +106,11 @@ LIPSCHITZ_SAMPLES = 1024
 #: Check points per posterior call of the uniform bound check (learning.coverage): bounds the
 #: (R, chunk, N) kernel rows of the dense posterior path to ~0.3 GB for R = 100, N = 900, m = 1.
 COVERAGE_CHUNK = 512
+
+#: Runs per evaluation of the true d when the training data are made (learning.data): d's
+#: intermediates stay those of 250 runs (~4 MB per (R, N, m) buffer at N = 900, m = 2), so a
+#: 10000-run study holds one (R, N, m) target buffer, not three.
+DATA_CHUNK_RUNS = 250
 
 #: A Farkas vector y (sum y = 1, normalised rows) proves infeasibility when b^T y exceeds this:
 #: far above HiGHS's ~1e-9 feasibility tolerance, far below any margin that matters (input units).

@@ -18,10 +18,10 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import torch
-from tqdm.auto import tqdm
 
 from ._validation import check_last_dim, check_positive
 from .exceptions import ConfigError, ShapeError, SimulationError, expected
+from .progress import progress as progress_bar
 
 __all__ = [
     "Controller",
@@ -107,6 +107,22 @@ def integrator_step(
     raise ConfigError(expected("sim.method", "'rk4' or 'euler'", method))
 
 
+def _check_sampling_period(controller, dt: float) -> None:
+    """One dt: a controller built for a sampling period (``controller.dt``, e.g. the safety
+    filter's BarrierChain) runs only in a rollout with that step. A mismatch changed results
+    silently before (min h 6.98e-4 -> 3.81e-3 with the chain at 1e-3 and the rollout at 2e-3)."""
+    period = getattr(controller, "dt", None)
+    if period is not None and not math.isclose(float(period), float(dt), rel_tol=1e-12):
+        raise ConfigError(
+            expected(
+                "dt",
+                f"the controller's sampling period {period} (the dt its BarrierChain was built "
+                "with; build the chain and the rollout with one dt)",
+                dt,
+            )
+        )
+
+
 def _check_finite(name: str, value: torch.Tensor, t: float, what: str, info=None) -> None:
     finite = torch.isfinite(value.reshape(value.shape[0], -1)).all(dim=1)
     if not bool(finite.all()):
@@ -171,6 +187,7 @@ def rollout(
     isolate = on_fault == "isolate"
     check_positive("sim.dt", dt)
     check_positive("sim.horizon", horizon)
+    _check_sampling_period(controller, dt)
     if x0.ndim != 2:
         raise ConfigError(expected("x0", "a tensor of shape (R, m*n)", tuple(x0.shape)))
     steps = int(round(horizon / dt))
@@ -196,7 +213,10 @@ def rollout(
         return u, info
 
     with grad_ctx:
-        for k in tqdm(range(steps), desc=desc, disable=not progress, leave=False, mininterval=0.5):
+        bar = progress_bar(
+            range(steps), desc=desc, disable=not progress, leave=False, mininterval=0.5
+        )
+        for k in bar:
             t = t0 + k * dt
             n_sub = controller.control_substeps(t) if max_sub > 1 else 1
             u, info = control(t, x)

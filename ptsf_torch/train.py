@@ -47,6 +47,7 @@ from .jobs import (
 )
 from .learning.bound import ErrorBound, build_bound
 from .learning.data import InputMap, make_dataset, paper_box
+from .progress import job_scope
 from .reference import LinearFeedbackController
 from .safety.blowup import PhiCap, WindowSchedule
 from .safety.chain import BarrierChain
@@ -115,7 +116,9 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
     schedule = WindowSchedule(_plain(cfg.safety.windows), cfg.safety.alpha)
     gains = GainPolicy(**OmegaConf.to_container(cfg.safety.gains))
     # one chain now so that gain lengths and the like fail before any work (safety.chain)
-    BarrierChain(barrier, n, m, schedule, gains, cfg.sim.dt, cap=_phi_cap(cfg))
+    BarrierChain(
+        barrier, order=n, dof=m, schedule=schedule, gains=gains, dt=cfg.sim.dt, cap=_phi_cap(cfg)
+    )
     if gains.kind == "feasible" and n != 2:  # safety.feasibility: c_1 enters affinely for n = 2
         raise ConfigError(
             expected(
@@ -134,17 +137,23 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
         specs[name] = spec
     if not specs:
         raise ConfigError(expected("controllers", "at least one controller", {}))
+    # robot.torque_limits=urdf: the URDF's effort limits (robots.limits)
+    from .robots.limits import resolve_input_limits
+
+    u_min, u_max = resolve_input_limits(
+        robot, u_min=_plain(cfg.qp.u_min), u_max=_plain(cfg.qp.u_max)
+    )
     qp_kwargs = dict(
         solver=cfg.qp.solver,
-        u_min=_plain(cfg.qp.u_min),
-        u_max=_plain(cfg.qp.u_max),
+        u_min=u_min,
+        u_max=u_max,
         slack_weight=cfg.qp.slack_weight,
         polish=cfg.qp.polish,
     )
     # build one QP now so that a bad qp config fails before any work
     from .safety.filter import SafetyQP
 
-    SafetyQP(m, barrier.dim, **qp_kwargs, **kw)
+    SafetyQP(num_inputs=m, num_constraints=barrier.dim, **qp_kwargs, **kw)
     input_map = InputMap(cfg.data.input, m, robot.state_dim)
     _check_learning_config(cfg, m, input_map.dim)
     _check_memory(cfg, robot, barrier, specs, input_map.dim)
@@ -470,6 +479,8 @@ def run(cfg: DictConfig, out_dir: Path, *, job: dict | None = None) -> dict:
         cfg.output.plot_runs,
         specs=specs,
         bound_map=bound_map,
+        animation=cfg.output.animation,
+        array_dtype=cfg.output.array_dtype,
     )
     metrics["timings_s"]["total"] = time.perf_counter() - start
     metrics["peak_rss_gib"] = _peak_rss_gib()
@@ -586,7 +597,7 @@ def main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
     out_dir = Path(hc.runtime.output_dir)
     overrides = [str(o) for o in hc.overrides.task]
-    with _compact_errors(), RunFolderLock(out_dir):
+    with _compact_errors(), RunFolderLock(out_dir), job_scope(_sweep_label(hc)):
         try:
             job = job_record(cfg, overrides)
             if is_finished(cfg, out_dir, job):
@@ -604,6 +615,13 @@ def main(cfg: DictConfig) -> None:
         except Exception as err:
             write_error(out_dir, err, overrides)
             raise
+
+
+def _sweep_label(hc) -> str | None:
+    """``job N`` for the N-th job of a ``-m`` sweep (its lines and bars carry it), else None."""
+    from hydra.types import RunMode
+
+    return f"job {hc.job.num}" if hc.mode == RunMode.MULTIRUN else None
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ from ptsf_torch.bench import run_bench
 from ptsf_torch.config import config_dir
 
 
-def test_bench_quick_mode_writes_results(tmp_path):
+def test_bench_quick_mode_writes_results(tmp_path, capsys):
     with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
         cfg = compose(
             config_name="bench", overrides=["bench.quick=true", "bench.full_experiment=false"]
@@ -21,6 +21,15 @@ def test_bench_quick_mode_writes_results(tmp_path):
     assert saved["baseline"]["step_ms"] > 0 and saved["speedup"]["control_step"] > 0
     assert {r["structure"] for r in saved["gp_training"]} <= {"kronecker", "dense"}
     assert res["targets"] and all("met" in r for r in res["targets"])
+    # quick mode: said first and last, no verdicts; the items are numbered in the order they run
+    out = capsys.readouterr().out
+    assert out.count("quick mode (bench.quick=true)") == 2
+    assert all(r["met"] is None for r in saved["targets"])
+    assert "| yes |" not in out and "| no |" not in out
+    steps = [line.split(" ", 1)[0] for line in out.splitlines() if line[:1].isdigit()]
+    steps = [s for s in steps if "/" in s]
+    total = len(steps)
+    assert total >= 5 and steps == [f"{i}/{total}" for i in range(1, total + 1)]
 
 
 def test_bench_streaming_item_alone(tmp_path):

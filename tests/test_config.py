@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import pytest
+import torch
 from hydra.errors import ConfigCompositionException
 from hydra.utils import instantiate
 
@@ -64,8 +65,16 @@ def test_every_controller_instantiates(compose_cfg, name):
 
 @pytest.mark.parametrize("name", _options("uncertainty"))
 def test_every_uncertainty_instantiates(compose_cfg, name):
-    cfg = compose_cfg([f"uncertainty={name}"])
-    assert isinstance(instantiate(cfg.uncertainty.model), SinusoidalUncertainty)
+    """Every uncertainty family (with its own robot where one of that name exists: the panda's d
+    is computed from the robot model) has the family contract: ``m`` outputs and
+    ``with_offset``, and a member maps states (R, N, m n) to (R, N, m)."""
+    robot = [f"robot={name}"] if name in _options("robot") else []
+    cfg = compose_cfg([f"uncertainty={name}", *robot])
+    family = instantiate(cfg.uncertainty.model)
+    assert isinstance(family, SinusoidalUncertainty) or name == "panda"
+    member = family.with_offset(torch.zeros(3, family.m, dtype=torch.float64))
+    x = torch.zeros(3, 5, 2 * family.m, dtype=torch.float64)
+    assert member(x).shape == (3, 5, family.m)
 
 
 @pytest.mark.parametrize(

@@ -303,7 +303,7 @@ def test_qp_and_error_bound_refuse_float32():
     from ptsf_torch.uncertainty import SinusoidalUncertainty
 
     with pytest.raises(ConfigError, match=r"^dtype: expected torch.float64 \(float32 breaks"):
-        SafetyQP(2, 4, dtype=torch.float32)
+        SafetyQP(num_inputs=2, num_constraints=4, dtype=torch.float32)
     d = SinusoidalUncertainty([[5.0, 0.0], [0.0, 5.0]], [[0.0, 3.0], [3.0, 0.0]], [0.0, 30.0])
     d = d.with_offset(torch.zeros(1, 2, dtype=torch.float32))
     data = make_dataset(d, 1, InputMap("x1", 2, 4), paper_box(), 16, dtype=torch.float32)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from ptsf_torch.runs import load_arrays
 from ptsf_torch.train import build_setup, run
 
 FAST = ["progress=false", "output.formats=[png]", "bound.test_points=50"]
@@ -23,9 +24,9 @@ def _check(metrics, out, runs, steps, state_dim, d_h, controllers=("nominal", "p
     for name in controllers:
         c = saved["controllers"][name]
         assert len(c["ptsf_rate"]) == 2 and len(c["min_h"]) == d_h
-    arrays = np.load(out / "rollouts.npz")
+    arrays = load_arrays(out / "rollouts.npz")
     assert arrays["ptsgpc/x"].shape == (runs, steps + 1, state_dim)
-    assert arrays["ptsgpc/h_all"].shape == (runs, steps + 1, d_h)
+    assert arrays["ptsgpc/h"].shape == (runs, steps + 1, d_h)
     assert metrics["controllers"]["ptsc"]["max_abs_u"] == saved["controllers"]["ptsc"]["max_abs_u"]
     return saved
 
@@ -73,7 +74,7 @@ def test_iiwa7_builds_and_steps(compose_cfg, tmp_path):
         [
             "+experiment=iiwa7",
             "runs=1",
-            "sim.horizon=0.01",
+            "sim.horizon=0.008",  # two steps of the config's dt = 4 ms
             "data.num_points=30",
             "gp.optimize=false",
             "output.figures=false",
@@ -104,7 +105,7 @@ def test_online_controller_through_the_config(compose_cfg, tmp_path):
     metrics = run(cfg, tmp_path)
     on, off = metrics["controllers"]["ptsgpc_online"], metrics["controllers"]["ptsgpc"]
     assert len(on["ptsf_rate"]) == 2
-    arrays = np.load(tmp_path / "rollouts.npz")
+    arrays = load_arrays(tmp_path / "rollouts.npz")
     eta_on, eta_off = arrays["ptsgpc_online/eta"], arrays["ptsgpc/eta"]
     # identical until the first online point arrives, then the online model's eta differs
     np.testing.assert_allclose(eta_on[:, :5], eta_off[:, :5], rtol=0, atol=1e-9)

@@ -9,7 +9,6 @@ import dataclasses
 import json
 import math
 
-import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -21,6 +20,7 @@ from ptsf_torch.experiment import MonteCarloSetup, run_controllers
 from ptsf_torch.metrics import ptsf_metrics, rollout_summary
 from ptsf_torch.robots import TwoLinkArm
 from ptsf_torch.robots.base import Manipulator
+from ptsf_torch.runs import load_arrays
 from ptsf_torch.safety import SafetyQP
 from ptsf_torch.simulate import Fault, Rollout, concat_rollouts
 from ptsf_torch.train import _train_gp, build_setup, run
@@ -226,9 +226,9 @@ def _failing_layer(qp, bad_u_nom, mode):
 @pytest.mark.parametrize("mode", ["raise", "nan"])
 def test_qp_solver_failure_on_infeasible_problem_is_marked_not_raised(mode):
     A, b, u_nom = _problems()
-    ref = SafetyQP(2, 3)(A, b, u_nom)
+    ref = SafetyQP(num_inputs=2, num_constraints=3)(A, b, u_nom)
     assert ref.infeasible[1] and not ref.failed.any()
-    qp = SafetyQP(2, 3)
+    qp = SafetyQP(num_inputs=2, num_constraints=3)
     _failing_layer(qp, u_nom[1], mode)
     with pytest.warns(RuntimeWarning, match="one at a time") if mode == "raise" else _nothing():
         res = qp(A, b, u_nom)
@@ -241,9 +241,9 @@ def test_qp_solver_failure_on_infeasible_problem_is_marked_not_raised(mode):
 def test_qp_solver_failure_on_feasible_problem_is_recovered_exactly():
     """The active-set fallback solves a feasible problem the solver failed on exactly."""
     A, b, u_nom = _problems()
-    ref = SafetyQP(2, 3)(A, b, u_nom)
+    ref = SafetyQP(num_inputs=2, num_constraints=3)(A, b, u_nom)
     j = int((~ref.infeasible).nonzero()[0])
-    qp = SafetyQP(2, 3)
+    qp = SafetyQP(num_inputs=2, num_constraints=3)
     _failing_layer(qp, u_nom[j], "nan")
     res = qp(A, b, u_nom)
     assert not res.failed.any() and not res.infeasible[j]
@@ -252,12 +252,12 @@ def test_qp_solver_failure_on_feasible_problem_is_recovered_exactly():
 
 def test_qp_non_finite_problem_is_never_passed_to_the_solver():
     A, b, u_nom = _problems()
-    ref = SafetyQP(2, 3)(A, b, u_nom)
+    ref = SafetyQP(num_inputs=2, num_constraints=3)(A, b, u_nom)
     A = A.clone()
     A[3, 0, 0] = math.nan
     b = b.clone()
     b[4, 1] = math.inf
-    qp = SafetyQP(2, 3)
+    qp = SafetyQP(num_inputs=2, num_constraints=3)
     seen = []
     layer = qp.layer
 
@@ -387,7 +387,7 @@ def test_train_run_reports_faulted_runs_in_metrics_json(tmp_path, monkeypatch):
     faulted = saved["controllers"]["ptsgpc"]["faulted_runs"]
     assert [(f["run"], f["time"]) for f in faulted] == [(1, pytest.approx(T_FAULT))]
     assert all(not saved["controllers"][c]["faulted_runs"] for c in ("nominal", "ptsc", "oracle"))
-    arrays = np.load(tmp_path / "rollouts.npz")
+    arrays = load_arrays(tmp_path / "rollouts.npz")
     assert arrays["ptsgpc/fault"].tolist() == [False, True, False]
     assert arrays["ptsgpc/qp_failed"].sum() == saved["controllers"]["ptsgpc"]["qp_failed_steps"]
     assert metrics["controllers"]["ptsgpc"]["faulted_runs"] == faulted

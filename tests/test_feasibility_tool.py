@@ -49,7 +49,9 @@ def _linprog_infeasible(setup, gp, bound, spec, t, x):
     else:
         mu = eta = None
     s = setup
-    chain = BarrierChain(s.barrier, 2, 2, s.schedule, s.gains, s.dt, s.kappa)
+    chain = BarrierChain(
+        s.barrier, order=2, dof=2, schedule=s.schedule, gains=s.gains, dt=s.dt, kappa=s.kappa
+    )
     f, g = s.system.f_and_g(x)
     nu = s.sampled_data["constant"]
     chain.start_window(s.schedule.index(t), t, x, f=f, g=g, mu=mu, eta=eta, link_margin=nu)

@@ -1,13 +1,23 @@
-"""Gradients through the differentiable closed loop (issue 5)."""
+"""The excess over the oracle and its gradients through the differentiable closed loop
+(issues 5, 14)."""
 
 import math
 
 import pytest
 import torch
 
-from ptsf_torch.controllers import GPModel, SafetyFilterController
+from ptsf_torch.controllers import ControllerSpec, GPModel, OracleModel, SafetyFilterController
+from ptsf_torch.exceptions import ConfigError
 from ptsf_torch.experiment import MonteCarloSetup
-from ptsf_torch.finetune import LossWeights, SharedHyperparameters, closed_loop_loss
+from ptsf_torch.finetune import (
+    CostWeights,
+    ExactModel,
+    SharedHyperparameters,
+    closed_loop_cost,
+    excess_over_oracle,
+    split_cost,
+    stack_runs,
+)
 from ptsf_torch.learning import ErrorBound, InputMap, MultiOutputGP, make_dataset
 from ptsf_torch.reference import SinusoidalReference, pd_controller
 from ptsf_torch.robots import TwoLinkArm
@@ -19,7 +29,7 @@ from ptsf_torch.safety import (
     WindowSchedule,
     paper_joint_barrier,
 )
-from ptsf_torch.simulate import integrator_step
+from ptsf_torch.simulate import integrator_step, rollout
 from ptsf_torch.systems import Plant
 from ptsf_torch.uncertainty import SinusoidalUncertainty, sample_offsets
 
@@ -92,13 +102,15 @@ def _loss_fn(setup, steps, names):
         )
         setup.gains.c_last = sp(vals["c_last"])
         setup.schedule.alpha = sp(vals["alpha"])
-        chain = BarrierChain(setup.barrier, 2, 2, setup.schedule, setup.gains, setup.dt)
+        chain = BarrierChain(
+            setup.barrier, order=2, dof=2, schedule=setup.schedule, gains=setup.gains, dt=setup.dt
+        )
         ctrl = SafetyFilterController(
             setup.system,
-            setup.nominal,
-            chain,
-            SafetyQP(2, 4),
-            GPModel(setup.gp, setup.bound, setup.input_map),
+            nominal=setup.nominal,
+            chain=chain,
+            qp=SafetyQP(num_inputs=2, num_constraints=4),
+            model=GPModel(setup.gp, setup.bound, setup.input_map),
         )
         plant = Plant(setup.system, setup.d_true)
         x = setup.x0
@@ -132,26 +144,104 @@ def test_gradcheck_through_short_rollout(inside):
     assert torch.autograd.gradcheck(f, tuple(inits), eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
-def test_full_loss_gradient_matches_finite_differences_in_one_lengthscale():
+WINDOW = (0.0, 0.02)
+
+
+def _excess_mean(setup, weights, window, scale=None, backward=False, tbptt=100):
+    from ptsf_torch.learning.calibration import with_scale
+
+    bound = setup.bound if scale is None else with_scale(setup.bound, scale)
+    model = GPModel(setup.gp, bound, setup.input_map)
+    cost = closed_loop_cost(
+        setup, model, weights=weights, window=window, tbptt_steps=tbptt, backward=backward
+    )
+    return cost
+
+
+def test_excess_is_exactly_zero_for_the_exact_d_with_zero_eta():
+    """The GP replaced by mu = d, eta = 0 through the GP controller's code path: the excess over
+    the oracle (same runs) is exactly 0, per run and per term; a real GP's is not."""
+    setup = _setup(False)
+    setup.horizon = 0.03
+    weights = CostWeights(tracking=1.0, slack=1.0, safety=100.0)
+    window = (0.0, 0.03)
+    oracle = closed_loop_cost(setup, OracleModel(setup.d_true), weights=weights, window=window)
+    exact = closed_loop_cost(setup, ExactModel(setup.d_true), weights=weights, window=window)
+    ex = excess_over_oracle(exact, oracle)
+    assert torch.equal(ex["total"], torch.zeros_like(ex["total"]))
+    assert all(torch.equal(v, torch.zeros_like(v)) for v in ex["terms"].values())
+    # the same in one stacked batch (the evaluation's path), and a GP's excess is not 0
+    both, model, sizes = stack_runs(
+        [(setup, OracleModel(setup.d_true)), (setup, ExactModel(setup.d_true))]
+    )
+    parts = split_cost(closed_loop_cost(both, model, weights=weights, window=window), sizes)
+    assert torch.equal(excess_over_oracle(parts[1], parts[0])["total"], torch.zeros(2, dtype=D))
+    gp = _excess_mean(setup, weights, window)
+    assert float(excess_over_oracle(gp, oracle)["total"].abs().max()) > 1e-6
+
+
+def test_cost_terms_follow_their_definitions():
+    """Tracking is the time average of ||q - q_d||^2 over the window; safety counts h < 0 only
+    from the end of the first window on; window checked against the horizon."""
     setup = _setup(False)
     setup.horizon = 0.02
-    weights = LossWeights(tracking=1.0, safety=10.0, slack=1.0, conservatism=1e-4)
+    w = CostWeights(tracking=2.0, slack=0.0, safety=1.0)
+    cost = closed_loop_cost(
+        setup, OracleModel(setup.d_true), weights=w, window=(0.0, 0.02), record=True
+    )
+    assert cost.h.shape == (2, 21, 4) and cost.t.shape == (21,)
+    assert torch.equal(cost.terms["safety"], torch.zeros(2, dtype=D))  # t < 1: first window
+    # independently: the library's rollout of the oracle filter, averaged by hand
+    ro = rollout(
+        Plant(setup.system, setup.d_true),
+        setup.controller(ControllerSpec("o", True, "oracle")),
+        setup.x0,
+        0.02,
+        setup.dt,
+    )
+    err = ro.x[:, :20, :2] - setup.reference.derivative(ro.t[:20]).to(ro.x)
+    assert torch.allclose(cost.terms["tracking"], 2.0 * err.pow(2).sum(-1).mean(-1), rtol=1e-12)
+    assert torch.allclose(cost.h[:, :20], setup.barrier(ro.x[:, :20, :2]), rtol=1e-12, atol=1e-14)
+    with pytest.raises(ConfigError, match="finetune.loss_window"):
+        closed_loop_cost(setup, OracleModel(setup.d_true), weights=w, window=(0.0, 0.5))
+    with pytest.raises(ConfigError, match="finetune.weights.safety"):
+        CostWeights(safety=-1.0)
+
+
+@pytest.mark.parametrize("calibrated", [False, True], ids=["lemma1-scale", "calibrated-scale"])
+def test_excess_gradient_matches_finite_differences_in_one_lengthscale(calibrated):
+    """d(mean excess)/d(raw lengthscale of output 1) by autograd (no truncation) equals central
+    differences (float64); with the calibrated scale the gradient also flows through the
+    conformal order statistic of the training runs' scores."""
+    from ptsf_torch.learning.calibration import conformal_scale, scores_at
+    from ptsf_torch.learning.coverage import check_points
+
+    setup = _setup(False)
+    setup.horizon = 0.02
+    weights = CostWeights(tracking=1.0, slack=1.0, safety=10.0)
     params = SharedHyperparameters(setup.gp, setup, ("lengthscale",))
+    grid = check_points(setup.gp.data.box, resolution=9)[0]
+
+    def scale():
+        if not calibrated:
+            return None
+        return conformal_scale(
+            scores_at(setup.gp, setup.bound, setup.d_true, setup.input_map, grid), 0.02, clip=True
+        )
+
     params.apply(setup.gp, setup)
-    closed_loop_loss(setup, 0.02, weights, tbptt_steps=20, backward=True)  # no truncation
+    _excess_mean(setup, weights, WINDOW, scale(), backward=True, tbptt=50)
     grad = params.raw_lengthscale.grad[0].item()
-    eps = 1e-5
-    vals = []
+    eps, vals = 1e-5, []
     for sign in (1, -1):
         with torch.no_grad():
             params.raw_lengthscale[0] += sign * eps
-        params.apply(setup.gp, setup)
-        vals.append(closed_loop_loss(setup, 0.02, weights, backward=False)[0])
-        with torch.no_grad():
+            params.apply(setup.gp, setup, detach=True)
+            vals.append(float(_excess_mean(setup, weights, WINDOW, scale()).total.mean()))
             params.raw_lengthscale[0] -= sign * eps
     fd = (vals[0] - vals[1]) / (2 * eps)
     assert abs(grad) > 1e-9
-    assert math.isclose(grad, fd, rel_tol=1e-4, abs_tol=1e-9), (grad, fd)
+    assert math.isclose(grad, fd, rel_tol=1e-4, abs_tol=1e-10), (grad, fd)
 
 
 def test_posterior_cache_never_stale_after_hyperparameter_updates():
@@ -179,3 +269,68 @@ def test_posterior_cache_never_stale_after_hyperparameter_updates():
         assert torch.allclose(new_mean, ref_mean.detach(), atol=1e-10)
         assert torch.allclose(new_var, ref_var.detach(), atol=1e-12)
         assert not torch.allclose(new_mean, mean.detach(), atol=1e-8)  # it did change
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("finetune.scale=sqrt", "finetune.scale"),
+        ("finetune.lr_decay=0", "finetune.lr_decay"),
+        ("finetune.loss_window=[1.0,-1]", "finetune.loss_window"),
+        ("finetune.weights.safety=-1", "finetune.weights.safety"),
+    ],
+)
+def test_finetune_keys_are_checked_before_any_work(compose_cfg, override, key):
+    from ptsf_torch.config import validate_top_level
+
+    cfg = compose_cfg(["+experiment=two_link_finetune", override])
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        validate_top_level(cfg)
+
+
+TINY = [
+    "+experiment=two_link_finetune",
+    "progress=false",
+    "finetune.epochs=2",
+    "finetune.eval_every=1",
+    "finetune.train_runs=2",
+    "finetune.eval_runs=2",
+    "finetune.calibration_runs=49",
+    "finetune.loss_window=[1.0,1.02]",
+    "finetune.scale_resolution=9",
+    "sim.horizon=1.05",
+    "bound.check_resolution=21",
+    "data.num_points=16",
+    "gp.iterations=2",
+]
+
+
+@pytest.mark.slow
+def test_tiny_finetune_run_writes_the_issue_keys(compose_cfg, tmp_path):
+    """End to end on tiny sets: finetune.json holds the keys issue 14 names, the figures."""
+    import json
+
+    from ptsf_torch.finetune import run_finetune
+
+    run_finetune(compose_cfg(TINY), tmp_path)
+    res = json.loads((tmp_path / "finetune.json").read_text())
+    h = res["held_out"]
+    for when in ("before", "after"):
+        assert set(h[when]) >= {"excess_over_oracle", "ptsf_rate_strict", "uniform_coverage"}
+        assert len(h[when]["ptsf_rate_strict"]) == 2  # one per window
+    assert {"paper", "ml_recalibrated", "oracle"} <= set(h)
+    assert res["calibration"]["scale"] > 0 and res["calibration"]["runs"] == 49
+    assert res["calibration"]["uniform_coverage"] >= 1 - res["calibration"]["miscoverage"]
+    assert res["wall_s"] > 0 and len(res["excess_per_epoch"]["train"]) == 2
+    assert (tmp_path / "finetune_excess.png").is_file() and (
+        tmp_path / "finetune_eta.png"
+    ).is_file()
+
+
+def test_too_few_calibration_runs_fail_before_any_fit(compose_cfg, tmp_path):
+    from ptsf_torch.exceptions import ValueRangeError
+    from ptsf_torch.finetune import run_finetune
+
+    cfg = compose_cfg([*TINY, "finetune.calibration_runs=10"])
+    with pytest.raises(ValueRangeError, match="calibration runs: expected at least 49"):
+        run_finetune(cfg, tmp_path)

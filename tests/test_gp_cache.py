@@ -15,6 +15,7 @@ from hydra import compose, initialize_config_dir
 
 from ptsf_torch.config import config_dir
 from ptsf_torch.learning import MultiOutputGP
+from ptsf_torch.runs import load_arrays
 from ptsf_torch.train import _train_gp, build_setup, run
 
 TINY = [
@@ -68,8 +69,11 @@ def test_repeated_run_hits_the_cache_and_is_identical(tmp_path, count_fits):
     assert second["gp"]["fit_losses"] == first["gp"]["fit_losses"] and first["gp"]["fit_losses"]
     for key in ("test_rmse", "bound", "hyperparameters_mean", "uniform_coverage"):
         assert second["gp"][key] == first["gp"][key], key
-    a, b = np.load(tmp_path / "a" / "rollouts.npz"), np.load(tmp_path / "b" / "rollouts.npz")
-    for key in a.files:
+    a, b = (
+        load_arrays(tmp_path / "a" / "rollouts.npz"),
+        load_arrays(tmp_path / "b" / "rollouts.npz"),
+    )
+    for key in a:
         assert np.array_equal(a[key], b[key], equal_nan=a[key].dtype.kind == "f"), key
 
 

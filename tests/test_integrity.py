@@ -251,11 +251,13 @@ def test_finetuned_checkpoint_is_sealed(tmp_path):
         "data.num_points=64",
         "gp.iterations=2",
         "finetune.epochs=1",
-        "finetune.horizon=0.02",
+        "finetune.loss_window=[0.0,0.02]",
         "finetune.tbptt_steps=5",
         "finetune.train_runs=2",
         "finetune.eval_runs=2",
-        "finetune.quality_points=20",
+        "finetune.calibration_runs=49",
+        "finetune.scale_resolution=9",
+        "bound.check_resolution=21",
         "bound.test_points=20",
         "sim.horizon=0.02",
     ]
@@ -263,7 +265,7 @@ def test_finetuned_checkpoint_is_sealed(tmp_path):
         cfg = compose(config_name="config", overrides=overrides)
     run_finetune(cfg, tmp_path)
     path = tmp_path / "finetuned.pt"
-    state = load_state(path, what="fine-tuning result", formats=("ptsf_torch.finetune/1",))
+    state = load_state(path, what="fine-tuning result", formats=("ptsf_torch.finetune/2",))
     assert state["gp"]["format"] == "ptsf_torch.gp/2" and set(state["params"])
     # the hash covers the nested GP state: one changed training input is caught
     raw = torch.load(path, weights_only=True)

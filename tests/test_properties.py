@@ -41,7 +41,7 @@ _QPS: dict[int, SafetyQP] = {}
 
 def _qp(k: int) -> SafetyQP:
     if k not in _QPS:
-        _QPS[k] = SafetyQP(2, k)
+        _QPS[k] = SafetyQP(num_inputs=2, num_constraints=k)
     qp = _QPS[k]
     qp.reset()
     return qp
@@ -121,7 +121,14 @@ ALPHA, T_PRE = 400.0, 1.0
 
 
 def _chain(barrier, c1, c2):
-    chain = BarrierChain(barrier, 2, 2, WindowSchedule([(0.0, T_PRE)], ALPHA), GainPolicy(), 1e-3)
+    chain = BarrierChain(
+        barrier,
+        order=2,
+        dof=2,
+        schedule=WindowSchedule([(0.0, T_PRE)], ALPHA),
+        gains=GainPolicy(),
+        dt=1e-3,
+    )
     chain.window, chain.gains, chain.s_cap = 0, [c1, c2], None
     return chain
 

@@ -14,6 +14,7 @@ from hydra import compose, initialize_config_dir
 from ptsf_torch.config import config_dir
 from ptsf_torch.experiment import run_controllers
 from ptsf_torch.learning import InputMap, MultiOutputGP, make_dataset, paper_box
+from ptsf_torch.runs import load_arrays
 from ptsf_torch.train import _train_gp, build_setup, run
 from ptsf_torch.uncertainty import SinusoidalUncertainty, sample_offsets
 
@@ -40,9 +41,9 @@ def _stable(metrics: dict) -> dict:
 
 
 def _assert_same_arrays(dir_a, dir_b):
-    a, b = np.load(dir_a / "rollouts.npz"), np.load(dir_b / "rollouts.npz")
-    assert sorted(a.files) == sorted(b.files)
-    for key in a.files:
+    a, b = load_arrays(dir_a / "rollouts.npz"), load_arrays(dir_b / "rollouts.npz")
+    assert sorted(a) == sorted(b)
+    for key in a:
         assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, key
         same = np.array_equal(a[key], b[key], equal_nan=a[key].dtype.kind == "f")
         assert same, f"{key}: max |diff| {np.nanmax(np.abs(a[key] - b[key]))}"

@@ -345,10 +345,20 @@ def test_faster_control_rate_near_the_window_end_and_its_held_inputs():
 
     def run(cap):
         chain = BarrierChain(
-            barrier, 2, 1, WindowSchedule([(0.0, 1.0)], 0.0), GainPolicy(), dt=0.01, cap=cap
+            barrier,
+            order=2,
+            dof=1,
+            schedule=WindowSchedule([(0.0, 1.0)], 0.0),
+            gains=GainPolicy(),
+            dt=0.01,
+            cap=cap,
         )
         ctrl = SafetyFilterController(
-            system, lambda t, x: 3.0 + 0 * x[..., :1], chain, SafetyQP(1, 1), ZeroModel()
+            system,
+            nominal=lambda t, x: 3.0 + 0 * x[..., :1],
+            chain=chain,
+            qp=SafetyQP(num_inputs=1, num_constraints=1),
+            model=ZeroModel(),
         )
         return rollout(Plant(system), ctrl, x0, 1.0, 0.01), chain
 

@@ -17,6 +17,8 @@ import sys
 import numpy as np
 import pytest
 
+from ptsf_torch.runs import load_arrays
+
 RUNS = int(os.environ.get("PTSF_SOAK_RUNS", 1000))
 HORIZON = os.environ.get("PTSF_SOAK_HORIZON", "3.0")
 BATCH = os.environ.get("PTSF_SOAK_BATCH", "250")
@@ -49,13 +51,13 @@ def test_soak_monte_carlo_bounded_memory_and_every_infeasible_step_reported(tmp_
     assert child_peak_gib < PEAK_RSS_LIMIT_GIB, child_peak_gib
     assert metrics["runs"] == RUNS and not (out / "error.json").exists()
 
-    arrays = np.load(out / "rollouts.npz")
+    arrays = load_arrays(out / "rollouts.npz")
     steps = round(float(HORIZON) / 1e-3)
     for name, c in metrics["controllers"].items():
         assert arrays[f"{name}/x"].shape == (RUNS, steps + 1, 4)
         assert np.isfinite(arrays[f"{name}/x"]).all() and np.isfinite(arrays[f"{name}/u"]).all()
         # no infeasible step left unreported: the metric is the count of flagged steps
-        flagged = arrays[f"{name}/infeasible"] if f"{name}/infeasible" in arrays.files else None
+        flagged = arrays[f"{name}/infeasible"] if f"{name}/infeasible" in arrays else None
         n_flagged = 0 if flagged is None else int(flagged.sum())
         assert c["qp_infeasible_steps"] == n_flagged, name
         assert c["qp_infeasible_runs"] == (0 if flagged is None else int(flagged.any(1).sum()))
@@ -68,5 +70,5 @@ def test_soak_monte_carlo_bounded_memory_and_every_infeasible_step_reported(tmp_
         times = {f["run"]: f["time"] for f in c["faulted_runs"]}
         assert all(times[r] == arrays[f"{name}/fault_time"][r] for r in listed)
         failed = f"{name}/qp_failed"
-        if failed in arrays.files:
+        if failed in arrays:
             assert c["qp_failed_steps"] == int(arrays[failed].sum())

@@ -242,7 +242,62 @@ def test_gp_quality_test_points_in_run_chunks_bit_identical(monkeypatch):
 
     one = quality()
     monkeypatch.setattr(experiment, "GP_QUALITY_CHUNK", 3)  # chunks of 3, 3 and 1 runs
-    assert quality() == one
+    chunked = quality()
+    # the same points (one generator stream drawn chunk by chunk): counts and maxima exact,
+    # sums over chunks equal up to the order of the additions
+    for key in ("test_points_per_run", "pointwise_coverage", "pointwise_coverage_per_output"):
+        assert chunked[key] == one[key], key
+    assert chunked["max_abs_error"] == one["max_abs_error"]
+    for key in ("test_rmse", "mean_eta"):
+        assert chunked[key] == pytest.approx(one[key], rel=1e-13, abs=0), key
+    assert 0 < one["pointwise_coverage"] <= 1 and min(one["test_rmse"]) > 0
+
+
+def test_gp_quality_matches_an_independent_pooled_recomputation():
+    """The streamed statistics against a direct computation over all (run, point) pairs."""
+    unc = SinusoidalUncertainty([[5, 0], [0, 5]], [[0, 3], [3, 0]], [0, 30])
+    R, Q = 5, 30
+    d = unc.with_offset(sample_offsets(R, 2, 15.0, torch.Generator().manual_seed(0)))
+    imap = InputMap("x1", 2, 4)
+    data = make_dataset(d, R, imap, paper_box(), 64, "grid", generator=torch.Generator())
+    gp = MultiOutputGP(data)
+    bound = ErrorBound.from_gp(gp, generator=torch.Generator().manual_seed(1))
+    got = experiment._pointwise_quality(gp, bound, d, imap, Q, torch.Generator().manual_seed(4))
+    box = gp.data.box
+    u = torch.rand(R, Q, 2, generator=torch.Generator().manual_seed(4), dtype=D)
+    x = box[:, 0] + u * (box[:, 1] - box[:, 0])
+    with torch.no_grad():  # the path the quality report takes (Kronecker on a grid)
+        mean, var = gp.posterior(x)
+    err = (d(imap.to_state(x)) - mean).abs()
+    eta = bound.eta(var.sqrt())
+    assert got["test_rmse"] == pytest.approx(err.pow(2).mean((0, 1)).sqrt().tolist(), rel=1e-13)
+    assert got["pointwise_coverage"] == float((err <= eta).all(-1).double().mean())
+    assert got["max_abs_error"] == err.amax((0, 1)).tolist()
+    assert got["mean_eta"] == pytest.approx(eta.mean((0, 1)).tolist(), rel=1e-13)
+
+
+def test_training_data_in_run_chunks_bit_identical(monkeypatch):
+    """learning.data evaluates d chunk by chunk of runs: the same targets as one evaluation."""
+    import ptsf_torch.learning.data as data_mod
+
+    unc = SinusoidalUncertainty([[5, 0], [0, 5]], [[0, 3], [3, 0]], [0, 30])
+    R = 7
+    d = unc.with_offset(sample_offsets(R, 2, 15.0, torch.Generator().manual_seed(0)))
+    imap = InputMap("x1", 2, 4)
+
+    def targets():
+        gen = torch.Generator().manual_seed(9)
+        return make_dataset(d, R, imap, paper_box(), 100, "uniform", 0.05, gen).targets
+
+    one = targets()
+    monkeypatch.setattr(data_mod, "DATA_CHUNK_RUNS", 3)
+    assert torch.equal(targets(), one)
+    # and against the closed form: d at the inputs plus the noise of the same stream
+    gen = torch.Generator().manual_seed(9)
+    box = torch.tensor(paper_box(), dtype=D)
+    x = box[:, 0] + torch.rand(R, 100, 2, generator=gen, dtype=D) * (box[:, 1] - box[:, 0])
+    noise = torch.randn(R, 100, 2, generator=gen, dtype=D) * 0.05
+    assert torch.equal(one, d(imap.to_state(x)) + noise)
 
 
 def test_uniform_check_in_run_chunks_bit_identical(monkeypatch):

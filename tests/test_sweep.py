@@ -68,6 +68,10 @@ def test_joblib_sweep_error_json_and_report(joblib_sweep):
     assert "sim.dt=-1" in err["overrides"] and "Traceback" in err["traceback"]
     saved = json.loads((out / "0" / "metrics.json").read_text())
     assert "sim.dt=0.001" in saved["job"]["overrides"]
+    # parallel jobs share the terminal: each job's log lines name it
+    log_lines = (out / "0" / "train.log").read_text().splitlines()
+    assert log_lines and all("[job 0]" in line for line in log_lines if "ptsf_torch" in line)
+    assert any("[job 0]" in line for line in log_lines)
     assert saved["job"]["config"]["sim"]["dt"] == 0.001
 
     result = write_report(out)

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from ptsf_torch.metrics import ptsf_metrics
+from ptsf_torch.runs import load_arrays
 from ptsf_torch.safety import WindowSchedule
 from ptsf_torch.train import run
 
@@ -37,7 +38,7 @@ def test_short_end_to_end_run(compose_cfg, tmp_path, capsys):
         assert (tmp_path / name).is_file(), name
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["runs"] == 3 and saved["seed"] == 0 and saved["tol"] == 1e-3
-    arrays = np.load(tmp_path / "rollouts.npz")
+    arrays = load_arrays(tmp_path / "rollouts.npz")
     schedule = WindowSchedule([(0.0, 1.0), (1.0, 3.0)], 400.0)
     # exact rates (3 runs: multiples of 1/3). The paper's x(0) is unsafe in every run, window 2
     # [1, 4) is cut at t = 1.1: a run counts there only if safe at t = 1 and on [1, 1.1].
@@ -55,8 +56,8 @@ def test_short_end_to_end_run(compose_cfg, tmp_path, capsys):
         assert c["initially_safe_fraction"][0] == 0.0, name
         assert len(c["violation_rate_per_barrier"][0]) == 4 and len(c["min_h"]) == 4
         # the saved rates are those of the saved barrier values (recomputed here)
-        h = torch.from_numpy(arrays[f"{name}/h_all"])
-        again = ptsf_metrics(h, torch.from_numpy(arrays[f"{name}/t"]), schedule, 1e-3)
+        h = torch.from_numpy(arrays[f"{name}/h"])
+        again = ptsf_metrics(h, torch.from_numpy(arrays["t"]), schedule, 1e-3)
         assert again["ptsf_rate"] == c["ptsf_rate"], name
         assert again["ptsf_rate_strict"] == c["ptsf_rate_strict"], name
         flags = arrays[f"{name}/infeasible"] if f"{name}/infeasible" in arrays else np.zeros(1)
@@ -71,7 +72,7 @@ def test_short_end_to_end_run(compose_cfg, tmp_path, capsys):
     assert arrays["gp/uniform_ratio_per_run"].shape == (3,)
     assert arrays["gp/uniform_map_ratio"].shape == (21 * 21,)
     assert arrays["ptsgpc/x"].shape == (3, 1101, 4) and arrays["ptsgpc/u"].shape == (3, 1100, 2)
-    assert arrays["ptsgpc/h_all"].shape == (3, 1101, 4)
+    assert arrays["ptsgpc/h"].shape == (3, 1101, 4)
     assert metrics["controllers"]["ptsc"]["max_abs_u"] == saved["controllers"]["ptsc"]["max_abs_u"]
 
 

@@ -8,16 +8,19 @@
 # inside at t = 1 (window 1 [0, 1): get out). Then it lowers the flange below the table
 # (t > ~1.4 s) and drives q4 past its shrunk limit -1.84 (t > ~2.5 s) (window 2 [1, 4), checked
 # up to the 3 s horizon: stay safe).
-# Measured (seed 0, 3 runs, ~10 min on 2 cores shared with other jobs, ~75 s of it the GP fit):
-# PTSf w1 / w2 = 0.00 / 0.00 nominal, 1.00 / 0.33 ptsc (flange below the table), 1.00 / 1.00
-# ptsgpc and oracle; ptsgpc needs the slack in 44 steps, all at the two window starts.
+# Sizes for 100 runs on the 2-core machine (issue 15): Pinocchio dynamics (robot/iiwa7.yaml),
+# control period 4 ms (750 steps over the 3 s horizon), 200 GP points, 5 Adam steps of the
+# marginal likelihood. Where the time goes, what was measured and the PTSf rates: README
+# ("Real robots at scale"). Before issue 15: 3 runs at dt = 2 ms took ~10 min (URDFArm dynamics).
 defaults:
   - override /robot: iiwa7
   - override /uncertainty: iiwa7
   - override /barrier: null
 
 experiment_name: iiwa7
-runs: 3              # URDFArm (~5 ms per f_and_g), 17 barrier rows, 7 fitted GPs per run
+robot:
+  torque_limits: urdf  # the QP's input box: +-300 Nm per joint (the URDF's <limit effort>)
+runs: 100            # Pinocchio dynamics (~0.4 ms per batched M, C, G at R = 100), 17 barrier rows
 
 barrier:
   _target_: ptsf_torch.safety.StackedBarrier
@@ -37,8 +40,8 @@ barrier:
       circles: [[0.57, 0.32, 0.52, 0.25]]
 
 sim:
-  dt: 0.002
-  horizon: 3.0
+  dt: 0.004          # 750 control steps; the barrier chain's autograd through forward kinematics
+  horizon: 3.0       # (~40 ms per step at R = 100) dominates the rollouts, not the dynamics
 
 initial_state:
   spread: 0.1
@@ -54,8 +57,8 @@ nominal:             # PD per joint (no gravity compensation): natural frequenci
   kd: [50.0, 80.0, 12.0, 22.0, 0.6, 0.5, 0.05]
 
 data:                # 7-D input: uniform samples (a grid would need k^7 points) around the task
-  num_points: 300
-  sampling: uniform
+  num_points: 200    # the error bound's Lipschitz estimate (1024 points x 2 d_in posterior calls per
+  sampling: uniform  # run) and the fit grow with N: 300 points cost ~110 s + ~9 s per fit step
   box: [[-0.8, 0.8], [0.3, 1.6], [-0.6, 0.6], [-2.2, -0.8], [-0.6, 0.6], [0.2, 1.6], [-0.8, 0.8]]
   # per-joint measurement noise, ~0.2% of each joint's d (the wrist's d is ~1000x smaller than
   # the shoulder's; one noise level would bury it and the fitted signal std collapses to 0)
@@ -66,8 +69,10 @@ kernel:
 
 gp:                  # per-output signal std and lengthscale from the marginal likelihood: the
   optimize: true     # outputs differ by three orders of magnitude (joint 2 vs joint 7)
-  optimizer: lbfgs
-  iterations: 10
+  optimizer: adam    # lbfgs: up to 20 evaluations per step (10 steps took > 5 min at R = 100)
+  lr: 0.1
+  iterations: 5
 
 bound:
   test_points: 500
+  check_points: 4096 # uniform bound check (Sobol points for d_in = 7): 65536 took minutes at R = 100

@@ -15,7 +15,7 @@ import torch
 
 from .._validation import as_vector, check_finite
 from ..exceptions import ConfigError, ShapeError, ValueRangeError, expected
-from ..settings import DEFAULT_DTYPE
+from ..settings import DATA_CHUNK_RUNS, DEFAULT_DTYPE
 
 __all__ = ["TrainingData", "InputMap", "make_dataset", "grid_points"]
 
@@ -153,9 +153,25 @@ def make_dataset(
         raise ConfigError(expected("data.sampling", "'grid' or 'uniform'", sampling))
     states = input_map.to_state(inputs)
     states = states.expand(runs, *states.shape[1:]).to(device)
-    clean = d_true(states)
-    noise = torch.randn(clean.shape, generator=generator, dtype=dtype).to(device) * sigma.to(device)
-    return TrainingData(inputs.to(device), clean + noise, sigma.to(device), box_t.to(device))
+    shape = (runs, states.shape[1], m)
+    targets = torch.randn(shape, generator=generator, dtype=dtype).to(device)
+    targets.mul_(sigma.to(device))  # the noise; d is added in place, chunk by chunk of runs
+    for index, d_chunk in _run_chunks(d_true, runs):
+        targets[index].add_(d_chunk(states[index]))
+    return TrainingData(inputs.to(device), targets, sigma.to(device), box_t.to(device))
+
+
+def _run_chunks(d_true: Callable, runs: int):
+    """``(slice, d restricted to it)`` over chunks of DATA_CHUNK_RUNS runs when d can be
+    restricted (``d.subset``), else the whole study: d's intermediates are one chunk's, and
+    each run's arithmetic is unchanged."""
+    subset = getattr(d_true, "subset", None)
+    if subset is None or runs <= DATA_CHUNK_RUNS:
+        yield slice(0, runs), d_true
+        return
+    for i in range(0, runs, DATA_CHUNK_RUNS):
+        j = min(i + DATA_CHUNK_RUNS, runs)
+        yield slice(i, j), subset(torch.arange(i, j))
 
 
 def paper_box(block_dim: int = 2) -> list[list[float]]:

@@ -32,10 +32,10 @@ from pathlib import Path
 
 import gpytorch
 import torch
-from tqdm.auto import tqdm
 
 from .._validation import check_finite
 from ..exceptions import ConfigError, ShapeError, ValueRangeError, expected
+from ..progress import progress as progress_bar
 from ..settings import GP_JITTER, GP_MAX_CHOLESKY_SIZE, GP_NOISE_LOWER_BOUND
 from .data import TrainingData
 from .kernels import KERNELS, kernel_from_sqdist, kernel_matrix, make_gpytorch_kernel
@@ -163,7 +163,7 @@ class MultiOutputGP(torch.nn.Module):
         dtype, device = data.targets.dtype, data.targets.device
         batch = torch.Size([R, m])
         train_x = data.inputs.unsqueeze(1).expand(R, m, N, d)
-        train_y = data.targets.permute(0, 2, 1).contiguous()
+        train_y = data.targets.permute(0, 2, 1)  # a view: fit() makes it contiguous per step
         likelihood = gpytorch.likelihoods.GaussianLikelihood(
             batch_shape=batch,
             noise_constraint=gpytorch.constraints.GreaterThan(GP_NOISE_LOWER_BOUND),
@@ -322,7 +322,7 @@ class MultiOutputGP(torch.nn.Module):
         mll = gpytorch.mlls.ExactMarginalLogLikelihood(self.likelihood, self.model)
         self.model.train()
         losses: list[float] = []
-        bar = tqdm(
+        bar = progress_bar(
             range(iterations), desc="GP marginal likelihood", disable=not progress, leave=False
         )
         with gpytorch.settings.max_cholesky_size(GP_MAX_CHOLESKY_SIZE):
@@ -331,7 +331,7 @@ class MultiOutputGP(torch.nn.Module):
                 def closure():
                     opt.zero_grad()
                     out = self.model(*self.model.train_inputs)
-                    loss = -mll(out, self.model.train_targets).sum()
+                    loss = -mll(out, self.model.train_targets.contiguous()).sum()
                     loss.backward()
                     return loss
 

@@ -26,6 +26,7 @@ from .._validation import as_vector, check_last_dim
 from ..exceptions import ConfigError, expected
 from ..settings import DEFAULT_DTYPE
 from .base import Manipulator
+from .urdf_xml import check_structure, effort_limits
 
 __all__ = ["URDFArm", "asset_path", "pybullet_data_path", "PYBULLET_DATA_PREFIX"]
 
@@ -97,6 +98,8 @@ class URDFArm(Manipulator):
 
     #: pytorch-kinematics writes in place: not composable with torch.func transforms
     functorch = False
+    #: name of the dynamics backend (robots.backends.BACKENDS)
+    backend = "autograd"
 
     def __init__(
         self,
@@ -107,6 +110,8 @@ class URDFArm(Manipulator):
         device: str | torch.device = "cpu",
     ) -> None:
         xml = self._read(urdf)
+        check_structure(xml, backend=self.backend)
+        self.urdf_xml = xml
         chain = pk.build_chain_from_urdf(xml).to(dtype=dtype, device=device)
         joint_names = chain.get_joint_parameter_names()
         super().__init__(dof=len(joint_names), dtype=dtype, device=device)
@@ -177,6 +182,10 @@ class URDFArm(Manipulator):
         self.joint_limits = (
             torch.as_tensor(lower, dtype=dtype, device=self.device),
             torch.as_tensor(upper, dtype=dtype, device=self.device),
+        )
+        #: ``<limit effort>`` per joint ``(m,)`` [Nm or N], inf where the file gives none
+        self.effort_limits = torch.tensor(
+            effort_limits(xml, joint_names), dtype=dtype, device=self.device
         )
 
     def _exact_offsets(self, model, parent_joint, dtype) -> None:

@@ -61,6 +61,31 @@ class Barrier(ABC):
     def dim(self) -> int:
         return len(self.names)
 
+    def __init_subclass__(cls, **kwargs) -> None:
+        """Every subclass's ``__call__`` checks its input's last dimension first: a full state
+        ``x (..., m*n)`` passed for the positions ``x_1 (..., m)`` is a ShapeError naming the
+        fix, not a bare broadcasting RuntimeError from deep inside h."""
+        super().__init_subclass__(**kwargs)
+        call = cls.__dict__.get("__call__")
+        if call is None or getattr(call, "_checks_input", False):
+            return
+
+        def checked(self, x1, *args, **kw):
+            if x1.shape[-1:] != (self.input_dim,):
+                raise ShapeError(
+                    expected(
+                        "x1",
+                        f"positions of shape (..., {self.input_dim}); for a full state x pass "
+                        f"x[..., :{self.input_dim}]",
+                        tuple(x1.shape),
+                    )
+                )
+            return call(self, x1, *args, **kw)
+
+        checked._checks_input = True
+        checked.__doc__, checked.__name__ = call.__doc__, call.__name__
+        cls.__call__ = checked
+
     @abstractmethod
     def __call__(self, x1: torch.Tensor) -> torch.Tensor:
         """h(x_1) ``(..., d_h)``."""

@@ -74,8 +74,9 @@ class BarrierChain:
     def __init__(
         self,
         barrier: Barrier,
+        *,
         order: int,
-        block_dim: int,
+        dof: int,
         schedule: WindowSchedule,
         gains: GainPolicy,
         dt: float,
@@ -83,6 +84,7 @@ class BarrierChain:
         fast: bool = True,
         cap: PhiCap | None = None,
     ) -> None:
+        block_dim = dof
         if barrier.input_dim != block_dim:
             raise ConfigError(
                 expected("barrier", f"a barrier on {block_dim} coordinates", barrier.input_dim)

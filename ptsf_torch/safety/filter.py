@@ -88,6 +88,7 @@ class SafetyQP:
 
     def __init__(
         self,
+        *,
         num_inputs: int,
         num_constraints: int,
         u_min: float | Sequence[float] | None = None,

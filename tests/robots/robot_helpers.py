@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import torch
 
-from ptsf_torch.robots import TwoLinkArm, URDFArm
+from ptsf_torch.robots import TwoLinkArm, URDFArm, urdf_robot
+
+try:  # the pinocchio backend (the [robots] extra): its contract runs wherever it is installed
+    import pinocchio  # noqa: F401
+
+    HAVE_PINOCCHIO = True
+except ImportError:
+    HAVE_PINOCCHIO = False
 
 F64 = torch.float64
 PLANAR_GRAVITY = (0.0, -9.81, 0.0)
@@ -15,6 +22,13 @@ ROBOT_FACTORIES = {
     "two_link_urdf": lambda: URDFArm("two_link.urdf", gravity=PLANAR_GRAVITY),
     "planar3_urdf": lambda: URDFArm("planar3.urdf", gravity=PLANAR_GRAVITY),
 }
+if HAVE_PINOCCHIO:
+    ROBOT_FACTORIES["two_link_pinocchio"] = lambda: urdf_robot(
+        "two_link.urdf", backend="pinocchio", gravity=PLANAR_GRAVITY
+    )
+    ROBOT_FACTORIES["planar3_pinocchio"] = lambda: urdf_robot(
+        "planar3.urdf", backend="pinocchio", gravity=PLANAR_GRAVITY
+    )
 ROBOT_NAMES = sorted(ROBOT_FACTORIES)
 
 _CACHE: dict[str, object] = {}

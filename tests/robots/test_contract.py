@@ -1,4 +1,5 @@
-"""Contract every Manipulator must satisfy (run on the analytic arm and both shipped URDF arms).
+"""Contract every Manipulator must satisfy (run on the analytic arm and both shipped URDF arms, on
+every dynamics backend installed: autograd and pinocchio).
 
 M(q) ddq + C(q, dq) + G(q) = u with C the Coriolis/centrifugal *vector*; f = -M^-1 (C + G),
 g = M^-1. The checks are physics identities, so they hold for any correct rigid-body model.
@@ -203,7 +204,8 @@ def test_frame_positions_link_lengths_constant(robot):
 # G -> 1.01 G 2e-3..3e-2, even C -> 1.001 C gives 1.3e-5..1.4e-3.
 ENERGY_RTOL = 1e-6
 #: The URDF arms cost ~4 ms per dynamics evaluation (autograd C): 0.2 s at dt = 1e-3 is 800 calls.
-ENERGY_HORIZON = {"TwoLinkArm": 2.0, "URDFArm": 0.2}
+#: The Pinocchio backend costs ~20-50 us per call: 1 s (measured drift ~1e-9).
+ENERGY_HORIZON = {"TwoLinkArm": 2.0, "URDFArm": 0.2, "PinocchioArm": 1.0}
 
 
 def test_energy_conserved_without_input(robot):

@@ -24,7 +24,12 @@ ALPHA, T = 400.0, 1.0
 
 def _chain(barrier, order, m, gains):
     chain = BarrierChain(
-        barrier, order, m, WindowSchedule([(0.0, T)], ALPHA), GainPolicy(), dt=1e-3
+        barrier,
+        order=order,
+        dof=m,
+        schedule=WindowSchedule([(0.0, T)], ALPHA),
+        gains=GainPolicy(),
+        dt=1e-3,
     )
     chain.window = 0
     chain.gains = gains
@@ -177,7 +182,12 @@ def test_constraint_is_affine_in_u_and_adding_a_constant_shifts_b_as_predicted()
 def test_start_window_gains_satisfy_theorem1():
     bar = paper_joint_barrier()
     chain = BarrierChain(
-        bar, 2, 2, WindowSchedule([(0.0, 1.0), (1.0, 3.0)], 400), GainPolicy(), dt=1e-3
+        bar,
+        order=2,
+        dof=2,
+        schedule=WindowSchedule([(0.0, 1.0), (1.0, 3.0)], 400),
+        gains=GainPolicy(),
+        dt=1e-3,
     )
     gen = torch.Generator().manual_seed(3)
     x = torch.cat(
@@ -211,7 +221,14 @@ def test_barrier_dimension_mismatch_is_rejected():
     from ptsf_torch.exceptions import ConfigError
 
     with pytest.raises(ConfigError, match="barrier"):
-        BarrierChain(paper_joint_barrier(), 2, 3, WindowSchedule([(0.0, 1.0)]), GainPolicy(), 1e-3)
+        BarrierChain(
+            paper_joint_barrier(),
+            order=2,
+            dof=3,
+            schedule=WindowSchedule([(0.0, 1.0)]),
+            gains=GainPolicy(),
+            dt=1e-3,
+        )
     with pytest.raises(ConfigError, match="barrier"):
         LinearBarrier([[1.0, 0.0, 0.0]], [0.0], robot=TwoLinkArm())
     _ = math

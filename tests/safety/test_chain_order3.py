@@ -43,7 +43,14 @@ def test_order3_links_match_finite_differences_along_a_trajectory():
     gen = torch.Generator().manual_seed(11)
     x = 0.4 * torch.randn(R, 6, generator=gen, dtype=D)
     u = torch.randn(R, 2, generator=gen, dtype=D)
-    chain = BarrierChain(bar, 3, 2, WindowSchedule([(0.0, 1.0)], 400.0), GainPolicy(), dt=1e-3)
+    chain = BarrierChain(
+        bar,
+        order=3,
+        dof=2,
+        schedule=WindowSchedule([(0.0, 1.0)], 400.0),
+        gains=GainPolicy(),
+        dt=1e-3,
+    )
     chain.window = 0
     chain.gains = [0.5 + torch.rand(R, 2, generator=gen, dtype=D) for _ in range(3)]
     chain.s_cap = None
@@ -76,9 +83,11 @@ def test_order3_closed_loop_stays_safe_with_the_oracle():
     ref = SinusoidalReference([1.0, 0.8], [2.0, 2.0], [0.0, 0.5], [0.5, 0.3])
     nominal = LinearFeedbackController(ref, [[125.0, 125.0], [75.0, 75.0], [15.0, 15.0]])
     dt = 2e-3
-    chain = BarrierChain(bar, 3, 2, WindowSchedule([(0.0, 2.0)], 400.0), GainPolicy(), dt=dt)
-    qp = SafetyQP(2, bar.dim)
-    ctrl = SafetyFilterController(sys3, nominal, chain, qp, OracleModel(d))
+    chain = BarrierChain(
+        bar, order=3, dof=2, schedule=WindowSchedule([(0.0, 2.0)], 400.0), gains=GainPolicy(), dt=dt
+    )
+    qp = SafetyQP(num_inputs=2, num_constraints=bar.dim)
+    ctrl = SafetyFilterController(sys3, nominal=nominal, chain=chain, qp=qp, model=OracleModel(d))
     x0 = torch.zeros(3, 6, dtype=D)
     x0[:, :2] = torch.tensor([[0.2, 0.1], [0.5, 0.3], [0.0, -0.4]], dtype=D)
     assert bool((bar(x0[:, :2]) > 0).all())

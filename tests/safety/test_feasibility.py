@@ -92,10 +92,19 @@ def test_feasible_policy_removes_window_start_infeasibility_in_closed_loop():
     results = {}
     for kind in ("theorem1", "feasible"):
         chain = BarrierChain(
-            barrier, 2, 1, sched, GainPolicy(kind=kind, feasibility_margin=0.0), dt=1e-3
+            barrier,
+            order=2,
+            dof=1,
+            schedule=sched,
+            gains=GainPolicy(kind=kind, feasibility_margin=0.0),
+            dt=1e-3,
         )
         ctrl = SafetyFilterController(
-            system, lambda t, x: torch.zeros_like(x[..., :1]), chain, SafetyQP(1, 2), OracleModel(d)
+            system,
+            nominal=lambda t, x: torch.zeros_like(x[..., :1]),
+            chain=chain,
+            qp=SafetyQP(num_inputs=1, num_constraints=2),
+            model=OracleModel(d),
         )
         x0 = torch.tensor([[0.999, 0.0], [0.5, 0.0]], dtype=D)
         ro = rollout(Plant(system, d), ctrl, x0, 0.2, 1e-3)

@@ -62,7 +62,7 @@ def _problems(seed, B=120, k=4, m=2):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_agrees_with_independent_cvxpy_solve(seed):
     A, b, u_nom = _problems(seed)
-    res = SafetyQP(2, 4)(A, b, u_nom)
+    res = SafetyQP(num_inputs=2, num_constraints=4)(A, b, u_nom)
     ref, feasible = _reference(A, b, u_nom)
     assert feasible.sum() > 30 and (~feasible).sum() > 5  # both cases exercised
     assert torch.equal(res.infeasible, ~feasible)
@@ -87,7 +87,7 @@ def test_minimal_distance_and_inactive_passthrough():
     A = torch.tensor([[[1.0, 0.0]], [[1.0, 0.0]]], dtype=D)
     b = torch.tensor([[2.0], [-5.0]], dtype=D)
     u_nom = torch.tensor([[0.0, 3.0], [0.0, 3.0]], dtype=D)
-    res = SafetyQP(2, 1)(A, b, u_nom)
+    res = SafetyQP(num_inputs=2, num_constraints=1)(A, b, u_nom)
     assert torch.allclose(res.u[0], torch.tensor([2.0, 3.0], dtype=D), atol=1e-12)  # projection
     assert torch.allclose(res.u[1], u_nom[1], atol=1e-12)  # constraint inactive: u = u_nom
     assert res.active[0, 0] and not res.active[1, 0]
@@ -95,7 +95,7 @@ def test_minimal_distance_and_inactive_passthrough():
 
 def test_input_bounds_are_hard():
     A, b, u_nom = _problems(3, B=40)
-    qp = SafetyQP(2, 4, u_min=-20.0, u_max=20.0)
+    qp = SafetyQP(num_inputs=2, num_constraints=4, u_min=-20.0, u_max=20.0)
     res = qp(A, b, u_nom)
     assert (res.u.abs() <= 20 + 1e-9).all()
     ref, feasible = _reference(A, b, u_nom, -20.0, 20.0)
@@ -105,7 +105,7 @@ def test_input_bounds_are_hard():
 
 def test_batched_equals_looped():
     A, b, u_nom = _problems(4, B=8)
-    qp = SafetyQP(2, 4)
+    qp = SafetyQP(num_inputs=2, num_constraints=4)
     full = qp(A, b, u_nom)
     for i in range(8):
         one = qp(A[i], b[i], u_nom[i])
@@ -127,7 +127,7 @@ def test_polish_gradients_match_finite_differences_active_and_inactive():
             (A[1] @ u_nom[1]) - 3.0,
         ]
     )
-    qp = SafetyQP(2, 3)
+    qp = SafetyQP(num_inputs=2, num_constraints=3)
     res = qp(A, b, u_nom)
     assert res.active[0].any() and not res.active[1].any()
 
@@ -144,21 +144,21 @@ def test_polish_gradients_match_finite_differences_active_and_inactive():
 
 def test_layer_gradient_mode_and_validation():
     A, b, u_nom = _problems(6, B=4)
-    qp = SafetyQP(2, 4, gradient="layer", polish=False)
+    qp = SafetyQP(num_inputs=2, num_constraints=4, gradient="layer", polish=False)
     res = qp(A.requires_grad_(), b, u_nom)
     res.u.sum().backward()
     assert A.grad is not None and torch.isfinite(A.grad).all()
     with pytest.raises(ConfigError, match="qp.solver"):
-        SafetyQP(2, 4, solver="nope")
+        SafetyQP(num_inputs=2, num_constraints=4, solver="nope")
     with pytest.raises(ShapeError, match="qp inputs"):
-        SafetyQP(2, 4)(A[:, :3], b, u_nom)
+        SafetyQP(num_inputs=2, num_constraints=4)(A[:, :3], b, u_nom)
 
 
 @pytest.mark.slow
 def test_diffcp_reference_backend_agrees():
     A, b, u_nom = _problems(7, B=20)
-    a = SafetyQP(2, 4, solver="MOREAU")(A, b, u_nom)
-    c = SafetyQP(2, 4, solver="DIFFCP")(A, b, u_nom)
+    a = SafetyQP(num_inputs=2, num_constraints=4, solver="MOREAU")(A, b, u_nom)
+    c = SafetyQP(num_inputs=2, num_constraints=4, solver="DIFFCP")(A, b, u_nom)
     assert torch.equal(a.infeasible, c.infeasible)
     ok = ~a.infeasible
     assert ((a.u[ok] - c.u[ok]).abs() < 1e-6 * (1 + a.u[ok].abs())).all()
@@ -166,7 +166,10 @@ def test_diffcp_reference_backend_agrees():
 
 def test_warm_start_changes_no_answer_and_skips_the_solver():
     A, b, u_nom = _problems(8, B=60)
-    warm, cold = SafetyQP(2, 4), SafetyQP(2, 4, warm_start=False)
+    warm, cold = (
+        SafetyQP(num_inputs=2, num_constraints=4),
+        SafetyQP(num_inputs=2, num_constraints=4, warm_start=False),
+    )
     calls = {"n": 0}
     layer = warm.layer
 
@@ -196,11 +199,11 @@ def test_infeasible_1d_relaxed_solution_and_slack_in_closed_form():
     A = torch.tensor([[[2.0], [-3.0]]], dtype=D)
     b = torch.tensor([[2.0, 3.0]], dtype=D)
     u_nom = torch.tensor([[1.5]], dtype=D)
-    res = SafetyQP(1, 2, slack_weight=1.0)(A, b, u_nom)
+    res = SafetyQP(num_inputs=1, num_constraints=2, slack_weight=1.0)(A, b, u_nom)
     assert res.infeasible.tolist() == [True] and not res.failed.any()
     torch.testing.assert_close(res.u, torch.tensor([[0.5]], dtype=D), rtol=0, atol=1e-7)
     torch.testing.assert_close(res.slack, torch.tensor([[1.0, 4.5]], dtype=D), rtol=0, atol=1e-6)
-    res = SafetyQP(1, 2)(A, b, u_nom)
+    res = SafetyQP(num_inputs=1, num_constraints=2)(A, b, u_nom)
     u = 1.5 / (1 + 2e6)
     torch.testing.assert_close(res.u, torch.tensor([[u]], dtype=D), rtol=0, atol=1e-8)
     torch.testing.assert_close(
@@ -216,7 +219,7 @@ def test_infeasible_2d_row_against_input_bounds_slack_in_original_units():
     A = torch.tensor([[[3.0, 4.0], [0.0, -2.0]]], dtype=D)
     b = torch.tensor([[20.0, -10.0]], dtype=D)  # -2 u2 >= -10: u2 <= 5, inactive
     u_nom = torch.zeros(1, 2, dtype=D)
-    res = SafetyQP(2, 2, u_min=-1.0, u_max=1.0)(A, b, u_nom)
+    res = SafetyQP(num_inputs=2, num_constraints=2, u_min=-1.0, u_max=1.0)(A, b, u_nom)
     assert res.infeasible.tolist() == [True]
     torch.testing.assert_close(res.u, torch.ones(1, 2, dtype=D), rtol=0, atol=1e-7)  # ipm
     torch.testing.assert_close(res.slack, torch.tensor([[13.0, 0.0]], dtype=D), rtol=0, atol=1e-6)

@@ -52,7 +52,9 @@ _CASES = [
 def _double_integrator_chain(policy: GainPolicy) -> BarrierChain:
     barrier = LinearBarrier([[-1.0], [1.0]], [1.0, 2.0])
     schedule = WindowSchedule([(0.0, 1.0), (1.0, 3.0)], 400.0)
-    return BarrierChain(barrier, 2, 1, schedule, policy, dt=DT, kappa=KAPPA)
+    return BarrierChain(
+        barrier, order=2, dof=1, schedule=schedule, gains=policy, dt=DT, kappa=KAPPA
+    )
 
 
 def test_hand_bounds_of_the_cases_are_right():
@@ -110,7 +112,9 @@ def test_third_order_gains_from_the_hand_computed_chain():
     c1 = 2.3, h2 = 0.15, dh2 = -4.15, bound 27.67, c2 = 1.1 * 27.67 + 0.1 = 30.53."""
     barrier = LinearBarrier([[-1.0]], [1.0])
     schedule = WindowSchedule([(0.0, 1.0), (1.0, 2.0)], 400.0)
-    chain = BarrierChain(barrier, 3, 1, schedule, GainPolicy(c_last=0.7), dt=DT, kappa=KAPPA)
+    chain = BarrierChain(
+        barrier, order=3, dof=1, schedule=schedule, gains=GainPolicy(c_last=0.7), dt=DT, kappa=KAPPA
+    )
     states = [(0.5, 1.0, 3.0), (0.0, 0.0, 0.0), (0.5, 0.2, 1.0), (0.9, -0.5, -2.0)]
     chain.start_window(1, 1.0, torch.tensor(states, dtype=D))
     c1, c2, c3 = (c[:, 0] for c in chain.gains)

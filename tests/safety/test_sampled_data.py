@@ -25,12 +25,26 @@ def _run(margin: SampledDataMargin | None):
     reference outside the set; three initial states inside the set."""
     system = IntegratorChain(2, 1)
     barrier = LinearBarrier([[-1.0]], [1.0])
-    chain = BarrierChain(barrier, 2, 1, WindowSchedule([(0.0, 1.0)], 400.0), GainPolicy(), dt=DT)
+    chain = BarrierChain(
+        barrier,
+        order=2,
+        dof=1,
+        schedule=WindowSchedule([(0.0, 1.0)], 400.0),
+        gains=GainPolicy(),
+        dt=DT,
+    )
 
     def nominal(t, x):
         return 20 * (1.5 + math.sin(3 * t) - x[..., :1]) - 5 * x[..., 1:2]
 
-    ctrl = SafetyFilterController(system, nominal, chain, SafetyQP(1, 1), ZeroModel(), margin)
+    ctrl = SafetyFilterController(
+        system,
+        nominal=nominal,
+        chain=chain,
+        qp=SafetyQP(num_inputs=1, num_constraints=1),
+        model=ZeroModel(),
+        margin=margin,
+    )
     x0 = torch.tensor([[0.0, 0.0], [0.5, 1.0], [0.9, 0.5]], dtype=D)
     ro = rollout(Plant(system), ctrl, x0, 2.0, DT, "euler")
     return barrier(ro.x[..., :1]).squeeze(-1), ro
@@ -85,13 +99,20 @@ def test_without_margin_the_filter_is_unchanged():
     assert not SampledDataMargin().active
     system = IntegratorChain(2, 1)
     barrier = LinearBarrier([[-1.0]], [1.0])
-    chain = BarrierChain(barrier, 2, 1, WindowSchedule([(0.0, 1.0)], 0.0), GainPolicy(), dt=DT)
+    chain = BarrierChain(
+        barrier,
+        order=2,
+        dof=1,
+        schedule=WindowSchedule([(0.0, 1.0)], 0.0),
+        gains=GainPolicy(),
+        dt=DT,
+    )
     ctrl = SafetyFilterController(
         system,
-        lambda t, x: torch.ones_like(x[..., :1]),
-        chain,
-        SafetyQP(1, 1),
-        ZeroModel(),
-        SampledDataMargin(),
+        nominal=lambda t, x: torch.ones_like(x[..., :1]),
+        chain=chain,
+        qp=SafetyQP(num_inputs=1, num_constraints=1),
+        model=ZeroModel(),
+        margin=SampledDataMargin(),
     )
     assert ctrl.margin is None
