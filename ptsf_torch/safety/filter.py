@@ -46,9 +46,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import cvxpy as cp
 import torch
-from cvxpylayers.torch import CvxpyLayer
 
 from ..exceptions import ConfigError, ShapeError, expected
 from ..settings import (
@@ -134,6 +132,10 @@ class SafetyQP:
             and not (self.u_max > self.u_min).all()
         ):
             raise ConfigError(expected("qp.u_min/u_max", "u_min < u_max", (u_min, u_max)))
+        # cvxpy / cvxpylayers on first use: `import ptsf_torch` stays without them (~1.7 s)
+        import cvxpy as cp
+        from cvxpylayers.torch import CvxpyLayer
+
         # A fresh cvxpy problem per layer (re-using one Problem across MOREAU layers gave wrong answers).
         u, s = cp.Variable(m), cp.Variable(k)
         A, b, u_nom = cp.Parameter((k, m)), cp.Parameter(k), cp.Parameter(m)
