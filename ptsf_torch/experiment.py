@@ -36,7 +36,7 @@ from .controllers import (
     ZeroModel,
 )
 from .exceptions import ConfigError, expected
-from .io import _atomic, atomic_savez
+from .io import _atomic
 from .learning.bound import ErrorBound
 from .learning.coverage import WorstRatio, bound_ratio, uniform_check
 from .learning.data import InputMap
@@ -78,8 +78,8 @@ BETWEEN_SAMPLES_CHUNK = 50
 #: for 2000 runs at once (measured), ~0.2 GB per 250-run chunk
 GP_QUALITY_CHUNK = 250
 
-#: floating dtypes of rollouts.npz (``output.array_dtype``): float32 halves the file (the
-#: paper experiment: 38.7 MB with float32, ~80 MB with float64); the metrics are computed in float64 either way
+#: floating dtypes of rollouts.npz (``output.array_dtype``): float32 halves the raw arrays (the
+#: paper experiment's file: 38.7 MB); the metrics are computed in float64 either way
 ARRAY_DTYPES = ("float32", "float64")
 
 
@@ -881,12 +881,10 @@ class _Arrays:
     def finish(self) -> None:
         path = self.out_dir / "rollouts.npz"
         self._drop_empty()
-        if not self.batched:
-            arrays = {k: _time_series_layout(v) for k, v in {**self.head, **self.tail}.items()}
-            atomic_savez(path, **arrays)
-            return
         start = time.perf_counter()
         _atomic(path, self._join)
+        if not self.batched:
+            return
         for f in self.files:
             f.unlink()
         if not any(self.spool_dir.iterdir()):
@@ -898,15 +896,16 @@ class _Arrays:
         )
 
     def _join(self, fh) -> None:
-        """rollouts.npz (compressed, as numpy.savez_compressed writes it) into ``fh``: a spooled
-        key's .npy header for all runs, then the raw data of each batch copied in 1 MiB pieces
-        (C order: the batches' rows follow each other)."""
+        """rollouts.npz (compressed, as numpy.savez_compressed writes it) into ``fh``, key by
+        key: a kept array as it is (a record in :func:`_time_series_layout`, converted one array
+        at a time); a spooled key's .npy header for all runs, then the raw data of each batch
+        copied in 1 MiB pieces (C order: the batches' rows follow each other)."""
         spools = [zipfile.ZipFile(f) for f in self.files]
         try:
             with zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
                 for key, value in (*self.head.items(), *self.tail.items()):
                     if value is not _SPOOLED:
-                        self._write(zf, key, np.asanyarray(value))
+                        self._write(zf, key, _time_series_layout(np.asanyarray(value)))
                         continue
                     dtype, rows, rest = self.shapes[key]
                     header = {

@@ -69,7 +69,6 @@ __all__ = [
     "StackedModel",
     "stack_runs",
     "split_cost",
-    "run_finetune",
 ]
 
 TRAINABLE = ("lengthscale", "outputscale", "noise", "c_last", "alpha")
@@ -383,10 +382,3 @@ class SharedHyperparameters(torch.nn.Module):
 
     def report(self) -> dict:
         return {name: self.value(name).detach().cpu().tolist() for name in TRAINABLE}
-
-
-def run_finetune(cfg, out_dir):
-    """``python -m ptsf_torch.train +experiment=two_link_finetune`` (ptsf_torch.finetune_run)."""
-    from .finetune_run import run_finetune as run
-
-    return run(cfg, out_dir)

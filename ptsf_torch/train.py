@@ -607,7 +607,7 @@ def main(cfg: DictConfig) -> None:
             if isinstance(cfg.get("seed"), int):  # jobs in one process share no global RNG
                 torch.manual_seed(cfg.seed)
             if cfg.get("finetune") is not None and cfg.finetune.get("enabled", False):
-                from .finetune import run_finetune
+                from .finetune_run import run_finetune
 
                 run_finetune(cfg, out_dir)
                 return

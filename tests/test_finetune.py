@@ -310,7 +310,7 @@ def test_tiny_finetune_run_writes_the_issue_keys(compose_cfg, tmp_path):
     """End to end on tiny sets: finetune.json holds the keys issue 14 names, the figures."""
     import json
 
-    from ptsf_torch.finetune import run_finetune
+    from ptsf_torch.finetune_run import run_finetune
 
     run_finetune(compose_cfg(TINY), tmp_path)
     res = json.loads((tmp_path / "finetune.json").read_text())
@@ -329,7 +329,7 @@ def test_tiny_finetune_run_writes_the_issue_keys(compose_cfg, tmp_path):
 
 def test_too_few_calibration_runs_fail_before_any_fit(compose_cfg, tmp_path):
     from ptsf_torch.exceptions import ValueRangeError
-    from ptsf_torch.finetune import run_finetune
+    from ptsf_torch.finetune_run import run_finetune
 
     cfg = compose_cfg([*TINY, "finetune.calibration_runs=10"])
     with pytest.raises(ValueRangeError, match="calibration runs: expected at least 49"):

@@ -242,7 +242,7 @@ def test_torch_writes_correct_zip_crcs(tmp_path):
 
 # --------------------------------------------------------------------------------- fine-tuning
 def test_finetuned_checkpoint_is_sealed(tmp_path):
-    from ptsf_torch.finetune import run_finetune
+    from ptsf_torch.finetune_run import run_finetune
 
     overrides = [
         "+experiment=two_link_finetune",

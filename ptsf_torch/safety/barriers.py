@@ -18,6 +18,7 @@ from collections.abc import Sequence
 import torch
 from torch.func import jacfwd, vmap
 
+from .._autodiff import autograd_jvp
 from ..exceptions import ConfigError, ShapeError, expected
 from ..settings import DEFAULT_DTYPE
 
@@ -118,15 +119,14 @@ class Barrier(ABC):
 
         if self.functorch:
             return torch.func.jvp(jv, (x1,), (v,))[1]
-        from .chain import _autograd_jvp
 
         # Reverse mode: nest two directional derivatives of h itself (d/ds of J(x1 + s v) v)
         # instead of differentiating the row-by-row Jacobian; same value, ~3x faster for the
         # 6-row task-space barrier of planar3 (one graph for all rows).
         def dir1(q):
-            return _autograd_jvp(self.__call__, (q,), (v,))[1]
+            return autograd_jvp(self.__call__, (q,), (v,))[1]
 
-        return _autograd_jvp(dir1, (x1,), (v,))[1]
+        return autograd_jvp(dir1, (x1,), (v,))[1]
 
 
 class LinearBarrier(Barrier):

@@ -37,6 +37,7 @@ from collections.abc import Callable
 import torch
 from torch.func import jvp
 
+from .._autodiff import autograd_jvp as _autograd_jvp
 from ..exceptions import ConfigError, expected
 from ..settings import PHI_RATE_KAPPA
 from .barriers import Barrier
@@ -45,26 +46,6 @@ from .feasibility import feasible_gains
 from .gains import GainPolicy
 
 __all__ = ["BarrierChain"]
-
-
-def _autograd_jvp(fn, primals, tangents):
-    """(fn(*primals), J tangents) by two reverse-mode passes (J^T w, then d/dw . tangent); works
-    for any autograd-differentiable fn and nests (create_graph) for higher orders. Called with
-    autograd off (a rollout under no_grad), the outermost call returns detached tensors, so the
-    QP downstream does not record a graph."""
-    outer_grad = torch.is_grad_enabled()
-    with torch.enable_grad():
-        inputs = [p if p.requires_grad else p.detach().requires_grad_(True) for p in primals]
-        out = fn(*inputs)
-        w = torch.zeros_like(out, requires_grad=True)
-        grads = torch.autograd.grad(
-            out, inputs, grad_outputs=w, create_graph=True, allow_unused=True
-        )
-        terms = [(g * v).sum() for g, v in zip(grads, tangents) if g is not None]
-        (jv,) = torch.autograd.grad(sum(terms), w, create_graph=True)
-    if not outer_grad:
-        return out.detach(), jv.detach()
-    return out, jv
 
 
 class BarrierChain:
