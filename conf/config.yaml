@@ -34,7 +34,7 @@ initial_state:
   spread: 1.0
 
 reference:           # q_d,j(t) = amplitude_j sin(frequency_j t + phase_j) + offset_j
-  _target_: ptsf_torch.reference.SinusoidalReference
+  _target_: ptsf_torch.control.reference.SinusoidalReference
   amplitude: [3.141592653589793, 3.141592653589793]
   frequency: [1.0, 1.0]
   phase: [0.7853981633974483, -0.7853981633974483]
@@ -140,10 +140,10 @@ hydra:
     chdir: false
   callbacks:         # one run per folder: a second run into a busy folder fails at once (ptsf_torch/jobs.py)
     run_folder_lock:
-      _target_: ptsf_torch.jobs.RunFolderLockCallback
+      _target_: ptsf_torch.app.jobs.RunFolderLockCallback
 
 # `python -m ptsf_torch.feasibility`: where the tightened QP of each filter is infeasible, on a
-# 2-D grid of states at chosen times (ptsf_torch/feasibility.py; not used by ptsf_torch.train)
+# 2-D grid of states at chosen times (ptsf_torch/feasibility.py; not used by ptsf_torch.app.train)
 feasibility:
   times: null          # evaluation times [s]; null: every window start of safety.windows
   run: 0               # which Monte Carlo run's d (and GP) to use

@@ -29,18 +29,18 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-from ptsf_torch.config import config_dir
-from ptsf_torch.controllers import GPModel, SafetyFilterController, ZeroModel
-from ptsf_torch.experiment import seeded
+from ptsf_torch.app.config import config_dir
+from ptsf_torch.app.train import build_setup
+from ptsf_torch.control.controllers import GPModel, SafetyFilterController, ZeroModel
+from ptsf_torch.dynamics.systems import Plant
 from ptsf_torch.learning import ErrorBound, MultiOutputGP, TrainingData, make_dataset
 from ptsf_torch.learning.coverage import uniform_check
 from ptsf_torch.learning.online import OnlineGPModel
-from ptsf_torch.metrics import rollout_summary
 from ptsf_torch.safety import BarrierChain, SafetyQP
 from ptsf_torch.safety.sampled_data import SampledDataMargin
-from ptsf_torch.simulate import rollout
-from ptsf_torch.systems import Plant
-from ptsf_torch.train import build_setup
+from ptsf_torch.sim.metrics import rollout_summary
+from ptsf_torch.sim.rollout import rollout
+from ptsf_torch.study.experiment import seeded
 
 DOMAIN = [[-2 * math.pi, 2 * math.pi]] * 2
 DATA_BOX = [[-2 * math.pi, -0.5], [-2 * math.pi, 2 * math.pi]]

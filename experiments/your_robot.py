@@ -8,9 +8,9 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-from ptsf_torch.config import config_dir
+from ptsf_torch.app.config import config_dir
+from ptsf_torch.app.train import run
 from ptsf_torch.safety import Barrier
-from ptsf_torch.train import run
 
 LINK = """<link name="l{i}"><inertial><origin xyz="{c} 0 0"/><mass value="{m}"/><inertia ixx="0"
  ixy="0" ixz="0" iyy="{I}" iyz="0" izz="{I}"/></inertial></link><joint name="j{i}" type="revolute">
@@ -62,10 +62,15 @@ if __name__ == "__main__":  # 4. compose the paper's study with the three parts 
                  "reference.amplitude=[1.0,1.0]", "reference.offset=[1.5,0.0]"]  # fmt: skip
     with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
         cfg = compose("config", overrides=["+experiment=two_link", *overrides])
-    cfg.robot = {"_target_": "ptsf_torch.robots.urdf_robot", "urdf": str(write_urdf(out / "a.urdf")),
+    cfg.robot = {"_target_": "ptsf_torch.dynamics.robots.urdf_robot", "urdf": str(write_urdf(out / "a.urdf")),
                  "gravity": [0.0, -9.81, 0.0]}  # fmt: skip
     cfg.barrier = {"_target_": "__main__.DiscBarrier", "centre": [1.5, 0.0], "radius": 0.8}
-    cfg.uncertainty = {"model": {"_target_": "__main__.Payload", "weight": 8.0}, "offset_width": 3.0}
+    cfg.uncertainty = {
+        "model": {"_target_": "__main__.Payload", "weight": 8.0},
+        "offset_width": 3.0,
+    }
     metrics = run(cfg, out)  # trains the GP, simulates nominal / PTSC / PTSGPC / oracle
     for name in ("ptsc", "ptsgpc"):
-        print(name, "strict PTSf rate per window:", metrics["controllers"][name]["ptsf_rate_strict"])
+        print(
+            name, "strict PTSf rate per window:", metrics["controllers"][name]["ptsf_rate_strict"]
+        )

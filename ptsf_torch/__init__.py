@@ -4,8 +4,8 @@ Implements Huang et al., "Learning-based Prescribed-Time Safety for Control of U
 Control Barrier Functions" (PTSGPC) and its no-learning baseline PTSC (Abel et al.).
 """
 
-from ._version import __version__
-from .controllers import (
+from ptsf_torch._version import __version__
+from ptsf_torch.control.controllers import (
     ControllerSpec,
     GPModel,
     NominalController,
@@ -13,8 +13,14 @@ from .controllers import (
     SafetyFilterController,
     ZeroModel,
 )
-from .exceptions import ConfigError, PTSFError, ShapeError, SimulationError, ValueRangeError
-from .systems import ControlAffineSystem, IntegratorChain, Plant
+from ptsf_torch.core.exceptions import (
+    ConfigError,
+    PTSFError,
+    ShapeError,
+    SimulationError,
+    ValueRangeError,
+)
+from ptsf_torch.dynamics.systems import ControlAffineSystem, IntegratorChain, Plant
 
 __all__ = [
     "ControllerSpec",
@@ -37,9 +43,9 @@ __all__ = [
 
 
 def __getattr__(name: str):
-    """``load_run`` (ptsf_torch.runs) on first use: importing the package stays light."""
+    """``load_run`` (ptsf_torch.app.runs) on first use: importing the package stays light."""
     if name == "load_run":
-        from .runs import load_run
+        from ptsf_torch.app.runs import load_run
 
         return load_run
     raise AttributeError(f"module 'ptsf_torch' has no attribute {name!r}")

@@ -11,7 +11,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from ._version import __version__
+from ptsf_torch._version import __version__
 
 __all__ = ["COMMANDS", "main"]
 

@@ -2,7 +2,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from ptsf_torch.config import config_dir
+from ptsf_torch.app.config import config_dir
 
 
 @pytest.fixture

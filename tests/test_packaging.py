@@ -108,8 +108,8 @@ def test_command_list_imports_no_hydra():
     code = (
         "import sys, ptsf_torch.__main__ as m; m.main([]); "
         "bad = sorted(k for k in sys.modules if k.split('.')[0] in ('hydra', 'omegaconf') "
-        "or k in ('ptsf_torch.train', 'ptsf_torch.bench', 'ptsf_torch.report', "
-        "'ptsf_torch.feasibility')); "
+        "or k in ('ptsf_torch.app.train', 'ptsf_torch.app.bench', 'ptsf_torch.app.report', "
+        "'ptsf_torch.app.feasibility')); "
         "sys.exit(f'imported {bad}' if bad else 0)"
     )
     out = subprocess.run(
@@ -119,8 +119,8 @@ def test_command_list_imports_no_hydra():
 
 
 def test_missing_pybullet_names_the_extra(monkeypatch):
-    from ptsf_torch.exceptions import ConfigError
-    from ptsf_torch.robots.urdf import pybullet_data_path
+    from ptsf_torch.core.exceptions import ConfigError
+    from ptsf_torch.dynamics.robots.urdf import pybullet_data_path
 
     monkeypatch.setitem(sys.modules, "pybullet_data", None)  # import raises ImportError
     with pytest.raises(

@@ -29,7 +29,9 @@ def test_readme_python_example_runs_and_prints_the_rates(capsys):
     finally:
         torch.set_num_threads(threads)
     out = capsys.readouterr().out
-    assert re.search(r"PTSf rate per window, tolerant: \[[0-9.]+, (None|[0-9.]+)\] strict:", out), out
+    assert re.search(r"PTSf rate per window, tolerant: \[[0-9.]+, (None|[0-9.]+)\] strict:", out), (
+        out
+    )
 
 
 def test_guide_runs_as_written_smoke_sized():
@@ -51,7 +53,7 @@ def test_guide_defines_its_parts_in_under_60_lines():
 
 
 def test_a_full_state_passed_to_a_barrier_names_the_fix():
-    from ptsf_torch.exceptions import ShapeError
+    from ptsf_torch.core.exceptions import ShapeError
     from ptsf_torch.safety import paper_joint_barrier
 
     with pytest.raises(ShapeError, match=r"x\[\.\.\., :2\]"):

@@ -1,4 +1,4 @@
-_target_: ptsf_torch.controllers.ControllerSpec
+_target_: ptsf_torch.control.controllers.ControllerSpec
 name: nominal
 filter: false
 model: none

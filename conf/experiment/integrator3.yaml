@@ -24,7 +24,7 @@ safety:
     kind: theorem1   # the feasibility-aware policy is for order n = 2 (safety/feasibility.py)
 
 robot:
-  _target_: ptsf_torch.systems.IntegratorChain
+  _target_: ptsf_torch.dynamics.systems.IntegratorChain
   order: 3
   block_dim: 2
 

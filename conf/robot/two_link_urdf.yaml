@@ -1,5 +1,5 @@
 # The same arm from a URDF (pytorch-kinematics + Lagrangian dynamics, or Pinocchio).
-_target_: ptsf_torch.robots.urdf_robot
+_target_: ptsf_torch.dynamics.robots.urdf_robot
 urdf: two_link.urdf
 backend: autograd        # autograd | pinocchio (the [robots] extra)
 gravity: [0.0, -9.81, 0.0]

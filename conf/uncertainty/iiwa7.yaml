@@ -4,7 +4,7 @@
 # shoulder (joint 2) and elbow (joint 4) like the paper's constant on its joint 2. The offset
 # width is one number for all joints, so it is small (0.01 Nm is ~10 rad/s^2 on the wrist).
 model:
-  _target_: ptsf_torch.uncertainty.SinusoidalUncertainty
+  _target_: ptsf_torch.dynamics.uncertainty.SinusoidalUncertainty
   sin_coeffs:
     - [4.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     - [0.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0]

@@ -5,7 +5,7 @@
 # on the big joints 1-4 (0.5-1 Nm s/rad) and Coulomb friction (0.2-0.5 Nm, smoothed over 0.05 rad/s)
 # on all joints. d depends on q and dq: the GP input is the full state (data.input: state, 14-D).
 model:
-  _target_: ptsf_torch.robots.payload.PayloadFrictionUncertainty
+  _target_: ptsf_torch.dynamics.robots.payload.PayloadFrictionUncertainty
   robot: ${robot}
   payload_mass: 1.0
   payload_link: panda_grasptarget

@@ -4,7 +4,7 @@
 # 5-15 rad/s^2 of unmodelled acceleration per joint, with a constant push on joints 2 and 3 as the
 # paper's constant 30 on joint 2.
 model:
-  _target_: ptsf_torch.uncertainty.SinusoidalUncertainty
+  _target_: ptsf_torch.dynamics.uncertainty.SinusoidalUncertainty
   sin_coeffs: [[6.0, 0.0, 0.0], [0.0, 3.0, 0.0], [0.0, 0.0, 0.4]]
   cos_coeffs: [[0.0, 2.0, 0.0], [2.0, 0.0, 0.5], [0.0, 0.3, 0.0]]
   constant: [0.0, 8.0, 1.0]

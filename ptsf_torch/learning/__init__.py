@@ -1,10 +1,15 @@
 """Learning the unknown dynamics d(x): data, batched GPs, uniform error bound (Lemma 1)."""
 
-from .bound import ErrorBound, beta_constant
-from .data import InputMap, TrainingData, grid_points, make_dataset, paper_box
-from .gp import MultiOutputGP
-from .kernels import KERNELS, kernel_matrix, lipschitz_constant, make_gpytorch_kernel
-from .online import OnlineGP, OnlineGPModel
+from ptsf_torch.learning.bound import ErrorBound, beta_constant
+from ptsf_torch.learning.data import InputMap, TrainingData, grid_points, make_dataset, paper_box
+from ptsf_torch.learning.gp import MultiOutputGP
+from ptsf_torch.learning.kernels import (
+    KERNELS,
+    kernel_matrix,
+    lipschitz_constant,
+    make_gpytorch_kernel,
+)
+from ptsf_torch.learning.online import OnlineGP, OnlineGPModel
 
 __all__ = [
     "ErrorBound",

@@ -48,11 +48,16 @@ from dataclasses import dataclass
 
 import torch
 
-from .._validation import as_vector
-from ..exceptions import ConfigError, ValueRangeError, expected
-from ..settings import FLOAT64_ONLY, GP_JITTER, LIPSCHITZ_SAFETY_FACTOR, LIPSCHITZ_SAMPLES
-from .gp import MultiOutputGP
-from .kernels import lipschitz_constant
+from ptsf_torch.core.checks import as_vector
+from ptsf_torch.core.exceptions import ConfigError, ValueRangeError, expected
+from ptsf_torch.core.settings import (
+    FLOAT64_ONLY,
+    GP_JITTER,
+    LIPSCHITZ_SAFETY_FACTOR,
+    LIPSCHITZ_SAMPLES,
+)
+from ptsf_torch.learning.gp import MultiOutputGP
+from ptsf_torch.learning.kernels import lipschitz_constant
 
 __all__ = ["ErrorBound", "beta_constant", "BOUNDS", "build_bound"]
 

@@ -39,11 +39,11 @@ from dataclasses import dataclass
 
 import torch
 
-from ..exceptions import ValueRangeError, expected
-from .bound import ErrorBound
-from .coverage import _posterior_chunks, check_points
-from .data import InputMap
-from .gp import MultiOutputGP
+from ptsf_torch.core.exceptions import ValueRangeError, expected
+from ptsf_torch.learning.bound import ErrorBound
+from ptsf_torch.learning.coverage import _posterior_chunks, check_points
+from ptsf_torch.learning.data import InputMap
+from ptsf_torch.learning.gp import MultiOutputGP
 
 __all__ = [
     "Calibration",

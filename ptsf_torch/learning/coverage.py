@@ -25,11 +25,11 @@ from collections.abc import Callable
 
 import torch
 
-from ..exceptions import ConfigError, expected
-from ..settings import COVERAGE_CHUNK
-from .bound import ErrorBound
-from .data import InputMap
-from .gp import MultiOutputGP
+from ptsf_torch.core.exceptions import ConfigError, expected
+from ptsf_torch.core.settings import COVERAGE_CHUNK
+from ptsf_torch.learning.bound import ErrorBound
+from ptsf_torch.learning.data import InputMap
+from ptsf_torch.learning.gp import MultiOutputGP
 
 __all__ = [
     "GRID_MAX_DIM",

@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import torch
 
-from .._validation import as_vector, check_finite
-from ..exceptions import ConfigError, ShapeError, ValueRangeError, expected
-from ..settings import DATA_CHUNK_RUNS, DEFAULT_DTYPE
+from ptsf_torch.core.checks import as_vector, check_finite
+from ptsf_torch.core.exceptions import ConfigError, ShapeError, ValueRangeError, expected
+from ptsf_torch.core.settings import DATA_CHUNK_RUNS, DEFAULT_DTYPE
 
 __all__ = ["TrainingData", "InputMap", "make_dataset", "grid_points"]
 

@@ -33,14 +33,19 @@ from pathlib import Path
 import gpytorch
 import torch
 
-from .._validation import check_finite
-from ..exceptions import ConfigError, ShapeError, ValueRangeError, expected
-from ..progress import progress as progress_bar
-from ..settings import GP_JITTER, GP_MAX_CHOLESKY_SIZE, GP_NOISE_LOWER_BOUND
-from .data import TrainingData
-from .kernels import KERNELS, kernel_from_sqdist, kernel_matrix, make_gpytorch_kernel
-from .kronecker import KroneckerPosterior, grid_axes
-from .means import PriorMean
+from ptsf_torch.core.checks import check_finite
+from ptsf_torch.core.exceptions import ConfigError, ShapeError, ValueRangeError, expected
+from ptsf_torch.core.progress import progress as progress_bar
+from ptsf_torch.core.settings import GP_JITTER, GP_MAX_CHOLESKY_SIZE, GP_NOISE_LOWER_BOUND
+from ptsf_torch.learning.data import TrainingData
+from ptsf_torch.learning.kernels import (
+    KERNELS,
+    kernel_from_sqdist,
+    kernel_matrix,
+    make_gpytorch_kernel,
+)
+from ptsf_torch.learning.kronecker import KroneckerPosterior, grid_axes
+from ptsf_torch.learning.means import PriorMean
 
 __all__ = ["MultiOutputGP"]
 
@@ -732,7 +737,7 @@ class MultiOutputGP(torch.nn.Module):
         """Everything :meth:`load` needs: every constructor argument (:meth:`_constructor_kwargs`,
         at the top level as in format /2, their names in ``constructor_args``) except the
         mean function's code, the training data and the GPyTorch state dict (the hyperparameter
-        values). Plain tensors and builtins; :meth:`save` seals it (ptsf_torch.integrity)."""
+        values). Plain tensors and builtins; :meth:`save` seals it (ptsf_torch.core.integrity)."""
         kwargs = self._constructor_kwargs()
         kwargs.pop("mean_function")  # code is never saved: load() takes it again
         return {
@@ -752,8 +757,8 @@ class MultiOutputGP(torch.nn.Module):
 
     def save(self, path: str | Path) -> None:
         """Write :meth:`state` with its integrity hash, atomically."""
-        from ..integrity import seal
-        from ..io import atomic_torch_save
+        from ptsf_torch.core.integrity import seal
+        from ptsf_torch.core.io import atomic_torch_save
 
         atomic_torch_save(seal(self.state()), path)
 
@@ -762,7 +767,7 @@ class MultiOutputGP(torch.nn.Module):
         cls, path: str | Path, device: str | torch.device = "cpu", *, mean_function=None
     ) -> MultiOutputGP:
         """Load a saved model; never executes code (``weights_only=True``) and checks the file's
-        CRCs and integrity hash first (ptsf_torch.integrity). A model saved with
+        CRCs and integrity hash first (ptsf_torch.core.integrity). A model saved with
         ``prior_mean="function"`` needs its ``mean_function`` again (code is not saved).
 
         Raises:
@@ -770,7 +775,7 @@ class MultiOutputGP(torch.nn.Module):
                 checkpoint (one line naming the file and the reason).
             ConfigError: ``mean_function`` does not match the saved model.
         """
-        from ..integrity import load_state
+        from ptsf_torch.core.integrity import load_state
 
         state = load_state(path, what="GP checkpoint", formats=(_FORMAT, _FORMAT_V1))
         return cls._from_state(state, path=path, device=device, mean_function=mean_function)
@@ -787,8 +792,8 @@ class MultiOutputGP(torch.nn.Module):
     ) -> MultiOutputGP:
         """The model of a verified :meth:`state` read from ``path`` (named in errors); the one
         place that rebuilds a model from its saved constructor arguments."""
-        from ..exceptions import ArtifactError, PTSFError
-        from ..integrity import artifact_error
+        from ptsf_torch.core.exceptions import ArtifactError, PTSFError
+        from ptsf_torch.core.integrity import artifact_error
 
         if state.get("format") not in (_FORMAT, _FORMAT_V1):
             raise artifact_error(

@@ -20,7 +20,7 @@ import math
 import gpytorch
 import torch
 
-from ..exceptions import ConfigError, expected
+from ptsf_torch.core.exceptions import ConfigError, expected
 
 __all__ = [
     "KERNELS",

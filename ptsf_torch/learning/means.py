@@ -40,8 +40,8 @@ from collections.abc import Callable
 import gpytorch
 import torch
 
-from .._validation import as_vector
-from ..exceptions import ConfigError, ShapeError, expected
+from ptsf_torch.core.checks import as_vector
+from ptsf_torch.core.exceptions import ConfigError, ShapeError, expected
 
 __all__ = ["PRIOR_MEANS", "MEAN_ESTIMATES", "PriorMean"]
 

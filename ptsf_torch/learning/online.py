@@ -53,12 +53,12 @@ from collections.abc import Callable
 
 import torch
 
-from ..exceptions import ConfigError, ShapeError, ValueRangeError, expected
-from ..settings import GP_JITTER
-from .bound import ErrorBound
-from .data import InputMap
-from .gp import MultiOutputGP
-from .kernels import kernel_matrix, lipschitz_constant
+from ptsf_torch.core.exceptions import ConfigError, ShapeError, ValueRangeError, expected
+from ptsf_torch.core.settings import GP_JITTER
+from ptsf_torch.learning.bound import ErrorBound
+from ptsf_torch.learning.data import InputMap
+from ptsf_torch.learning.gp import MultiOutputGP
+from ptsf_torch.learning.kernels import kernel_matrix, lipschitz_constant
 
 __all__ = ["OnlineGP", "OnlineGPModel"]
 

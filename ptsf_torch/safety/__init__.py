@@ -1,6 +1,6 @@
 """Prescribed-time safety: blow-up windows, barriers, autograd chain, gains and the QP filter."""
 
-from .barriers import (
+from ptsf_torch.safety.barriers import (
     Barrier,
     JointBoxBarrier,
     LinearBarrier,
@@ -9,10 +9,10 @@ from .barriers import (
     joint_limit_barrier,
     paper_joint_barrier,
 )
-from .blowup import WindowSchedule, cap_time, dphi, phi
-from .chain import BarrierChain
-from .filter import QPResult, SafetyQP
-from .gains import GainPolicy
+from ptsf_torch.safety.blowup import WindowSchedule, cap_time, dphi, phi
+from ptsf_torch.safety.chain import BarrierChain
+from ptsf_torch.safety.filter import QPResult, SafetyQP
+from ptsf_torch.safety.gains import GainPolicy
 
 __all__ = [
     "Barrier",

@@ -18,9 +18,9 @@ from collections.abc import Sequence
 import torch
 from torch.func import jacfwd, vmap
 
-from .._autodiff import autograd_jvp
-from ..exceptions import ConfigError, ShapeError, expected
-from ..settings import DEFAULT_DTYPE
+from ptsf_torch.core.autodiff import autograd_jvp
+from ptsf_torch.core.exceptions import ConfigError, ShapeError, expected
+from ptsf_torch.core.settings import DEFAULT_DTYPE
 
 __all__ = [
     "Barrier",

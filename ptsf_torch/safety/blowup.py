@@ -51,8 +51,8 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from ..exceptions import ConfigError, ValueRangeError, expected
-from ..settings import PHI_ABSOLUTE_CAP, PHI_RATE_KAPPA
+from ptsf_torch.core.exceptions import ConfigError, ValueRangeError, expected
+from ptsf_torch.core.settings import PHI_ABSOLUTE_CAP, PHI_RATE_KAPPA
 
 __all__ = ["phi", "dphi", "WindowSchedule", "cap_time", "PhiCap", "CAP_KINDS", "WINDOW_TIME_TOL"]
 

@@ -37,13 +37,13 @@ from collections.abc import Callable
 import torch
 from torch.func import jvp
 
-from .._autodiff import autograd_jvp as _autograd_jvp
-from ..exceptions import ConfigError, expected
-from ..settings import PHI_RATE_KAPPA
-from .barriers import Barrier
-from .blowup import PhiCap, WindowSchedule, dphi, phi
-from .feasibility import feasible_gains
-from .gains import GainPolicy
+from ptsf_torch.core.autodiff import autograd_jvp as _autograd_jvp
+from ptsf_torch.core.exceptions import ConfigError, expected
+from ptsf_torch.core.settings import PHI_RATE_KAPPA
+from ptsf_torch.safety.barriers import Barrier
+from ptsf_torch.safety.blowup import PhiCap, WindowSchedule, dphi, phi
+from ptsf_torch.safety.feasibility import feasible_gains
+from ptsf_torch.safety.gains import GainPolicy
 
 __all__ = ["BarrierChain"]
 

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from scipy.optimize import linprog
 
-from ..settings import FARKAS_TOL
+from ptsf_torch.core.settings import FARKAS_TOL
 
 __all__ = ["farkas_certificate", "feasible_gains", "stack_bounds"]
 

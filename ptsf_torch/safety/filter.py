@@ -48,8 +48,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ..exceptions import ConfigError, ShapeError, expected
-from ..settings import (
+from ptsf_torch.core.exceptions import ConfigError, ShapeError, expected
+from ptsf_torch.core.settings import (
     FLOAT64_ONLY,
     QP_ACTIVE_TOL,
     QP_FEASIBILITY_TOL,

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ..exceptions import ValueRangeError, expected
-from ..settings import GAIN_CEILING, GAIN_FEASIBILITY_MARGIN, GAIN_FLOOR, GAIN_MARGIN
+from ptsf_torch.core.exceptions import ValueRangeError, expected
+from ptsf_torch.core.settings import GAIN_CEILING, GAIN_FEASIBILITY_MARGIN, GAIN_FLOOR, GAIN_MARGIN
 
 __all__ = ["GainPolicy", "GAIN_POLICIES"]
 

@@ -28,7 +28,7 @@ nu, added together (``SampledDataMargin``):
   interval: the estimate restarts there.
 
 With both zero (the default of the library) the filter is the paper's. ``python -m
-ptsf_torch.train`` reports the strict rates (metrics.py) and, on a 10x finer re-simulation of the
+ptsf_torch.app.train`` reports the strict rates (metrics.py) and, on a 10x finer re-simulation of the
 held inputs, whether h >= 0 also held between samples.
 """
 
@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import torch
 
-from ..exceptions import ValueRangeError, expected
+from ptsf_torch.core.exceptions import ValueRangeError, expected
 
 __all__ = ["SampledDataMargin"]
 

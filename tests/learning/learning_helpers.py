@@ -8,9 +8,9 @@ import math
 
 import torch
 
+from ptsf_torch.dynamics.uncertainty import SinusoidalUncertainty, sample_offsets
 from ptsf_torch.learning import TrainingData, make_dataset
 from ptsf_torch.learning.data import InputMap
-from ptsf_torch.uncertainty import SinusoidalUncertainty, sample_offsets
 
 F64 = torch.float64
 KERNEL_NAMES = ("rbf", "matern32", "matern52", "rq")

@@ -9,7 +9,8 @@ import pytest
 import torch
 from learning_helpers import F64, KERNEL_NAMES, dataset, make_data, ref_kernel, ref_posterior
 
-from ptsf_torch.exceptions import ValueRangeError
+from ptsf_torch.core.exceptions import ValueRangeError
+from ptsf_torch.core.settings import GP_JITTER
 from ptsf_torch.learning import (
     ErrorBound,
     MultiOutputGP,
@@ -17,7 +18,6 @@ from ptsf_torch.learning import (
     lipschitz_constant,
     paper_box,
 )
-from ptsf_torch.settings import GP_JITTER
 
 # 2 * sum_{i=1,2} log(0.5 * sqrt(2) * 4 pi / (1e-10 * 0.01) + 100), by hand:
 # 0.5 * 1.41421356 * 12.5663706 = 8.88576588; / 1e-12 -> 8.88576588e12 (+ 100 is negligible);

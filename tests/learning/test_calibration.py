@@ -10,7 +10,7 @@ import math
 import pytest
 import torch
 
-from ptsf_torch.exceptions import ValueRangeError
+from ptsf_torch.core.exceptions import ValueRangeError
 from ptsf_torch.learning import ErrorBound, MultiOutputGP, TrainingData
 from ptsf_torch.learning.calibration import (
     calibrate,

@@ -13,7 +13,7 @@ import math
 import pytest
 import torch
 
-from ptsf_torch.exceptions import ConfigError
+from ptsf_torch.core.exceptions import ConfigError
 from ptsf_torch.learning import ErrorBound, MultiOutputGP, TrainingData, grid_points
 from ptsf_torch.learning.coverage import (
     WorstRatio,

@@ -14,15 +14,15 @@ import pytest
 import torch
 from learning_helpers import F64, dataset, make_data
 
-from ptsf_torch.exceptions import (
+from ptsf_torch.core.exceptions import (
     ArtifactError,
     ConfigError,
     NonFiniteError,
     ShapeError,
     ValueRangeError,
 )
+from ptsf_torch.dynamics.uncertainty import SinusoidalUncertainty, sample_offsets
 from ptsf_torch.learning import InputMap, MultiOutputGP, TrainingData, make_dataset, paper_box
-from ptsf_torch.uncertainty import SinusoidalUncertainty, sample_offsets
 
 PAPER_D = SinusoidalUncertainty([[5, 0], [0, 5]], [[0, 3], [3, 0]], [0, 30])
 
@@ -314,7 +314,7 @@ def _one_line_naming(err: pytest.ExceptionInfo, path) -> str:
 @pytest.mark.parametrize("bit", [42, 62])  # a low mantissa bit; the exponent (was: Cholesky fail)
 @pytest.mark.parametrize("how", ["in_file", "crc_rewritten", "altered_after_sealing"])
 def test_load_refuses_a_flipped_lengthscale_bit(tmp_path, how, bit):
-    from ptsf_torch.integrity import seal
+    from ptsf_torch.core.integrity import seal
 
     gp = MultiOutputGP(dataset("grid", runs=2, num_points=36, noise=0.05), lengthscale=0.4883)
     path = tmp_path / "gp.pt"
@@ -378,7 +378,7 @@ def test_load_refuses_200_flipped_bytes(tmp_path):
     ],
 )
 def test_load_damaged_file_raises_artifact_error(tmp_path, damage, reason):
-    from ptsf_torch.integrity import seal
+    from ptsf_torch.core.integrity import seal
 
     gp = MultiOutputGP(dataset("grid", runs=2, num_points=36, noise=0.05))
     path = tmp_path / "gp.pt"
@@ -413,7 +413,7 @@ def test_load_damaged_file_raises_artifact_error(tmp_path, damage, reason):
 @pytest.mark.parametrize("version", ["gp/2", "gp/1"])
 def test_load_file_without_hash_warns_and_loads(tmp_path, version):
     """Files written before sealing (no "sha256") still load, with a warning."""
-    from ptsf_torch.integrity import UnsealedFileWarning
+    from ptsf_torch.core.integrity import UnsealedFileWarning
 
     gp = MultiOutputGP(dataset("uniform", runs=2, num_points=30, noise=0.05), lengthscale=0.7)
     state = gp.state()

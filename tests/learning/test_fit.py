@@ -7,7 +7,7 @@ import pytest
 import torch
 from learning_helpers import F64, make_data, ref_kernel
 
-from ptsf_torch.exceptions import ConfigError, ValueRangeError
+from ptsf_torch.core.exceptions import ConfigError, ValueRangeError
 from ptsf_torch.learning import MultiOutputGP
 
 TRUE_LS, TRUE_SIGNAL, NOISE = 0.7, 1.0, 0.1

@@ -9,6 +9,8 @@ import pytest
 import torch
 from learning_helpers import F64, KERNEL_NAMES, dataset, ref_kernel, ref_posterior
 
+from ptsf_torch.core.settings import GP_JITTER
+from ptsf_torch.dynamics.uncertainty import SinusoidalUncertainty, sample_offsets
 from ptsf_torch.learning import (
     InputMap,
     MultiOutputGP,
@@ -16,8 +18,6 @@ from ptsf_torch.learning import (
     make_dataset,
     paper_box,
 )
-from ptsf_torch.settings import GP_JITTER
-from ptsf_torch.uncertainty import SinusoidalUncertainty, sample_offsets
 
 LS, SIGNAL, NOISE, ALPHA = 0.6, 1.3, 0.2, 1.7
 LAYOUTS = ("grid", "uniform")
@@ -276,8 +276,8 @@ def test_kronecker_grid_path_equals_dense_cholesky(runs, ard):
     """The exact Kronecker posterior (rbf, full grid) equals the dense Cholesky posterior."""
     import math
 
+    from ptsf_torch.dynamics.uncertainty import SinusoidalUncertainty, sample_offsets
     from ptsf_torch.learning import InputMap, MultiOutputGP, make_dataset, paper_box
-    from ptsf_torch.uncertainty import SinusoidalUncertainty, sample_offsets
 
     gen = torch.Generator().manual_seed(11)
     unc = SinusoidalUncertainty([[5, 0], [0, 5]], [[0, 3], [3, 0]], [0, 30])

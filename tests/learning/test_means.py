@@ -12,7 +12,7 @@ import pytest
 import torch
 from learning_helpers import F64, dataset, make_data, ref_kernel, ref_posterior
 
-from ptsf_torch.exceptions import ConfigError, ShapeError
+from ptsf_torch.core.exceptions import ConfigError, ShapeError
 from ptsf_torch.learning import MultiOutputGP
 from ptsf_torch.learning.means import MEAN_ESTIMATES, PRIOR_MEANS, PriorMean
 

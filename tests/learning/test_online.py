@@ -7,14 +7,14 @@ import pytest
 import torch
 from learning_helpers import F64, dataset, ref_posterior
 
+from ptsf_torch.core.settings import GP_JITTER
+from ptsf_torch.dynamics.robots import TwoLinkArm
+from ptsf_torch.dynamics.systems import Plant
+from ptsf_torch.dynamics.uncertainty import SinusoidalUncertainty
 from ptsf_torch.learning import ErrorBound, MultiOutputGP
 from ptsf_torch.learning.data import InputMap
 from ptsf_torch.learning.online import OnlineGP, OnlineGPModel
-from ptsf_torch.robots import TwoLinkArm
-from ptsf_torch.settings import GP_JITTER
-from ptsf_torch.simulate import integrator_step
-from ptsf_torch.systems import Plant
-from ptsf_torch.uncertainty import SinusoidalUncertainty
+from ptsf_torch.sim.rollout import integrator_step
 
 
 def _gp(layout, kernel="rbf", per_output=False, runs=3):

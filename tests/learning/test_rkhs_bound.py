@@ -12,7 +12,7 @@ import pytest
 import torch
 from learning_helpers import F64, dataset, make_data, ref_kernel, ref_posterior
 
-from ptsf_torch.exceptions import ConfigError, ShapeError, ValueRangeError
+from ptsf_torch.core.exceptions import ConfigError, ShapeError, ValueRangeError
 from ptsf_torch.learning import ErrorBound, MultiOutputGP, grid_points
 from ptsf_torch.learning.bound import BOUNDS, build_bound
 from ptsf_torch.learning.coverage import uniform_check

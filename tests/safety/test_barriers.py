@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from ptsf_torch.robots import TwoLinkArm, URDFArm
+from ptsf_torch.dynamics.robots import TwoLinkArm, URDFArm
 from ptsf_torch.safety import JointBoxBarrier, TaskSpaceBarrier, paper_joint_barrier
 
 D = torch.float64

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from ptsf_torch.exceptions import ConfigError, ValueRangeError
+from ptsf_torch.core.exceptions import ConfigError, ValueRangeError
 from ptsf_torch.safety import WindowSchedule, cap_time, dphi, phi
 
 D = torch.float64

@@ -5,7 +5,8 @@ import math
 import pytest
 import torch
 
-from ptsf_torch.robots import TwoLinkArm
+from ptsf_torch.dynamics.robots import TwoLinkArm
+from ptsf_torch.dynamics.systems import IntegratorChain
 from ptsf_torch.safety import (
     BarrierChain,
     GainPolicy,
@@ -16,7 +17,6 @@ from ptsf_torch.safety import (
     phi,
 )
 from ptsf_torch.safety.barriers import Barrier
-from ptsf_torch.systems import IntegratorChain
 
 D = torch.float64
 ALPHA, T = 400.0, 1.0
@@ -218,7 +218,7 @@ def test_start_window_gains_satisfy_theorem1():
 
 
 def test_barrier_dimension_mismatch_is_rejected():
-    from ptsf_torch.exceptions import ConfigError
+    from ptsf_torch.core.exceptions import ConfigError
 
     with pytest.raises(ConfigError, match="barrier"):
         BarrierChain(

@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import torch
 
-from ptsf_torch.controllers import OracleModel, SafetyFilterController
-from ptsf_torch.reference import LinearFeedbackController, SinusoidalReference
+from ptsf_torch.control.controllers import OracleModel, SafetyFilterController
+from ptsf_torch.control.reference import LinearFeedbackController, SinusoidalReference
+from ptsf_torch.dynamics.systems import IntegratorChain, Plant
+from ptsf_torch.dynamics.uncertainty import SinusoidalUncertainty
 from ptsf_torch.safety import BarrierChain, GainPolicy, LinearBarrier, SafetyQP, WindowSchedule
 from ptsf_torch.safety.barriers import Barrier
-from ptsf_torch.simulate import integrator_step, rollout
-from ptsf_torch.systems import IntegratorChain, Plant
-from ptsf_torch.uncertainty import SinusoidalUncertainty
+from ptsf_torch.sim.rollout import integrator_step, rollout
 
 D = torch.float64
 

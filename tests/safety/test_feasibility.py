@@ -5,12 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from ptsf_torch.controllers import OracleModel, SafetyFilterController
+from ptsf_torch.control.controllers import OracleModel, SafetyFilterController
+from ptsf_torch.dynamics.systems import IntegratorChain, Plant
 from ptsf_torch.safety import BarrierChain, GainPolicy, SafetyQP, WindowSchedule
 from ptsf_torch.safety.barriers import LinearBarrier
 from ptsf_torch.safety.feasibility import farkas_certificate, feasible_gains, stack_bounds
-from ptsf_torch.simulate import rollout
-from ptsf_torch.systems import IntegratorChain, Plant
+from ptsf_torch.sim.rollout import rollout
 
 D = torch.float64
 

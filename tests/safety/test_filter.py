@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from ptsf_torch.exceptions import ConfigError, ShapeError
+from ptsf_torch.core.exceptions import ConfigError, ShapeError
 from ptsf_torch.safety import SafetyQP
 
 D = torch.float64

@@ -7,13 +7,13 @@ import math
 import pytest
 import torch
 
-from ptsf_torch.controllers import SafetyFilterController, ZeroModel
-from ptsf_torch.exceptions import ValueRangeError
+from ptsf_torch.control.controllers import SafetyFilterController, ZeroModel
+from ptsf_torch.core.exceptions import ValueRangeError
+from ptsf_torch.dynamics.systems import IntegratorChain, Plant
 from ptsf_torch.safety import BarrierChain, GainPolicy, SafetyQP, WindowSchedule
 from ptsf_torch.safety.barriers import LinearBarrier
 from ptsf_torch.safety.sampled_data import SampledDataMargin
-from ptsf_torch.simulate import rollout
-from ptsf_torch.systems import IntegratorChain, Plant
+from ptsf_torch.sim.rollout import rollout
 
 D = torch.float64
 DT = 0.01

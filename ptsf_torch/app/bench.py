@@ -1,0 +1,667 @@
+"""Benchmark command: ``python -m ptsf_torch.bench`` (config ``conf/bench.yaml``).
+
+Measures on the current machine, in one run:
+
+1. control-step latency of one robot (GP mean + variance with the configured data set, error
+   bound, barrier chain, QP filter): median and p99 over ``latency_steps`` steps of a rollout;
+2. batched throughput of the same step (robot-steps per second) for each of ``batch_sizes``;
+3. wall time, phases and peak memory of the full two-link experiment (a child process);
+4. GP training time and peak memory for each of ``gp_sizes`` (fixed and optimised
+   hyperparameters; child processes);
+5. a straightforward baseline written the way a user would without this project (one run at a
+   time, one cvxpy solve per step, the exact GP posterior recomputed per step with a dense
+   solve), measured on ``baseline_steps`` steps and extrapolated to the full experiment, with
+   the speed-up ratios measured in the same run;
+6. the cost of the guarantee features (issue 13): the single-robot step and the batched step at
+   R = 100 with the paper's filter (Theorem 1 gains, no margin), with the sampled-data margin,
+   and with the margin plus the feasibility-aware gains (an LP per run at each window start),
+   each measured in the same run;
+7. robot dynamics (issue 15, ``bench.robot_dynamics``): batched M, C, G per backend and robot;
+8. streaming memory (issue 18, opt-in: ``bench.streaming.enabled=true``, alone with
+   ``bench.streaming.only=true``): peak RSS and wall of the two-link experiment as child
+   processes for 250 runs unbatched and 2000 and 10000 runs with ``sim.batch_size=250``
+   (``bench.streaming.horizon=...`` shortens ``sim.horizon``), and the ratio of the largest
+   study's peak to the first one's;
+9. fine-tuning (issue 14, ``bench.finetune``): wall time of the default fine-tuning run.
+
+Items run in this order and are numbered as they run (``k/N``; disabled ones are left out).
+``bench.quick=true`` is a seconds-long smoke mode (tiny sizes, the full experiment at 2 runs x
+0.05 s, no fine-tuning): its numbers are not meaningful, and it gives no target verdicts (the
+``met`` column is n/a). No timing is asserted in the test suite; the smoke test runs ``bench.quick=true``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from ptsf_torch.app.bench_finetune import finetune_item
+from ptsf_torch.app.bench_robots import robot_dynamics_item, robot_dynamics_markdown
+from ptsf_torch.app.config import config_dir
+from ptsf_torch.control.controllers import ControllerSpec
+from ptsf_torch.core.io import atomic_write_bytes, atomic_write_json
+from ptsf_torch.dynamics.systems import Plant
+
+__all__ = [
+    "main",
+    "control_step_latency",
+    "batched_throughput",
+    "baseline_step",
+    "guarantee_costs",
+    "streaming_memory",
+]
+
+#: the variants of item 6: config overrides on top of the benchmarked config
+GUARANTEE_VARIANTS = {
+    "paper filter (theorem1 gains, no margin)": {
+        "safety.gains.kind": "theorem1",
+        "safety.sampled_data.constant": 0.0,
+        "safety.sampled_data.drift_factor": 0.0,
+    },
+    "+ sampled-data margin": {"safety.gains.kind": "theorem1"},
+    "+ margin + feasible gains (default)": {},
+}
+
+
+def _peak_rss_gib() -> float:
+    """Peak resident memory of this process (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def _ptsgpc(cfg: DictConfig, runs: int):
+    from ptsf_torch.app.train import _train_gp, build_setup
+
+    cfg = cfg.copy()
+    OmegaConf.set_struct(cfg, False)
+    cfg.runs = runs
+    setup, _, extra = build_setup(cfg)
+    setup.gp, setup.bound, _ = _train_gp(cfg, setup, extra["dtype"], extra["device"])
+    return setup, setup.controller(ControllerSpec("ptsgpc", True, "gp"))
+
+
+class _Timed:
+    """Controller wrapper recording the wall time of every control step."""
+
+    def __init__(self, ctrl) -> None:
+        self.ctrl, self.times = ctrl, []
+
+    def reset(self, t0, x0):
+        self.ctrl.reset(t0, x0)
+
+    def __call__(self, t, x):
+        start = time.perf_counter()
+        out = self.ctrl(t, x)
+        self.times.append(time.perf_counter() - start)
+        return out
+
+
+def control_step_latency(cfg: DictConfig, steps: int) -> dict:
+    setup, ctrl = _ptsgpc(cfg, 1)
+    timed = _Timed(ctrl)
+    from ptsf_torch.sim.rollout import rollout
+
+    rollout(
+        Plant(setup.system, setup.d_true), timed, setup.x0, steps * setup.dt, setup.dt, setup.method
+    )
+    ms = np.asarray(timed.times) * 1e3
+    starts = [int(round(t0 / setup.dt)) for t0, _ in setup.schedule.windows]
+    return {
+        "steps": int(ms.size),
+        "median_ms": float(np.median(ms)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+        "window_start_ms": [float(ms[k]) for k in starts if k < ms.size],
+        "note": "includes the gain/cap computation at each window start (t = 0 and t = 1 s)",
+    }
+
+
+def guarantee_costs(cfg: DictConfig, steps: int, batch_steps: int) -> list[dict]:
+    """Item 6: per-step cost of the sampled-data margin and the feasibility-aware gains."""
+    rows = []
+    for name, overrides in GUARANTEE_VARIANTS.items():
+        variant = cfg.copy()
+        OmegaConf.set_struct(variant, False)
+        for key, value in overrides.items():
+            OmegaConf.update(variant, key, value)
+        lat = control_step_latency(variant, steps)
+        (thr,) = batched_throughput(variant, [100], batch_steps)
+        rows.append(
+            {
+                "variant": name,
+                "median_ms": lat["median_ms"],
+                "p99_ms": lat["p99_ms"],
+                "window_start_ms": lat["window_start_ms"],
+                "r100_step_ms": thr["step_ms"],
+            }
+        )
+    return rows
+
+
+def batched_throughput(cfg: DictConfig, batch_sizes, steps: int) -> list[dict]:
+    from ptsf_torch.sim.rollout import rollout
+
+    rows = []
+    for R in batch_sizes:
+        setup, ctrl = _ptsgpc(cfg, int(R))
+        timed = _Timed(ctrl)
+        rollout(
+            Plant(setup.system, setup.d_true),
+            timed,
+            setup.x0,
+            steps * setup.dt,
+            setup.dt,
+            setup.method,
+        )
+        per_step = statistics.median(timed.times[1:]) if len(timed.times) > 1 else timed.times[0]
+        rows.append({"runs": int(R), "step_ms": per_step * 1e3, "robot_steps_per_s": R / per_step})
+    return rows
+
+
+# ------------------------------------------------------------------------------------ baseline
+def baseline_step(cfg: DictConfig, steps: int) -> dict:
+    """A user's straightforward loop: numpy + cvxpy, one run, no batching, no caching.
+
+    Per step: the GP posterior of each output by a dense solve with the N x N Gram matrix, the
+    hand-derived chain of the four linear barriers, a fresh cvxpy solve (Clarabel)."""
+    import cvxpy as cp
+
+    from ptsf_torch.learning.bound import ErrorBound
+    from ptsf_torch.learning.data import InputMap, make_dataset, paper_box
+
+    setup, _ = _ptsgpc(cfg, 1)
+    robot, bar = setup.system, setup.barrier
+    data = make_dataset(
+        setup.d_true,
+        1,
+        InputMap("x1", 2, 4),
+        paper_box(),
+        cfg.data.num_points,
+        generator=torch.Generator().manual_seed(0),
+    )
+    X = data.inputs[0].numpy()
+    Y = data.targets[0].numpy()
+    ls, sf2, sn2 = 0.4, 1.0, 0.01**2
+    K = sf2 * np.exp(-0.5 * ((X[:, None, :] - X[None, :, :]) ** 2).sum(-1) / ls**2) + sn2 * np.eye(
+        len(X)
+    )
+    sqrt_beta = math.sqrt(ErrorBound.from_gp(setup.gp).beta)
+    normals, offsets = bar.normals.numpy(), bar.offsets.numpy()
+    u = cp.Variable(2)
+    x = setup.x0[0].numpy().copy()
+    kp, kd = np.asarray(cfg.nominal.kp), np.asarray(cfg.nominal.kd)
+    c1, c2, alpha, T = 1.1, 1.0, cfg.safety.alpha, setup.schedule.windows[0][1]
+    times = {"gp": [], "qp": [], "total": []}
+    dt = cfg.sim.dt
+    for k in range(steps):
+        t = k * dt
+        start = time.perf_counter()
+        q, dq = x[:2], x[2:]
+        qd = setup.reference.derivative(t).numpy()
+        dqd = setup.reference.derivative(t, 1).numpy()
+        u_nom = kp * (qd - q) + kd * (dqd - dq)
+        ks = sf2 * np.exp(-0.5 * ((X - q) ** 2).sum(-1) / ls**2)
+        g0 = time.perf_counter()
+        mu = ks @ np.linalg.solve(K, Y)
+        var = sf2 - ks @ np.linalg.solve(K, ks)
+        eta = sqrt_beta * math.sqrt(max(var, 0.0)) + 0.08
+        times["gp"].append(time.perf_counter() - g0)
+        f, g = (v[0].numpy() for v in robot.f_and_g(torch.as_tensor(x).unsqueeze(0)))
+        s = min(t, 0.99 * T)
+        p = (T / (T - s)) ** 2 + alpha * s**2
+        dp = 2 * T**2 / (T - s) ** 3 + 2 * alpha * s
+        h = normals @ q + offsets
+        dh = normals @ dq
+        A = normals @ g
+        b = -(
+            normals @ (f + mu)
+            - np.abs(normals).sum(1) * eta
+            + (c1 * dp + c1 * c2 * p**2) * h
+            + (c1 + c2) * p * dh
+        )
+        q0 = time.perf_counter()
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(u - u_nom)), [A @ u >= b])
+        prob.solve(solver="CLARABEL")
+        u_safe = u.value if u.value is not None else u_nom
+        times["qp"].append(time.perf_counter() - q0)
+        times["total"].append(time.perf_counter() - start)
+        x = x + dt * np.concatenate([dq, f + g @ u_safe + mu])
+    med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
+    return {"steps": steps, "step_ms": med["total"], "gp_ms": med["gp"], "qp_ms": med["qp"]}
+
+
+# --------------------------------------------------------------------------- child processes
+def _gp_training_child(num_points: int, optimize: bool, iterations: int) -> dict:
+    from ptsf_torch.dynamics.uncertainty import SinusoidalUncertainty
+    from ptsf_torch.learning.data import InputMap, make_dataset
+    from ptsf_torch.learning.gp import MultiOutputGP
+
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    unc = SinusoidalUncertainty([[5, 0], [0, 5]], [[0, 3], [3, 0]], [0, 30])
+    k = round(math.sqrt(num_points))
+    box = [[-2 * math.pi, 2 * math.pi]] * 2
+    data = make_dataset(
+        unc, 1, InputMap("x1", 2, 4), box, k * k, generator=torch.Generator().manual_seed(0)
+    )
+    gp = MultiOutputGP(data)
+    start = time.perf_counter()
+    out = {"num_points": k * k, "optimize": optimize}
+    if optimize:
+        losses = gp.fit(iterations, 0.05, progress=False)
+        out["iterations"] = iterations
+        out["per_iteration_s"] = (time.perf_counter() - start) / max(iterations, 1)
+        out["final_loss"] = losses[-1] if losses else None
+    with torch.no_grad():
+        gp.posterior(torch.zeros(1, 1, 2, dtype=torch.float64))
+        out["seconds"] = time.perf_counter() - start
+        out["structure"] = "kronecker" if "kron" in gp.posterior_cache() else "dense"
+    out["peak_rss_gib"] = _peak_rss_gib()
+    return out
+
+
+def _in_child(fn, *args):
+    with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result()
+
+
+def full_experiment(overrides: list[str]) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "ptsf_torch.app.train", *overrides, f"hydra.run.dir={tmp}"]
+        start = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        wall = time.perf_counter() - start
+        if proc.returncode != 0:
+            return {"error": proc.stderr[-2000:], "wall_s": wall}
+        metrics = json.loads((Path(tmp) / "metrics.json").read_text())
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return {
+        "wall_s": wall,
+        "phases_s": metrics.get("timings_s", {}),
+        "peak_rss_gib": metrics.get("peak_rss_gib", usage.ru_maxrss / 2**20),
+        "runs": metrics["runs"],
+        "controllers": list(metrics["controllers"]),
+        "ptsf_rate": {k: v["ptsf_rate"] for k, v in metrics["controllers"].items()},
+    }
+
+
+#: item 7: (runs, sim.batch_size) of each child study (None: one batch); quick mode's sizes
+STREAMING_STUDIES = ((250, None), (2000, 250), (10000, 250))
+STREAMING_QUICK = ((4, None), (8, 4), (16, 4))
+
+
+def _streaming_options(b: DictConfig, quick: bool) -> dict:
+    """``bench.streaming`` (conf/bench.yaml, ``bench.streaming.<key>=...``): enabled, only,
+    horizon (null: the config's), save_arrays, studies ([[runs, batch_size or null], ...])."""
+    node = OmegaConf.select(b, "streaming", default=None)
+    opts = OmegaConf.to_container(node) if node is not None else {}
+    studies = opts.get("studies") or STREAMING_STUDIES
+    horizon = opts.get("horizon")
+    if quick:  # seconds-long smoke mode: tiny studies whatever the config says
+        studies, horizon = STREAMING_QUICK, 0.02
+    return {
+        "enabled": bool(opts.get("enabled", False) or opts.get("only", False)),
+        "only": bool(opts.get("only", False)),
+        "horizon": horizon,
+        "save_arrays": bool(opts.get("save_arrays", True)),
+        "studies": [(int(r), None if s is None else int(s)) for r, s in studies],
+    }
+
+
+def _train_child(overrides: list[str], out_dir: Path) -> dict:
+    """``python -m ptsf_torch.train`` with ``overrides`` into ``out_dir``: wall time and the
+    child's own peak RSS (os.wait4: this child alone, not every child so far)."""
+    cmd = [sys.executable, "-m", "ptsf_torch.app.train", *overrides, f"hydra.run.dir={out_dir}"]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / "child.log", "wb") as log:
+        start = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - start
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    row = {"wall_s": wall, "peak_rss_gib": usage.ru_maxrss / 2**20}
+    if proc.returncode != 0:
+        row["error"] = (out_dir / "child.log").read_text(errors="replace")[-2000:]
+        return row
+    metrics = json.loads((out_dir / "metrics.json").read_text())
+    row["peak_rss_gib_reported"] = metrics.get("peak_rss_gib")
+    row["phases_s"] = metrics.get("timings_s", {})
+    row["ptsf_rate_strict"] = {k: v["ptsf_rate_strict"] for k, v in metrics["controllers"].items()}
+    return row
+
+
+def streaming_memory(base: list[str], studies, horizon=None, save_arrays: bool = True) -> dict:
+    """Item 7: peak RSS and wall of the experiment ``base`` (overrides) as a child process per
+    (runs, batch_size) of ``studies``, without figures, ``sim.horizon=horizon`` if given; and
+    ``peak_ratio``: the last study's peak over the first one's (e.g. 10000 runs in batches of
+    250 against 250 runs in one batch)."""
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (runs, batch) in enumerate(studies):
+            overrides = [*base, f"runs={runs}", "output.figures=false", "skip_finished=false"]
+            overrides.append(f"output.save_arrays={str(bool(save_arrays)).lower()}")
+            if batch is not None:
+                overrides.append(f"sim.batch_size={batch}")
+            if horizon is not None:
+                overrides.append(f"sim.horizon={horizon}")
+            print(f"   streaming: runs={runs} batch_size={batch} ...", flush=True)
+            row = {"runs": runs, "batch_size": batch}
+            row.update(_train_child(overrides, Path(tmp) / f"study-{i}"))
+            rows.append(row)
+    ok = [r for r in rows if "error" not in r]
+    ratio = ok[-1]["peak_rss_gib"] / ok[0]["peak_rss_gib"] if len(ok) == len(rows) else None
+    return {
+        "horizon_s": horizon,
+        "save_arrays": save_arrays,
+        "studies": rows,
+        "peak_ratio": ratio,
+        "peak_ratio_of": f"runs={rows[-1]['runs']} over runs={rows[0]['runs']}",
+    }
+
+
+def _streaming_table(st: dict) -> list[str]:
+    horizon = "config" if st["horizon_s"] is None else f"{st['horizon_s']:g} s"
+    lines = [
+        "",
+        "| runs | sim.batch_size | horizon | wall [s] | peak RSS [GiB] | peak / first |",
+        "|---|---|---|---|---|---|",
+    ]
+    first = st["studies"][0].get("peak_rss_gib")
+    for r in st["studies"]:
+        if "error" in r:
+            lines.append(f"| {r['runs']} | {r['batch_size']} | {horizon} | failed | - | - |")
+            continue
+        rel = r["peak_rss_gib"] / first if first else math.nan
+        lines.append(
+            f"| {r['runs']} | {r['batch_size'] or '-'} | {horizon} | {r['wall_s']:.1f} | "
+            f"{r['peak_rss_gib']:.2f} | {rel:.2f} |"
+        )
+    return lines
+
+
+# ----------------------------------------------------------------------------------- report
+def _table(res: dict) -> str:
+    lines = ["| item | measured | target | met |", "|---|---|---|---|"]
+    for row in res["targets"]:
+        met = {True: "yes", False: "no", None: "n/a"}[row["met"]]
+        lines.append(f"| {row['item']} | {row['measured']} | {row['target']} | {met} |")
+    lines += ["", "| runs R | step [ms] | robot-steps/s |", "|---|---|---|"]
+    for row in res["throughput"]:
+        lines.append(f"| {row['runs']} | {row['step_ms']:.3f} | {row['robot_steps_per_s']:,.0f} |")
+    if res.get("guarantees"):
+        lines += [
+            "",
+            "| filter | step median [ms] | p99 [ms] | window-start steps [ms] | step at R = 100 [ms] |",
+            "|---|---|---|---|---|",
+        ]
+        for row in res["guarantees"]:
+            starts = ", ".join(f"{v:.1f}" for v in row["window_start_ms"])
+            lines.append(
+                f"| {row['variant']} | {row['median_ms']:.3f} | {row['p99_ms']:.3f} | {starts} | {row['r100_step_ms']:.3f} |"
+            )
+    if res.get("gp_training"):
+        lines += [
+            "",
+            "| GP N | hyperparameters | time [s] | per ML step [s] | peak RSS [GiB] | posterior |",
+            "|---|---|---|---|---|---|",
+        ]
+        for row in res["gp_training"]:
+            per = f"{row['per_iteration_s']:.3f}" if "per_iteration_s" in row else "-"
+            kind = "optimised" if row["optimize"] else "fixed"
+            lines.append(
+                f"| {row['num_points']} | {kind} | {row['seconds']:.3f} | {per} | {row['peak_rss_gib']:.2f} | {row['structure']} |"
+            )
+    if res.get("streaming"):
+        lines += _streaming_table(res["streaming"])
+    return "\n".join(lines)
+
+
+def _targets(res: dict, tg: DictConfig) -> list[dict]:
+    lat, thr, exp = res["latency"], res["throughput"], res.get("experiment")
+    r1000 = next((r["robot_steps_per_s"] for r in thr if r["runs"] == 1000), None)
+    rows = [
+        ("control step median (1 robot)", lat["median_ms"], tg.step_median_ms, "ms", True),
+        ("control step p99 (1 robot)", lat["p99_ms"], tg.step_p99_ms, "ms", True),
+        ("robot-steps/s at R = 1000", r1000, tg.throughput_r1000, "/s", False),
+    ]
+    if exp and "wall_s" in exp and "error" not in exp:
+        rows += [
+            ("full experiment wall", exp["wall_s"], tg.experiment_s, "s", True),
+            (
+                "full experiment speed-up vs baseline",
+                res["speedup"]["experiment"],
+                tg.experiment_speedup,
+                "x",
+                False,
+            ),
+            ("full experiment peak memory", exp["peak_rss_gib"], tg.peak_memory_gib, "GiB", True),
+        ]
+    out = []
+    for item, value, target, unit, lower_is_better in rows:
+        if value is None:
+            out.append(
+                {
+                    "item": item,
+                    "measured": "not measured",
+                    "target": f"{target:g} {unit}",
+                    "met": None,
+                }
+            )
+            continue
+        met = value <= target if lower_is_better else value >= target
+        ratio = value / target if lower_is_better else target / value
+        text = f"{value:,.3f} {unit}" + ("" if met else f" ({ratio:.2f}x off)")
+        out.append(
+            {
+                "item": item,
+                "measured": text,
+                "target": f"{'<=' if lower_is_better else '>='} {target:g} {unit}",
+                "met": bool(met),
+            }
+        )
+    return out
+
+
+#: printed first in quick mode and after its table: tiny sizes, no verdicts
+QUICK_NOTE = (
+    "quick mode (bench.quick=true): a seconds-long smoke run on tiny sizes; the numbers are "
+    "not meaningful and no target verdicts are given"
+)
+
+
+def run_bench(cfg: DictConfig, out_dir: Path) -> dict:
+    """The benchmark items in order (numbered as run), then bench.json, bench.md and the
+    console table. ``bench.quick``: tiny sizes, no verdicts (targets reported as n/a)."""
+    b = cfg.bench
+    quick = bool(b.quick)
+    res = _header(cfg, quick)
+    streaming = _streaming_options(b, quick)
+    if streaming["only"]:
+        return _streaming_only(cfg, res, streaming, out_dir)
+    if quick:
+        print(QUICK_NOTE, flush=True)
+    default_threads = torch.get_num_threads()
+    torch.set_num_threads(int(b.threads) if b.threads else default_threads)
+    items = _items(cfg, quick, streaming)
+    try:
+        for i, (label, item) in enumerate(items, start=1):
+            print(f"{i}/{len(items)} {label} ...", flush=True)
+            item(res)
+    finally:
+        torch.set_num_threads(default_threads)
+    _speedups(cfg, res)
+    res["targets"] = _targets(res, b.targets)
+    res["finetune"] = res.pop("_finetune", None)
+    if res["finetune"] is not None:
+        res["targets"].append(res.pop("_finetune_target"))
+    if quick:
+        for row in res["targets"]:
+            row["met"] = None
+    res["peak_rss_gib_bench_process"] = _peak_rss_gib()
+    _write_and_print(res, out_dir, quick)
+    return res
+
+
+def _header(cfg: DictConfig, quick: bool) -> dict:
+    return {
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "cpus": os.cpu_count(),
+            "torch": torch.__version__,
+            "threads": int(cfg.bench.threads) if cfg.bench.threads else torch.get_num_threads(),
+            "dtype": cfg.dtype,
+            "device": cfg.device,
+        },
+        "date": time.strftime("%Y-%m-%d"),
+        "quick": quick,
+    }
+
+
+def _items(cfg: DictConfig, quick: bool, streaming: dict) -> list:
+    """(label, fn(res)) of every enabled item, in the order they run and are numbered."""
+    b = cfg.bench
+    steps_lat = 30 if quick else int(b.latency_steps)
+    sizes = [1, 4] if quick else list(b.batch_sizes)
+    steps_thr = 10 if quick else int(b.throughput_steps)
+    gp_sizes = [100] if quick else list(b.gp_sizes)
+    base_steps = 5 if quick else int(b.baseline_steps)
+
+    def put(key, fn):
+        return lambda res: res.__setitem__(key, fn())
+
+    items = [
+        ("control-step latency", put("latency", lambda: control_step_latency(cfg, steps_lat))),
+        (
+            "batched throughput",
+            put("throughput", lambda: batched_throughput(cfg, sizes, steps_thr)),
+        ),
+    ]
+    if b.full_experiment:
+        overrides = list(b.experiment_overrides)
+        if quick:
+            overrides += ["runs=2", "sim.horizon=0.05", "output.figures=false"]
+            overrides += ["bound.test_points=20"]
+        items.append(
+            (
+                "full experiment (child process)",
+                put("experiment", lambda: full_experiment(overrides)),
+            )
+        )
+    gp = lambda: [  # noqa: E731
+        _in_child(_gp_training_child, n, opt, int(b.gp_fit_iterations))
+        for n in gp_sizes
+        for opt in (False, True)
+    ]
+    items += [
+        ("GP training (child processes)", put("gp_training", gp)),
+        ("baseline", put("baseline", lambda: baseline_step(cfg, base_steps))),
+        (
+            "cost of the guarantee features",
+            put("guarantees", lambda: guarantee_costs(cfg, steps_lat, steps_thr)),
+        ),
+        (
+            "robot dynamics (issue 15)",
+            put("robot_dynamics", lambda: robot_dynamics_item(b.get("robot_dynamics"), quick)),
+        ),
+    ]
+    if streaming["enabled"]:
+        items.append(
+            (
+                "streaming memory (child processes)",
+                put("streaming", lambda: _run_streaming(cfg, streaming)),
+            )
+        )
+    if b.finetune.enabled and not quick:
+        items.append(("fine-tuning (child process)", lambda res: _finetune(b, quick, res)))
+    elif b.finetune.enabled:  # quick: not run (a ~1 min child process), row says so
+        items.append(("fine-tuning (skipped in quick mode)", lambda res: _finetune(b, quick, res)))
+    return items
+
+
+def _finetune(b: DictConfig, quick: bool, res: dict) -> None:
+    rows: list[dict] = []
+    res["_finetune"] = finetune_item(b.finetune, quick, rows)
+    res["_finetune_target"] = rows[0] if rows else None
+    if res["_finetune_target"] is None:
+        res.pop("_finetune_target")
+
+
+def _speedups(cfg: DictConfig, res: dict) -> None:
+    """The baseline extrapolated to the full experiment (runs x steps x filtered controllers)
+    and the speed-ups measured in this run."""
+    runs, steps = 100, int(round(3.0 / cfg.sim.dt))
+    base = res["baseline"]
+    qp_only = base["step_ms"] - base["gp_ms"]  # PTSC and oracle need no GP
+    baseline_exp_s = runs * steps * (base["step_ms"] + 2 * qp_only) / 1e3
+    base["extrapolated_experiment_s"] = baseline_exp_s
+    base["extrapolation"] = (
+        f"{runs} runs x {steps} steps x (PTSGPC step + 2 x filter-only step for PTSC and oracle), "
+        f"from {base['steps']} measured steps of one run; GP training and plotting not included"
+    )
+    res["speedup"] = {"control_step": base["step_ms"] / res["latency"]["median_ms"]}
+    exp = res.get("experiment")
+    ok = exp and "error" not in exp
+    res["speedup"]["experiment"] = baseline_exp_s / exp["wall_s"] if ok else None
+
+
+def _write_and_print(res: dict, out_dir: Path, quick: bool) -> None:
+    atomic_write_json(out_dir / "bench.json", res)
+    table = _table(res) + robot_dynamics_markdown(res)
+    atomic_write_bytes(out_dir / "bench.md", (table + "\n").encode())
+    print(table)
+    base = res["baseline"]
+    if quick:
+        print(QUICK_NOTE)
+    else:
+        print(
+            f"baseline: {base['step_ms']:.2f} ms/step ({base['gp_ms']:.2f} GP, "
+            f"{base['qp_ms']:.2f} QP); extrapolated experiment "
+            f"{base['extrapolated_experiment_s']:,.0f} s ({base['extrapolation']})"
+        )
+    print(f"results: {out_dir}")
+
+
+def _run_streaming(cfg: DictConfig, opts: dict) -> dict:
+    base = [o for o in cfg.bench.experiment_overrides]
+    return streaming_memory(base, opts["studies"], opts["horizon"], opts["save_arrays"])
+
+
+def _streaming_only(cfg: DictConfig, res: dict, opts: dict, out_dir: Path) -> dict:
+    """``bench.streaming.only``: the streaming item alone, into bench.json and bench.md."""
+    print("1/1 streaming memory (child processes) ...", flush=True)
+    res["streaming"] = _run_streaming(cfg, opts)
+    atomic_write_json(out_dir / "bench.json", res)
+    table = "\n".join(_streaming_table(res["streaming"])[1:])
+    atomic_write_bytes(out_dir / "bench.md", (table + "\n").encode())
+    print(table)
+    print(f"peak ratio ({res['streaming']['peak_ratio_of']}): {res['streaming']['peak_ratio']}")
+    print(f"results: {out_dir}")
+    return res
+
+
+@hydra.main(version_base="1.3", config_path=str(config_dir()), config_name="bench")
+def main(cfg: DictConfig) -> None:
+    from ptsf_torch.app.config import validate_top_level
+
+    validate_top_level(cfg)  # bench.* keys name themselves (bench.latency_steps=-5, ...)
+    run_bench(cfg, Path(HydraConfig.get().runtime.output_dir))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1292 @@
+"""The Monte Carlo experiment as plain Python (Hydra only builds the objects, see train.py).
+
+data per run -> batched GP fit -> error bound -> every controller on the same runs ->
+metrics.json, rollouts.npz, figures, console table
+
+With ``sim.batch_size`` the runs are simulated batch by batch and every batch's rollouts are
+reduced to per-run facts (metrics.reduce_rollout, the between-samples and along-trajectory
+checks), spooled to disk and dropped before the next batch (:class:`BatchedRollouts`,
+:func:`write_results`): peak memory is bounded by the batch, and the metrics, rollouts.npz and
+figures are those of one batch, bit for bit.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import functools
+import logging
+import math
+import shutil
+import time
+import zipfile
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ptsf_torch.control.controllers import (
+    ControllerSpec,
+    GPModel,
+    NominalController,
+    OracleModel,
+    SafetyFilterController,
+    ZeroModel,
+)
+from ptsf_torch.core.exceptions import ConfigError, expected
+from ptsf_torch.core.io import _atomic
+from ptsf_torch.dynamics.systems import ControlAffineSystem, Plant
+from ptsf_torch.learning.bound import ErrorBound
+from ptsf_torch.learning.coverage import WorstRatio, bound_ratio, uniform_check
+from ptsf_torch.learning.data import InputMap
+from ptsf_torch.learning.gp import MultiOutputGP
+from ptsf_torch.safety.barriers import Barrier
+from ptsf_torch.safety.blowup import PhiCap, WindowSchedule
+from ptsf_torch.safety.chain import BarrierChain
+from ptsf_torch.safety.filter import SafetyQP
+from ptsf_torch.safety.gains import GainPolicy
+from ptsf_torch.safety.sampled_data import SampledDataMargin
+from ptsf_torch.sim.metrics import (
+    concat_reductions,
+    reduce_rollout,
+    summarise_rollout,
+    summarise_windows,
+    window_reduction,
+)
+from ptsf_torch.sim.rollout import Fault, Rollout, between_samples, rollout
+
+__all__ = [
+    "MonteCarloSetup",
+    "BatchedRollouts",
+    "gp_quality",
+    "run_controllers",
+    "write_results",
+    "summary_table",
+]
+
+log = logging.getLogger("ptsf_torch")
+
+#: runs per chunk of the between-samples re-check (at most; fewer with a smaller sim.batch_size):
+#: the fine record of 50 runs x 3000 steps x 10 substeps is ~0.4 GB of states and barrier
+#: values, transient (the 1000-run soak test stays below its 4 GiB peak)
+BETWEEN_SAMPLES_CHUNK = 50
+
+#: runs per chunk of gp_quality's held-out test points (more runs: the GP, bound and d of a
+#: chunk, bit-identical per run): the posterior at 500 points per run took 1.4 GB transiently
+#: for 2000 runs at once (measured), ~0.2 GB per 250-run chunk
+GP_QUALITY_CHUNK = 250
+
+#: floating dtypes of rollouts.npz (``output.array_dtype``): float32 halves the raw arrays (the
+#: paper experiment's file: 38.7 MB); the metrics are computed in float64 either way
+ARRAY_DTYPES = ("float32", "float64")
+
+
+@dataclass
+class MonteCarloSetup:
+    """Everything one Monte Carlo study needs, as library objects."""
+
+    system: ControlAffineSystem
+    d_true: Callable[
+        [torch.Tensor], torch.Tensor
+    ]  # per-run unknown dynamics, (R, ..., mn) -> (R, ..., m)
+    reference: object
+    nominal: Callable[[float, torch.Tensor], torch.Tensor]
+    barrier: Barrier
+    schedule: WindowSchedule
+    gains: GainPolicy
+    qp_kwargs: dict
+    x0: torch.Tensor
+    dt: float
+    horizon: float
+    method: str = "rk4"
+    kappa: float = 0.5
+    #: how phi is frozen under sampling (None: PhiCap("relative", kappa=kappa))
+    cap: PhiCap | None = None
+    gp: MultiOutputGP | None = None
+    bound: ErrorBound | None = None
+    input_map: InputMap | None = None
+    tol: float = 1e-3
+    progress: bool = True
+    timings: dict[str, float] = field(default_factory=dict)
+    #: simulate the runs in chunks of this many (None: all in one batch); see run_controllers
+    batch_size: int | None = None
+    #: simulate.rollout's on_fault: "raise" | "isolate"
+    on_fault: str = "raise"
+    #: SampledDataMargin options (constant, drift_factor) of every filter; None: no margin
+    sampled_data: dict | None = None
+    #: re-check the PTSf rates on this many times finer grid of the held inputs (<= 1: off)
+    fine_substeps: int = 10
+
+    def subset(self, index: torch.Tensor) -> MonteCarloSetup:
+        """The same study restricted to the runs ``index``: x0, the per-run d (``d_true.subset``),
+        the GP (``MultiOutputGP.subset``) and its bound. Shares timings with this setup."""
+        sub = self._d_subset()
+        return dataclasses.replace(
+            self,
+            d_true=sub(index),
+            x0=self.x0[index.to(self.x0.device)],
+            gp=None if self.gp is None else self.gp.subset(index),
+            bound=None if self.bound is None else self.bound.subset(index),
+            timings=self.timings,
+        )
+
+    def _d_subset(self):
+        """``d_true.subset``; a ConfigError naming sim.batch_size if d_true has none."""
+        sub = getattr(self.d_true, "subset", None)
+        if sub is None:
+            raise ConfigError(
+                expected(
+                    "sim.batch_size",
+                    "null for an uncertainty without a subset(index) method",
+                    self.batch_size,
+                )
+            )
+        return sub
+
+    def controller(self, spec: ControllerSpec):
+        if not spec.filter:
+            return NominalController(self.nominal)
+        if spec.model == "gp":
+            if self.gp is None:
+                raise ValueError("controller model 'gp' needs a trained GP")
+            model = GPModel(self.gp, self.bound, self.input_map)
+            if spec.online is not None:  # beyond the paper: online data (learning/online.py)
+                from ptsf_torch.learning.online import OnlineGPModel
+
+                model = OnlineGPModel(
+                    self.gp,
+                    self.bound,
+                    self.input_map,
+                    self.system,
+                    d_true=self.d_true,
+                    **spec.online,
+                )
+        elif spec.model == "oracle":
+            model = OracleModel(self.d_true)
+        else:
+            model = ZeroModel()
+        chain = BarrierChain(
+            self.barrier,
+            order=self.system.order,
+            dof=self.system.block_dim,
+            schedule=self.schedule,
+            gains=self.gains,
+            dt=self.dt,
+            cap=self.cap,
+        )
+        qp = SafetyQP(
+            num_inputs=self.system.block_dim,
+            num_constraints=self.barrier.dim,
+            dtype=self.x0.dtype,
+            device=self.x0.device,
+            **self.qp_kwargs,
+        )
+        margin = SampledDataMargin(**self.sampled_data) if self.sampled_data else None
+        return SafetyFilterController(
+            self.system, nominal=self.nominal, chain=chain, qp=qp, model=model, margin=margin
+        )
+
+
+def run_controllers(
+    setup: MonteCarloSetup, specs: dict[str, ControllerSpec]
+) -> dict[str, Rollout] | BatchedRollouts:
+    """Simulate every controller on the same runs (same x0, same per-run d).
+
+    Without ``setup.batch_size`` (or with B >= R) all runs are simulated in one batch per
+    controller and the rollouts returned. With B < R nothing is simulated yet: the
+    :class:`BatchedRollouts` returned simulates the runs in consecutive chunks of B runs (runs
+    [0, B), [B, 2B), ...; each chunk has its own controller, GP subset and bound subset) when
+    they are used: :func:`write_results` streams them batch by batch (memory bounded by the
+    batch, not by R), indexing by a controller's name assembles its full rollout. Every run's
+    arithmetic is independent of the others, so on CPU the result is bit-identical to one batch
+    (tested); an online GP model (``controller.online``) draws its measurement noise per chunk,
+    so its results depend on B.
+    """
+    R = setup.x0.shape[0]
+    B = setup.batch_size
+    if B is not None and not (isinstance(B, int) and not isinstance(B, bool) and B >= 1):
+        raise ConfigError(expected("sim.batch_size", "null or an integer >= 1", B))
+    if B is not None and B < R:
+        return BatchedRollouts(setup, specs)
+    out = {}
+    for name, spec in specs.items():
+        start = time.perf_counter()
+        out[name] = rollout(
+            Plant(setup.system, setup.d_true),
+            setup.controller(spec),
+            setup.x0,
+            setup.horizon,
+            setup.dt,
+            setup.method,
+            progress=setup.progress,
+            desc=name,
+            on_fault=setup.on_fault,
+        )
+        setup.timings[f"rollout_{name}"] = time.perf_counter() - start
+        _log_faults(name, out[name].faults)
+        _log_rollout(setup, name, out[name].u.shape[1])
+    return out
+
+
+def _log_faults(name: str, faults: list[Fault], offset: int = 0) -> None:
+    for f in faults:
+        fault = Fault(f.run + offset, f.time, f.what)
+        log.warning("%s: %s (run frozen, on_fault=isolate)", name, fault)
+
+
+def _log_rollout(setup: MonteCarloSetup, name: str, steps: int) -> None:
+    log.info(
+        "%s: %d runs x %d steps in %.1f s",
+        name,
+        setup.x0.shape[0],
+        steps,
+        setup.timings[f"rollout_{name}"],
+    )
+
+
+class BatchedRollouts(Mapping):
+    """The rollouts of :func:`run_controllers` with ``setup.batch_size`` = B < R, simulated in
+    consecutive batches of B runs only when used.
+
+    :meth:`batches` yields one batch at a time (its setup and its controllers' rollouts, each
+    simulated when reached): :func:`write_results` reduces every rollout to per-run facts and
+    drops it, so no record of all R runs exists. Indexing by a controller's name simulates all
+    batches of that controller and assembles its full rollout ``(R, ...)`` (kept), as
+    run_controllers returned it before. ``setup.timings["rollout_<name>"]`` adds up the
+    batches' simulation times.
+    """
+
+    def __init__(self, setup: MonteCarloSetup, specs: dict[str, ControllerSpec]) -> None:
+        setup._d_subset()  # fail now, not at the first batch, if d cannot be split
+        self.setup, self.specs = setup, specs
+        self.runs, self.batch_size = setup.x0.shape[0], setup.batch_size
+        self.starts = list(range(0, self.runs, self.batch_size))
+        self._full: dict[str, Rollout] = {}
+
+    def __getitem__(self, name: str) -> Rollout:
+        if name not in self._full:
+            if name not in self.specs:
+                raise KeyError(name)
+            parts = (self.simulate(name, j, part) for j, (_, part) in enumerate(self.parts()))
+            self._full[name] = _assemble(parts, self.runs)
+            _log_rollout(self.setup, name, self._full[name].u.shape[1])
+        return self._full[name]
+
+    def __iter__(self):
+        return iter(self.specs)
+
+    def __len__(self) -> int:
+        return len(self.specs)
+
+    def parts(self):
+        """(run offset, the setup restricted to the batch's runs) per batch, built on demand."""
+        for start in self.starts:
+            stop = min(start + self.batch_size, self.runs)
+            yield start, self.setup.subset(torch.arange(start, stop))
+
+    def batches(self):
+        """(run offset, batch setup, iterator of (controller name, its rollout of the batch))
+        per batch; each rollout is simulated when the iterator reaches it."""
+        for j, (start, part) in enumerate(self.parts()):
+            yield start, part, ((name, self.simulate(name, j, part)) for name in self.specs)
+
+    def simulate(self, name: str, j: int, part: MonteCarloSetup) -> Rollout:
+        """Controller ``name`` on batch ``j`` (its setup ``part``); timed, faults logged with
+        run indices of the whole study."""
+        start = time.perf_counter()
+        ro = rollout(
+            Plant(part.system, part.d_true),
+            part.controller(self.specs[name]),
+            part.x0,
+            part.horizon,
+            part.dt,
+            part.method,
+            progress=part.progress,
+            desc=f"{name} [{j + 1}/{len(self.starts)}]",
+            on_fault=part.on_fault,
+        )
+        key = f"rollout_{name}"
+        self.setup.timings[key] = self.setup.timings.get(key, 0.0) + time.perf_counter() - start
+        _log_faults(name, ro.faults, self.starts[j])
+        return ro
+
+
+def _assemble(parts, runs: int) -> Rollout:
+    """The rollouts of consecutive run chunks (an iterator: each is simulated on demand) copied
+    into preallocated ``(runs, ...)`` records as they finish, so that at most one chunk exists
+    besides the full record (``concat_rollouts`` of all chunks would hold the record twice)."""
+    full, start, faults = None, 0, []
+    for part in parts:
+        n = part.runs
+        if full is None:
+            full = Rollout(
+                t=part.t,
+                x=part.x.new_empty((runs, *part.x.shape[1:])),
+                u=part.u.new_empty((runs, *part.u.shape[1:])),
+                info={k: v.new_empty((runs, *v.shape[1:])) for k, v in part.info.items()},
+            )
+        full.x[start : start + n] = part.x
+        full.u[start : start + n] = part.u
+        for key, value in part.info.items():
+            full.info[key][start : start + n] = value
+        faults += [Fault(f.run + start, f.time, f.what) for f in part.faults]
+        start += n
+        del part
+    full.faults = sorted(faults, key=lambda f: (f.time, f.run))
+    return full
+
+
+def gp_quality(
+    gp: MultiOutputGP,
+    bound: ErrorBound,
+    d_true: Callable,
+    input_map: InputMap,
+    test_points: int,
+    generator: torch.Generator,
+    *,
+    check_resolution: int = 301,
+    check_points: int = 65536,
+    check_seed: int = 0,
+    keep_map: bool = False,
+) -> dict[str, object]:
+    """The GP's quality and its error bound, checked against the true d.
+
+    - ``test_rmse`` and ``pointwise_coverage``: on ``test_points`` uniform points per run of the
+      input box, the fraction of (run, point) pairs with |d_j - mu_j| <= eta_j for all j (a
+      pooled pointwise figure: it does *not* test Lemma 1's "for all x" claim);
+    - ``uniform_coverage``: the fraction of runs whose bound holds at every point of a dense check
+      set of the box, jointly for all outputs (learning.coverage), to be compared with
+      1 - m delta (Theorem 1); ``worst_ratio`` the largest |d - mu| / eta over runs, with
+      its run, output and input; ``uniform_ratio_per_run`` the worst ratio of each run.
+
+    With ``keep_map`` the worst run's ratio map is returned under ``"uniform_map"`` (tensors, not
+    JSON: the caller takes it out for the figure).
+    """
+    uniform = uniform_check(
+        gp,
+        bound,
+        d_true,
+        input_map,
+        resolution=check_resolution,
+        points=check_points,
+        seed=check_seed,
+        keep_maps=keep_map,
+    )
+    required = 1 - gp.num_outputs * bound.delta
+    report = {
+        **_pointwise_quality(gp, bound, d_true, input_map, test_points, generator),
+        "required_coverage": required,
+        "uniform_coverage": uniform["coverage"],
+        "uniform_coverage_ok": bool(uniform["coverage"] >= required),
+        "uniform_coverage_per_output": uniform["coverage_per_output"],
+        "worst_ratio": uniform["worst"],
+        "uniform_ratio_per_run": uniform["per_run"].tolist(),
+        "uniform_check": uniform["check"],
+        "bound": bound.report(),
+        "prior_mean": _prior_mean_report(gp),
+        "hyperparameters_mean": {
+            k: np.asarray(v).reshape(gp.runs, gp.num_outputs, -1).mean((0, 2)).tolist()
+            for k, v in gp.hyperparameters().items()
+        },
+    }
+    if keep_map:
+        report["uniform_map"] = uniform["map"]
+    return report
+
+
+def _pointwise_quality(gp, bound, d_true, input_map, test_points, generator) -> dict:
+    """Held-out RMSE, the pooled pointwise coverage and error statistics on ``test_points``
+    uniform points per run of the GP's input box, accumulated chunk by chunk of runs
+    (:func:`_run_chunks`): memory is one chunk's ``(runs, Q, m)``, not the study's (the points
+    are drawn chunk by chunk from the same generator stream: the same points as one draw)."""
+    box = gp.data.box
+    m = gp.num_outputs
+    sq, eta_sum, err_max, covered_out = (box.new_zeros(m) for _ in range(4))
+    covered = 0
+    with torch.no_grad():
+        for gp_c, bound_c, d_c in _run_chunks(gp, bound, d_true):
+            u = torch.rand(
+                gp_c.runs, test_points, box.shape[0], generator=generator, dtype=box.dtype
+            )
+            x = box[:, 0] + u.to(box.device) * (box[:, 1] - box[:, 0])
+            err, eta = _test_errors(gp_c, bound_c, d_c, input_map, x)
+            inside = err <= eta
+            sq += err.pow(2).sum((0, 1))
+            eta_sum += eta.sum((0, 1))
+            err_max = torch.maximum(err_max, err.amax((0, 1)))
+            covered_out += inside.sum((0, 1))
+            covered += int(inside.all(-1).sum())
+    n = gp.runs * test_points
+    return {
+        "test_points_per_run": test_points,
+        "test_rmse": (sq / n).sqrt().tolist(),
+        "pointwise_coverage": covered / n,
+        "pointwise_coverage_per_output": (covered_out / n).tolist(),
+        "mean_eta": (eta_sum / n).tolist(),
+        "max_abs_error": err_max.tolist(),
+    }
+
+
+def _run_chunks(gp, bound, d_true):
+    """``(gp, bound, d)`` restricted to consecutive chunks of GP_QUALITY_CHUNK runs (each run's
+    arithmetic unchanged), or the whole study when d cannot be restricted or is one chunk."""
+    subset = getattr(d_true, "subset", None)
+    R = gp.runs
+    if subset is None or R <= GP_QUALITY_CHUNK:
+        yield gp, bound, d_true
+        return
+    for i in range(0, R, GP_QUALITY_CHUNK):
+        index = torch.arange(i, min(i + GP_QUALITY_CHUNK, R))
+        yield gp.subset(index), bound.subset(index), subset(index)
+
+
+def _test_errors(gp, bound, d_true, input_map, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """``|d - mu|`` and ``eta`` ``(R, Q, m)`` at the GP inputs ``x (R, Q, d_in)``."""
+    mean, var = gp.posterior(x)
+    eta = bound.eta(var.sqrt())
+    return (d_true(input_map.to_state(x)) - mean).abs(), eta
+
+
+def _prior_mean_report(gp: MultiOutputGP) -> dict[str, object]:
+    mean = gp.prior_mean
+    out: dict[str, object] = {"kind": mean.kind}
+    if mean.kind == "constant":
+        c = mean.constant.detach()
+        out.update(
+            estimate=mean.estimate,
+            constant={
+                "mean": c.mean(0).tolist(),
+                "min": c.amin(0).tolist(),
+                "max": c.amax(0).tolist(),
+            },
+        )
+        if gp.prior_mean_std is not None:
+            out["constant_posterior_std_max"] = gp.prior_mean_std.amax(0).tolist()
+    return out
+
+
+def _trajectory_bound(setup: MonteCarloSetup, ro: Rollout) -> dict[str, torch.Tensor]:
+    """|d - mu|, eta and their ratio along a rollout ``(R, T, m)`` (eta as recorded by the
+    controller, the mean re-evaluated: cheap, no variance), and ``bound_ok (R, T)``: the bound
+    held for every output at the visited state. Evaluated in chunks of 256 time steps: the
+    posterior's intermediates are (R, m * n, queries), 1.4 GB for 1000 runs x 3000 steps at once."""
+    x = ro.x[:, :-1]
+    err = torch.empty(*x.shape[:-1], setup.system.block_dim, dtype=x.dtype, device=x.device)
+    with torch.no_grad():
+        for i in range(0, x.shape[1], 256):
+            xi = x[:, i : i + 256]
+            mean, _ = setup.gp.posterior(setup.input_map(xi), return_var=False)
+            err[:, i : i + 256] = (setup.d_true(xi) - mean).abs()
+    ratio = bound_ratio(err, ro.info["eta"])
+    return {"err": err, "eta": ro.info["eta"], "ratio": ratio, "bound_ok": (ratio <= 1).all(-1)}
+
+
+def _trajectory_reduction(traj: dict[str, torch.Tensor], ro: Rollout) -> dict:
+    """Per-run facts of the bound along the visited states: the worst ratio per run and output
+    ``value (R, m)`` at step ``index (R, m)`` and the state there ``state (R, m, n)``
+    (learning.coverage.WorstRatio), and ``ok_steps (R,)`` of ``steps`` with the bound held."""
+    ratio = traj["ratio"]
+    acc = WorstRatio(ro.runs, ratio.shape[-1], ratio.dtype, ratio.device)
+    acc.update(ratio, 0)
+    return {
+        "runs": ro.runs,
+        "value": acc.value,
+        "index": acc.index,
+        "state": acc.inputs_at_worst(ro.x[:, :-1]),
+        "ok_steps": traj["bound_ok"].sum(1),
+        "steps": traj["bound_ok"].shape[1],
+    }
+
+
+def _trajectory_report(red: dict, t: torch.Tensor) -> dict[str, object]:
+    """The per-run uniform check along the visited states (learning.coverage.ratio_summary)
+    from the :func:`_trajectory_reduction` of all runs."""
+    acc = WorstRatio.from_maxima(red["value"], red["index"])
+    summary = acc.summary(worst_inputs=red["state"])
+    worst = summary["worst"]
+    worst["state"], worst["time"] = worst.pop("input"), float(t[worst.pop("point")])
+    return {
+        "uniform_coverage": summary["coverage"],
+        "uniform_coverage_per_output": summary["coverage_per_output"],
+        "worst_ratio": worst,
+        "pointwise_coverage": int(red["ok_steps"].sum()) / (red["runs"] * red["steps"]),
+    }
+
+
+def _between_samples(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> dict:
+    """Per-run facts of the PTSf rates re-checked on a ``setup.fine_substeps`` times finer time
+    grid of the same held inputs (simulate.between_samples): does h >= 0 hold between the
+    samples? ``ptsf`` (metrics.window_reduction on the fine grid), ``after_w1 (R,)`` (each run's
+    smallest h between samples after the first window, NaN: none) and ``end_error (R,)``.
+    Evaluated in chunks of runs (the fine barrier record is ``substeps`` times the rollout's)."""
+    R = h.shape[0]
+    subset = getattr(setup.d_true, "subset", None)  # the per-run d of a chunk of runs
+    chunk = R if subset is None else min(setup.batch_size or R, BETWEEN_SAMPLES_CHUNK)
+    u_all = ro.info.get("u_sub", ro.u)  # the inputs actually held (several per step near T)
+    fault_time = ro.info.get("fault_time")
+    parts = []
+    for i in range(0, R, chunk):
+        idx = slice(i, min(i + chunk, R))
+        d = setup.d_true if chunk >= R else subset(torch.arange(idx.start, idx.stop))
+        ft = None if fault_time is None else fault_time[idx]
+        parts.append(_between_samples_chunk(setup, d, ro.t, ro.x[idx], u_all[idx], h[idx], ft))
+    return concat_reductions(parts)
+
+
+def _between_samples_chunk(setup, d_true, t, x, u, h, fault_time) -> dict:
+    """:func:`_between_samples` of one chunk of runs ``x (R', T+1, n)``, ``h (R', T+1, d_h)``."""
+    s = setup.fine_substeps
+    x_mid, end_error = between_samples(Plant(setup.system, d_true), x, u, setup.dt, s, setup.method)
+    m = setup.system.block_dim
+    with torch.no_grad():
+        h_mid = setup.barrier(x_mid[..., :m])  # (R', T, s - 1, d_h)
+    R, T, d_h = h.shape[0], h.shape[1] - 1, h.shape[-1]
+    fine = torch.cat([h[:, :-1].unsqueeze(2), h_mid], dim=2).reshape(R, T * s, d_h)
+    fine = torch.cat([fine, h[:, -1:]], dim=1)
+    return {
+        "runs": R,
+        "ptsf": window_reduction(fine, _fine_grid(t, setup), setup.schedule, setup.tol, fault_time),
+        "after_w1": _min_after(h_mid, t, setup),
+        "end_error": end_error,
+    }
+
+
+def _fine_grid(t: torch.Tensor, setup: MonteCarloSetup) -> torch.Tensor:
+    """The ``fine_substeps`` times finer time grid ``(T s + 1,)`` of ``t (T+1,)``."""
+    s, T = setup.fine_substeps, t.numel() - 1
+    return t[0] + (setup.dt / s) * torch.arange(T * s + 1, dtype=t.dtype, device=t.device)
+
+
+def _min_after(h_mid: torch.Tensor, t: torch.Tensor, setup: MonteCarloSetup) -> torch.Tensor:
+    """Each run's smallest h between samples ``(R,)`` in hold intervals starting at or after the
+    first window's end (NaN if there is none)."""
+    t0, T = setup.schedule.windows[0]
+    k = int((t[:-1] < t0 + T - 0.5 * setup.dt).sum())
+    tail = h_mid[:, k:].reshape(h_mid.shape[0], -1)
+    if not tail.shape[1]:
+        return torch.full((h_mid.shape[0],), float("nan"), dtype=h_mid.dtype)
+    return tail.amin(1)
+
+
+def _between_samples_summary(red: dict, t: torch.Tensor, setup: MonteCarloSetup) -> dict:
+    """metrics.json ``between_samples`` from the :func:`_between_samples` facts of all runs."""
+    rates = summarise_windows(red["ptsf"], _fine_grid(t, setup), setup.schedule)
+    after = red["after_w1"][~torch.isnan(red["after_w1"])]
+    end_error = red["end_error"]
+    return {
+        "substeps": setup.fine_substeps,
+        "ptsf_rate": rates["ptsf_rate"],
+        "ptsf_rate_strict": rates["ptsf_rate_strict"],
+        "min_h": rates["min_h"],
+        "min_h_between_samples_after_w1": float(after.amin()) if after.numel() else None,
+        "integrator_end_error_max": float(end_error.amax()) if end_error.numel() else 0.0,
+    }
+
+
+def _gp_controllers(rollouts, specs: dict | None) -> list[str]:
+    """Names of the controllers that use the offline GP (spec.model == "gp"; a model that also
+    learns online checks its own bound along its trajectory, learning.online)."""
+    if specs is not None:
+        return [
+            n for n in rollouts if n in specs and specs[n].model == "gp" and specs[n].online is None
+        ]
+    return [n for n in rollouts if n == "ptsgpc"]
+
+
+def write_results(
+    setup: MonteCarloSetup,
+    rollouts: dict[str, Rollout] | BatchedRollouts,
+    out_dir: Path,
+    meta: dict,
+    gp_report: dict | None,
+    save_arrays: bool = True,
+    figures: bool = True,
+    formats=("png", "pdf"),
+    plot_runs: int = 100,
+    *,
+    specs: dict[str, ControllerSpec] | None = None,
+    bound_map: dict | None = None,
+    array_dtype: str = "float32",
+    animation: bool = False,
+) -> dict:
+    """The metrics dict (for metrics.json), rollouts.npz and figures of a finished study. ``specs`` tells which
+    controllers use the learned model (their error bound is checked along their trajectories and
+    enters their certified rate); ``bound_map`` is gp_quality's ``uniform_map`` (ratio figure);
+    ``array_dtype`` the floating dtype of rollouts.npz (:class:`_Arrays`; metrics are float64).
+
+    Phases: every controller's rollout, batch by batch (:class:`BatchedRollouts`; one batch
+    for a dict of rollouts), is reduced to per-run facts (metrics.reduce_rollout, the
+    between-samples and along-trajectory checks), its arrays written and its figure runs kept;
+    the facts of all runs are then summarised (metrics.summarise_rollout): the same metrics for
+    every batch size, with memory bounded by the batch."""
+    out_dir = Path(out_dir)
+    learned = _gp_controllers(rollouts, specs) if setup.gp is not None else []
+    batched = isinstance(rollouts, BatchedRollouts)
+    arrays = _Arrays(out_dir, batched, array_dtype) if save_arrays else None
+    shown = _FigureRuns(plot_runs, learned, bound_map) if figures else None
+    outputs = _Outputs(specs, learned, arrays, shown, gp_arrays=gp_report is not None)
+    reduced, t = _reduce_study(setup, rollouts, outputs)
+    metrics: dict[str, object] = {**meta, "tol": setup.tol}
+    metrics["controllers"] = {
+        name: _controller_metrics(setup, red, t) for name, red in reduced.items()
+    }
+    if gp_report is not None:
+        traj = {name: _trajectory_report(reduced[name]["trajectory"], t) for name in learned}
+        metrics["gp"] = _with_trajectory_checks(gp_report, traj)
+        if arrays is not None:
+            for key, value in _gp_arrays(gp_report, bound_map).items():
+                arrays.add(key, value, per_run=False, tail=True)
+    metrics["timings_s"] = dict(setup.timings)
+    metrics["barrier_names"] = setup.barrier.names
+    metrics["windows"] = setup.schedule.windows
+    metrics["windows_described"] = [
+        setup.schedule.describe(k, setup.horizon) for k in range(len(setup.schedule))
+    ]
+    if arrays is not None:
+        arrays.finish()
+    if figures:
+        start = time.perf_counter()
+        q_ref = setup.reference.derivative(t).to(setup.x0)
+        metrics["figures"] = _figures(
+            setup, shown, t, q_ref, out_dir, formats, plot_runs, animation=animation
+        )
+        if bound_map is not None and bound_map["points"].shape[-1] == 2:
+            metrics["figures"] += _ratio_figure(
+                setup, bound_map, shown, out_dir, formats, plot_runs
+            )
+        setup.timings["plotting"] = time.perf_counter() - start
+        metrics["timings_s"] = dict(setup.timings)
+    return metrics  # train.run writes metrics.json once, complete, at the very end
+
+
+@dataclass
+class _Outputs:
+    """What the reduction of each rollout feeds besides the per-run facts: the controllers'
+    specs, the learned ones (bound checked along their trajectories), rollouts.npz (None: no
+    arrays; ``gp_arrays``: with the GP's) and the figure runs (None: no figures)."""
+
+    specs: dict | None
+    learned: list[str]
+    arrays: _Arrays | None
+    shown: _FigureRuns | None
+    gp_arrays: bool
+
+
+def _reduce_study(setup, rollouts, out: _Outputs) -> tuple[dict, torch.Tensor]:
+    """(per-run facts of every controller, concatenated over the batches; the time grid
+    ``t (T+1,)``). Each batch's rollouts are reduced one controller at a time and dropped."""
+    batched = isinstance(rollouts, BatchedRollouts)
+    batches = rollouts.batches() if batched else [(0, setup, iter(rollouts.items()))]
+    parts: dict[str, list] = {name: [] for name in rollouts}
+    t = q_ref = None
+    for j, (offset, part, items) in enumerate(batches):
+        start = time.perf_counter()
+        if out.arrays is not None:
+            out.arrays.begin(j, offset)
+        for name, ro in items:
+            if t is None:
+                t, q_ref = ro.t, setup.reference.derivative(ro.t).to(setup.x0)
+                if out.arrays is not None:
+                    out.arrays.add("t", t.cpu().numpy(), per_run=False)
+                    out.arrays.add("q_ref", q_ref.cpu().numpy(), per_run=False)
+            parts[name].append(_reduce_controller(part, name, ro, offset, q_ref, out))
+            del ro
+        if out.arrays is not None:
+            out.arrays.end()
+        if batched:
+            _release_freed_memory()
+            _log_batch(rollouts, j, offset, time.perf_counter() - start)
+    if batched:
+        for name in rollouts:
+            _log_rollout(setup, name, t.numel() - 1)
+    return {name: concat_reductions(p) for name, p in parts.items()}, t
+
+
+def _log_batch(rollouts: BatchedRollouts, j: int, offset: int, seconds: float) -> None:
+    last = min(offset + rollouts.batch_size, rollouts.runs) - 1
+    log.info(
+        "batch %d/%d (runs %d..%d) simulated and reduced in %.1f s; peak RSS %.2f GiB",
+        j + 1,
+        len(rollouts.starts),
+        offset,
+        last,
+        seconds,
+        _peak_rss_gib(),
+    )
+
+
+def _reduce_controller(part, name, ro, offset: int, q_ref, out: _Outputs) -> dict:
+    """Per-run facts of one controller's rollout of one batch (setup ``part``, runs from
+    ``offset``): ``summary`` (metrics.reduce_rollout), ``between`` (between-samples re-check;
+    None: off or not a filter) and ``trajectory`` (the error bound along the visited states;
+    None: no learned model). Adds the batch's arrays and figure runs to ``out``."""
+    m = part.system.block_dim
+    with torch.no_grad():
+        h = part.barrier(ro.x[..., :m])
+    traj = _trajectory_bound(part, ro) if name in out.learned else None
+    bound_ok = None if traj is None else traj["bound_ok"]
+    check_between = part.fine_substeps > 1 and (out.specs is None or out.specs[name].filter)
+    red = {
+        "runs": ro.runs,
+        "summary": reduce_rollout(
+            ro, h, q_ref, m, part.schedule, part.tol, bound_ok, u_bounds=_u_bounds(part)
+        ),
+        "between": _between_samples(part, ro, h) if check_between else None,
+        "trajectory": None if traj is None else _trajectory_reduction(traj, ro),
+    }
+    if out.arrays is not None:
+        unfiltered = out.specs is not None and not out.specs[name].filter
+        _add_arrays(out.arrays, name, ro, h, traj if out.gp_arrays else None, unfiltered=unfiltered)
+    if out.shown is not None:
+        out.shown.add(name, offset, ro, h, traj)
+    return red
+
+
+#: rollout records that are not written: ``t`` (stored once, top level) and the filter's ``h``
+#: at the step starts (the first T entries of ``<ctrl>/h``, which is h(x) on all T + 1 states)
+_NOT_SAVED = ("t", "h")
+#: records always written (the rest are skipped when all zero / False in every run)
+_ALWAYS_SAVED = ("x", "u", "h")
+
+
+def _u_bounds(part: MonteCarloSetup) -> tuple | None:
+    """The QP's input bounds (u_min, u_max) for the torque-limit activity (None: unbounded)."""
+    lo, hi = part.qp_kwargs.get("u_min"), part.qp_kwargs.get("u_max")
+    return None if lo is None and hi is None else (lo, hi)
+
+
+def _add_arrays(
+    arrays: _Arrays, name: str, ro: Rollout, h: torch.Tensor, traj, *, unfiltered: bool
+) -> None:
+    """One controller's arrays of rollouts.npz: its records without duplicates (no ``u_nom``
+    for an ``unfiltered`` controller, whose u is u_nom), ``h (R, T+1, rows)`` and, with
+    ``traj``, the GP's error along the trajectories (its eta is the record ``eta``)."""
+    records = {"x": ro.x, "u": ro.u, **ro.info}
+    if unfiltered:
+        records.pop("u_nom", None)
+    for key, value in records.items():
+        if key not in _NOT_SAVED:
+            arrays.add(f"{name}/{key}", _numpy(value), optional=key not in _ALWAYS_SAVED)
+    arrays.add(f"{name}/h", _numpy(h))
+    if traj is not None:
+        arrays.add(f"{name}/gp_abs_error", _numpy(traj["err"]), tail=True)
+
+
+def _numpy(value: torch.Tensor) -> np.ndarray:
+    return value.detach().cpu().numpy()
+
+
+def _controller_metrics(setup: MonteCarloSetup, red: dict, t: torch.Tensor) -> dict:
+    """metrics.json entry of one controller from its per-run facts of all runs."""
+    out = summarise_rollout(red["summary"], t, setup.schedule)
+    if red["between"] is not None:
+        out["between_samples"] = _between_samples_summary(red["between"], t, setup)
+    return out
+
+
+def _peak_rss_gib() -> float:
+    """Peak resident memory of this process so far [GiB] (NaN where not measurable)."""
+    try:
+        import resource
+    except ImportError:  # not on Windows
+        return math.nan
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+_SPOOLED = object()  # placeholder of an array kept in the batch spool files
+
+
+class _Arrays:
+    """The arrays of rollouts.npz, added batch by batch (:meth:`begin`, :meth:`add`,
+    :meth:`end`, then :meth:`finish`), in the order they are added (``tail`` ones last).
+
+    Unbatched, they are collected and written at the end by io.atomic_savez, as ever. In
+    batches, each batch's per-run arrays go to ``rollouts/batch-NNNN.npz`` as they come
+    (uncompressed, with its ``run_offset``) and :meth:`finish` joins them into rollouts.npz key
+    by key (memory: one batch's array of one key) and removes the spool: the same rollouts.npz
+    for every batch size. Arrays that are not per run (``per_run=False``) are kept once.
+
+    Floating arrays are stored as ``dtype`` (float32 by default: half the size; the metrics are
+    computed in float64 before). An ``optional`` array that is all zero / False in every run is
+    not stored; ``_skipped`` lists it as ``"key;dtype;shape"`` (``load_run`` restores it)."""
+
+    def __init__(self, out_dir: Path, batched: bool, dtype: str = "float32") -> None:
+        if dtype not in ARRAY_DTYPES:
+            raise ConfigError(expected("array_dtype", f"one of {list(ARRAY_DTYPES)}", dtype))
+        self.out_dir, self.batched = out_dir, batched
+        self.dtype = np.dtype(dtype)
+        self.optional: dict[str, bool] = {}  # optional key -> any non-zero value seen
+        self.spool_dir = out_dir / "rollouts"
+        self.head: dict[str, object] = {}
+        self.tail: dict[str, object] = {}
+        self.shapes: dict[str, tuple] = {}  # spooled key -> (dtype, rows, trailing shape)
+        self.files: list[Path] = []
+        self._zip = None
+
+    def begin(self, index: int, run_offset: int) -> None:
+        if not self.batched:
+            return
+        self.spool_dir.mkdir(parents=True, exist_ok=True)
+        self.files.append(self.spool_dir / f"batch-{index:04d}.npz")
+        self._zip = zipfile.ZipFile(self.files[-1], "w", zipfile.ZIP_STORED, allowZip64=True)
+        self._write(self._zip, "run_offset", np.asarray(run_offset, dtype=np.int64))
+
+    def add(
+        self,
+        key: str,
+        value: np.ndarray,
+        *,
+        per_run: bool = True,
+        tail: bool = False,
+        optional: bool = False,
+    ):
+        if value.dtype.kind == "f" and value.dtype != self.dtype:
+            value = value.astype(self.dtype)
+        if optional:
+            self.optional[key] = self.optional.get(key, False) or bool(value.any())
+        store = self.tail if tail else self.head
+        if not (self.batched and per_run):
+            store.setdefault(key, value)
+            return
+        store.setdefault(key, _SPOOLED)
+        dtype, rows, rest = self.shapes.get(key, (value.dtype, 0, value.shape[1:]))
+        self.shapes[key] = (dtype, rows + value.shape[0], rest)
+        self._write(self._zip, key, value)
+
+    def end(self) -> None:
+        if self._zip is not None:
+            self._zip.close()
+            self._zip = None
+
+    def _drop_empty(self) -> None:
+        """Remove the optional keys that were all zero in every run; list them in ``_skipped``."""
+        skipped = []
+        for key, nonzero in self.optional.items():
+            if nonzero:
+                continue
+            for store in (self.head, self.tail):
+                value = store.pop(key, None)
+                if value is None:
+                    continue
+                if value is _SPOOLED:
+                    dtype, rows, rest = self.shapes[key]
+                    shape = (rows, *rest)
+                else:
+                    dtype, shape = value.dtype, value.shape
+                skipped.append(f"{key};{np.dtype(dtype).str};{','.join(map(str, shape))}")
+        self.tail["_skipped"] = np.asarray(skipped, dtype=np.str_)
+
+    def finish(self) -> None:
+        path = self.out_dir / "rollouts.npz"
+        self._drop_empty()
+        start = time.perf_counter()
+        _atomic(path, self._join)
+        if not self.batched:
+            return
+        for f in self.files:
+            f.unlink()
+        if not any(self.spool_dir.iterdir()):
+            self.spool_dir.rmdir()
+        log.info(
+            "rollouts.npz joined from %d batches in %.1f s",
+            len(self.files),
+            time.perf_counter() - start,
+        )
+
+    def _join(self, fh) -> None:
+        """rollouts.npz (compressed, as numpy.savez_compressed writes it) into ``fh``, key by
+        key: a kept array as it is (a record in :func:`_time_series_layout`, converted one array
+        at a time); a spooled key's .npy header for all runs, then the raw data of each batch
+        copied in 1 MiB pieces (C order: the batches' rows follow each other)."""
+        spools = [zipfile.ZipFile(f) for f in self.files]
+        try:
+            with zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+                for key, value in (*self.head.items(), *self.tail.items()):
+                    if value is not _SPOOLED:
+                        self._write(zf, key, _time_series_layout(np.asanyarray(value)))
+                        continue
+                    dtype, rows, rest = self.shapes[key]
+                    header = {
+                        "descr": np.lib.format.dtype_to_descr(dtype),
+                        "fortran_order": False,
+                        "shape": (rows, *rest),
+                    }
+                    with zf.open(f"{key}.npy", "w", force_zip64=True) as out:
+                        np.lib.format.write_array_header_1_0(out, header)
+                        for spool in spools:
+                            _copy_npy_data(spool, key, out)
+        finally:
+            for spool in spools:
+                spool.close()
+
+    @staticmethod
+    def _write(zf: zipfile.ZipFile, key: str, value: np.ndarray) -> None:
+        with zf.open(f"{key}.npy", "w", force_zip64=True) as out:
+            np.lib.format.write_array(out, np.asanyarray(value), allow_pickle=False)
+
+
+def _time_series_layout(value: np.ndarray) -> np.ndarray:
+    """A floating ``(R, T, ...)`` record in Fortran order (runs fastest: neighbouring bytes are
+    the runs' values at one step, which deflate compresses ~11% better; the paper experiment's
+    rollouts.npz 43.6 -> 38.9 MB). Shape and values are unchanged; ``numpy.load`` returns the
+    same array. Batched studies keep C order: their batches are joined by appending rows."""
+    if value.dtype.kind == "f" and value.ndim >= 3:
+        return np.asfortranarray(value)
+    return value
+
+
+def _copy_npy_data(spool: zipfile.ZipFile, key: str, out) -> None:
+    """The raw data of the .npy member ``key`` of an uncompressed spool file into ``out``."""
+    readers = {
+        (1, 0): np.lib.format.read_array_header_1_0,
+        (2, 0): np.lib.format.read_array_header_2_0,
+    }
+    with spool.open(f"{key}.npy") as src:
+        readers[np.lib.format.read_magic(src)](src)
+        shutil.copyfileobj(src, out, 1 << 20)
+
+
+@functools.cache
+def _libc():
+    """glibc (None elsewhere), for :func:`_release_freed_memory`."""
+    try:
+        return ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+
+
+def _release_freed_memory() -> None:
+    """Hand the heap's free pages back to the system after a batch (glibc ``malloc_trim``):
+    without it the RSS of a batched study crept up with every batch (heap fragmentation by the
+    batch's large temporaries: ~7 MB per 250-run batch at 4000 runs, flat with it; measured),
+    so with the number of runs. No-op without glibc."""
+    libc = _libc()
+    if libc is not None and hasattr(libc, "malloc_trim"):
+        libc.malloc_trim(0)
+
+
+class _FigureRuns:
+    """The runs the figures show, kept while the rollouts stream past (copies: a batch's records
+    are freed): per controller the first ``plot_runs`` runs' x, u and h; the GP error and eta
+    of the first learned controller, and its x of the ratio figure's worst run."""
+
+    def __init__(self, plot_runs: int, learned: list[str], bound_map: dict | None) -> None:
+        self.plot_runs = max(int(plot_runs), 0)
+        self.learned = learned[0] if learned else None
+        self.worst_run = None if bound_map is None else int(bound_map["run"])
+        self.t, self.worst_x = None, None
+        self.parts: dict[str, dict[str, list]] = {}
+
+    def add(self, name: str, offset: int, ro: Rollout, h: torch.Tensor, traj) -> None:
+        self.t = ro.t
+        n = min(max(self.plot_runs - offset, 0), ro.runs)
+        if n or offset == 0:
+            kept = self.parts.setdefault(name, {"x": [], "u": [], "h": [], "err": [], "eta": []})
+            for key, value in (("x", ro.x), ("u", ro.u), ("h", h)):
+                kept[key].append(value[:n].clone())
+            if traj is not None and name == self.learned:
+                kept["err"].append(traj["err"][:n].clone())
+                kept["eta"].append(traj["eta"][:n].clone())
+        if name == self.learned and self.worst_run is not None:
+            if offset <= self.worst_run < offset + ro.runs:
+                self.worst_x = ro.x[self.worst_run - offset].clone()
+
+    def rollouts(self) -> dict[str, Rollout]:
+        """Per controller the kept runs as a Rollout (x, u only)."""
+        return {
+            n: Rollout(self.t, torch.cat(p["x"]), torch.cat(p["u"])) for n, p in self.parts.items()
+        }
+
+    def h(self) -> dict[str, torch.Tensor]:
+        return {n: torch.cat(p["h"]) for n, p in self.parts.items()}
+
+    def traj(self) -> dict[str, torch.Tensor] | None:
+        """``err`` and ``eta`` of the kept runs of the first learned controller (None: none)."""
+        p = self.parts.get(self.learned) if self.learned is not None else None
+        if p is None or not p["err"]:
+            return None
+        return {"err": torch.cat(p["err"]), "eta": torch.cat(p["eta"])}
+
+
+def _with_trajectory_checks(gp_report: dict, per_ctrl: dict[str, dict]) -> dict:
+    """gp_quality's report plus the bound checked along the learned controllers' trajectories
+    (``per_ctrl``: :func:`_trajectory_report` per controller; the first one's figures at the
+    top level, every controller's under ``trajectory``)."""
+    if not per_ctrl:
+        return gp_report
+    first = per_ctrl[next(iter(per_ctrl))]
+    return {
+        **gp_report,
+        "trajectory_uniform_coverage": first["uniform_coverage"],
+        "trajectory_worst_ratio": first["worst_ratio"],
+        "trajectory_pointwise_coverage": first["pointwise_coverage"],
+        "trajectory": per_ctrl,
+    }
+
+
+def _gp_arrays(gp_report: dict, bound_map: dict | None) -> dict[str, np.ndarray]:
+    """The GP's arrays of rollouts.npz that are not along trajectories: the per-run worst
+    ratios and the worst run's ratio map."""
+    arrays = {"gp/uniform_ratio_per_run": np.asarray(gp_report["uniform_ratio_per_run"])}
+    if bound_map is not None:
+        arrays["gp/uniform_map_ratio"] = bound_map["ratio"].cpu().numpy()
+        arrays["gp/uniform_map_points"] = bound_map["points"].cpu().numpy()
+    return arrays
+
+
+def _ratio_figure(setup, bound_map, shown, out_dir, formats, plot_runs) -> list[str]:
+    """|d - mu| / eta over the GP input box for the worst run, with that run's trajectories (and
+    up to ``plot_runs`` others in grey) of the first learned controller."""
+    from ptsf_torch.study import plots
+
+    run = bound_map["run"]
+    name = shown.learned
+    paths = None
+    if name is not None and shown.worst_x is not None:
+        worst = setup.input_map(shown.worst_x.unsqueeze(0))[0].cpu().numpy()
+        others = setup.input_map(shown.rollouts()[name].x).cpu().numpy()
+        paths = {"worst": worst, "others": others[:plot_runs]}
+    fig = plots.bound_ratio_figure(
+        bound_map["points"].cpu().numpy(),
+        bound_map["ratio"].cpu().numpy(),
+        run,
+        paths,
+        name,
+    )
+    return [Path(p).name for p in plots.save_figure(fig, out_dir, "gp_bound_ratio", formats)]
+
+
+def _figures(
+    setup, shown: _FigureRuns, t, q_ref, out_dir, formats, plot_runs, *, animation: bool = False
+) -> list[str]:
+    """The run figures' file names: joint space (2-dof systems, over the configured barrier's
+    safe set), task space (robots), barriers, GP error and bound (a learned controller), control
+    inputs; with ``animation``, run 0's arm with min h(t) as GIF/MP4 (robots only)."""
+    from ptsf_torch.study import plots
+
+    rollouts, hs, traj_gp = shown.rollouts(), shown.h(), shown.traj()
+    t = t.cpu().numpy()
+    names = [n for n in ("ptsc", "ptsgpc") if n in rollouts] or list(rollouts)
+    windows = setup.schedule.windows
+    paths: list[str] = []
+
+    def save(fig, key: str) -> None:
+        paths.extend(plots.save_figure(fig, out_dir, key, formats))
+
+    if setup.system.block_dim == 2:
+        save(_joint_space_figure(setup, rollouts, names, t, q_ref, plot_runs), "joint_space")
+    if callable(getattr(setup.system, "frame_positions", None)):  # a robot: task-space picture
+        save(_task_space_figure(setup, rollouts, names, q_ref, plot_runs, len(t)), "task_space")
+    h = {n: hs[n][:plot_runs].cpu().numpy() for n in names}
+    unit = _barrier_unit(setup.barrier)
+    save(plots.barrier_figure(t, h, setup.barrier.names, windows, unit=unit), "barriers")
+    if traj_gp is not None:
+        err, eta = (traj_gp[k][:plot_runs].cpu().numpy() for k in ("err", "eta"))
+        save(plots.gp_error_figure(t[:-1], err, eta, windows=windows), "gp_error_bound")
+    name = "ptsgpc" if "ptsgpc" in rollouts else names[-1]
+    u = rollouts[name].u[:plot_runs].cpu().numpy()
+    title = f"{plots.controller_styles([name])[name].label} control inputs"
+    save(plots.control_figure(t[:-1], u, title, controller=name, windows=windows), "control_inputs")
+    if animation:
+        paths += _animation(setup, rollouts, hs, names, t, out_dir)
+    return [Path(p).name for p in paths]
+
+
+def _barrier_unit(barrier) -> str | None:
+    """The unit of h for the figure labels: rad for linear joint-space barriers, m for
+    task-space half-planes only; None (no unit shown) for anything else."""
+    from ptsf_torch.safety.barriers import LinearBarrier, TaskSpaceBarrier
+
+    if isinstance(barrier, LinearBarrier):
+        return "rad"
+    if isinstance(barrier, TaskSpaceBarrier) and barrier.circles.shape[0] == 0:
+        return "m"
+    return None
+
+
+def _joint_space_figure(setup, rollouts, names, t, q_ref, plot_runs):
+    """Joint-space figure over the safe set of ``setup.barrier`` (evaluated on a grid)."""
+    from ptsf_torch.study import plots
+
+    m = setup.system.block_dim
+    return plots.joint_space_figure(
+        q_ref.cpu().numpy(),
+        {n: rollouts[n].x[:plot_runs, :, :m].cpu().numpy() for n in names},
+        plot_runs,
+        barrier=lambda q: setup.barrier(q.to(setup.x0)),
+        t=t,
+        windows=setup.schedule.windows,
+    )
+
+
+def _task_space_figure(setup, rollouts, names, q_ref, plot_runs, steps: int):
+    """Task-space figure of a robot (top view of a planar arm, else x-z)."""
+    from ptsf_torch.study import plots
+
+    m, stride = setup.system.block_dim, max(1, steps // 300)
+    ref = plots.robot_frames(setup.system, q_ref, stride)
+    fr = {
+        n: plots.robot_frames(setup.system, rollouts[n].x[:plot_runs, :, :m], stride) for n in names
+    }
+    planar = float(np.ptp(ref[..., 2])) < 1e-9  # arm in the x-y plane: top view, else x-z
+    geometry = plots.task_space_geometry(setup.barrier)
+    return plots.task_space_figure(ref, fr, geometry, (0, 1) if planar else (0, 2), plot_runs)
+
+
+def _animation(setup, rollouts, hs, names, t, out_dir) -> list[str]:
+    """output.animation: run 0's arm and min h(t) per shown controller (robots only; skipped
+    with a logged message for other systems or without a writer)."""
+    from ptsf_torch.study import plots
+
+    if not callable(getattr(setup.system, "frame_positions", None)):
+        log.info("output.animation: the system is not a robot (no forward kinematics); skipped")
+        return []
+    m, stride = setup.system.block_dim, max(1, len(t) // 120)
+    frames = {
+        n: plots.robot_frames(setup.system, rollouts[n].x[:1, :, :m], stride)[0] for n in names
+    }
+    h = {n: hs[n][0, ::stride].cpu().numpy() for n in names}
+    planar = float(np.ptp(next(iter(frames.values()))[..., 2])) < 1e-9
+    axes = (0, 1) if planar else (0, 2)
+    path = plots.write_arm_animation(
+        out_dir, "animation", frames, t[::stride], h, axes=axes, windows=setup.schedule.windows
+    )
+    return [] if path is None else [path]
+
+
+def _num(value, spec: str) -> str:
+    """A number for the console; None (e.g. every run faulted) prints as n/a."""
+    return "n/a" if value is None else format(value, spec)
+
+
+def summary_table(metrics: dict) -> str:
+    """Console table: per controller and window the tolerant / strict / certified PTSf rates
+    (metrics.py), headline figures, what removed runs from the certified rates, and the checks of
+    the GP's error bound."""
+    ctrls = metrics["controllers"]
+    described = metrics.get("windows_described") or [
+        f"[{a:g}, {a + b:g})" for a, b in metrics["windows"]
+    ]
+    head = (
+        ["controller"]
+        + [f"w{k + 1} {d.split(' (')[0]} tol/strict/cert" for k, d in enumerate(described)]
+        + ["min h (after w1)", "RMSE", "infeas. steps", "max|u|"]
+    )
+    rows = [_table_row(name, c) for name, c in ctrls.items()]
+    widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
+    fmt = lambda r: "  ".join(s.rjust(w) for s, w in zip(r, widths))  # noqa: E731
+    lines = [fmt(head), "  ".join("-" * w for w in widths)] + [fmt(r) for r in rows]
+    for name, c in ctrls.items():
+        lines += _assumption_lines(name, c)
+    lines += _between_samples_lines(ctrls)
+    cut = [d for d in described if "cut by" in d]
+    if cut:
+        lines.append("windows cut by the horizon: " + ", ".join(cut))
+    if "gp" in metrics:
+        lines += _gp_lines(metrics["gp"])
+    return "\n".join(lines)
+
+
+def _table_row(name: str, c: dict) -> list[str]:
+    """One controller's row: tol/strict/cert per window, min h, RMSE, infeasible steps, max|u|."""
+    missing = [None] * len(c["ptsf_rate"])
+    rates = [
+        "/".join(_num(r, ".2f") for r in triple)
+        for triple in zip(
+            c["ptsf_rate"],
+            c.get("ptsf_rate_strict", missing),
+            c.get("ptsf_rate_certified", missing),
+        )
+    ]
+    min_h = [v for v in c["min_h"] if v is not None]
+    return [
+        name,
+        *rates,
+        _num(min(min_h) if min_h else None, ".3g"),
+        _num(c["tracking_rmse"], ".3f"),
+        str(c["qp_infeasible_steps"]),
+        _num(c["max_abs_u"], ".1f"),
+    ]
+
+
+def _assumption_lines(name: str, c: dict) -> list[str]:
+    """What made a controller's runs uncertified, faulted or without feasible gains."""
+    lines = []
+    removed = [
+        f"w{k + 1}: " + ", ".join(f"{n} {v}" for n, v in r.items() if v)
+        for k, r in enumerate(c.get("certified_removed") or [])
+        if r and any(r.values())
+    ]
+    if removed:
+        lines.append(
+            f"{name}: not certified although strictly safe (failed assumption: runs): "
+            + "; ".join(removed)
+        )
+    if c.get("faulted_runs"):
+        runs = [f["run"] for f in c["faulted_runs"]]
+        lines.append(f"{name}: {len(runs)} faulted run(s) {runs[:10]}")
+    nf = [n for n in c.get("no_feasible_gains_runs") or [] if n]
+    if nf:
+        lines.append(
+            f"{name}: no gains make the window-start QP feasible in {nf} run(s) "
+            "(Farkas certificates in metrics.json farkas_examples)"
+        )
+    return lines
+
+
+def _between_samples_lines(ctrls: dict) -> list[str]:
+    between = {n: c["between_samples"] for n, c in ctrls.items() if "between_samples" in c}
+    if not between:
+        return []
+    substeps = next(iter(between.values()))["substeps"]
+    rates = "; ".join(
+        f"{n} {'/'.join(_num(r, '.2f') for r in b['ptsf_rate_strict'])}" for n, b in between.items()
+    )
+    return [
+        f"between samples ({substeps}x finer re-simulation of the held inputs), strict rates: {rates}"
+    ]
+
+
+def _gp_lines(g: dict) -> list[str]:
+    req = g["required_coverage"]
+    worst = g["worst_ratio"]
+    verdict = "ok" if g["uniform_coverage_ok"] else "FAILED: the bound's assumption does not hold"
+    lines = [
+        f"GP ({g['prior_mean']['kind']} prior mean, {g['bound']['kind']} bound): test RMSE "
+        f"{', '.join(f'{v:.3g}' for v in g['test_rmse'])}; uniform coverage "
+        f"{g['uniform_coverage']:.2f} of runs (required >= {req:.2f}: {verdict}); worst "
+        f"|d - mu|/eta = {worst['value']:.3g} (run {worst['run']}, output {worst['output'] + 1}, "
+        f"x = {[round(v, 3) for v in worst.get('input', [])]}); pointwise "
+        f"{g['pointwise_coverage']:.4f}"
+    ]
+    if "trajectory_uniform_coverage" in g:
+        tw = g["trajectory_worst_ratio"]
+        lines.append(
+            f"GP bound along the visited states: held in {g['trajectory_uniform_coverage']:.2f} "
+            f"of runs; worst ratio {tw['value']:.3g} (run {tw['run']}, t = {tw['time']:.4g} s)"
+        )
+    health = g.get("health")
+    if health is not None:
+        failed = health["failed"]
+        lines.append(
+            "GP health: ok (coverage, fit, limits, finite)"
+            if not failed
+            else "GP health: FAILED, results kept under health.on_failure=warn: "
+            + "; ".join(f"{n}: {health['checks'][n]['message']}" for n in failed)
+        )
+    return lines
+
+
+def seeded(seed: int, stream: int) -> torch.Generator:
+    """Independent generator per purpose (offsets, x0, data noise, ...) derived from the seed:
+    ``seed * 1_000_003 + stream`` where torch's generators accept it (every seed up to ~9e12,
+    so earlier results are unchanged), else that number modulo 2^64 (any int up to 2^63 - 1)."""
+    value = int(seed) * 1_000_003 + stream
+    if not -(2**63) <= value < 2**64:
+        value %= 2**64
+    return torch.Generator().manual_seed(value)
+
+
+__all__ += ["seeded"]

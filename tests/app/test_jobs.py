@@ -1,0 +1,256 @@
+"""Job bookkeeping (issue 18): one run per folder, stale temporary files, one complete
+metrics.json, skip_finished that sees code and library changes, the report's incomplete status."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+import ptsf_torch.app.train as train
+from ptsf_torch.app import jobs
+from ptsf_torch.app.jobs import RunFolderBusy, RunFolderLock
+from ptsf_torch.app.report import collect
+from ptsf_torch.app.report import main as report_main
+
+TINY = [
+    "+experiment=two_link",
+    "runs=2",
+    "sim.horizon=0.02",
+    "output.figures=false",
+    "output.save_arrays=false",
+    "progress=false",
+    "bound.test_points=20",
+    "bound.check_resolution=21",
+]
+
+
+def _holder(folder: Path, seconds: float) -> subprocess.Popen:
+    """A child process holding the folder's lock (prints 'held' once it does)."""
+    code = textwrap.dedent(
+        f"""
+        import time, sys
+        from ptsf_torch.app.jobs import RunFolderLock
+        with RunFolderLock({str(folder)!r}):
+            print("held", flush=True)
+            time.sleep({seconds})
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def test_second_run_into_a_busy_folder_fails_at_once_with_the_holders_pid(tmp_path):
+    """Before: two runs in one folder ended with metrics.json of one and .hydra/config.yaml of
+    the other. Now the second run stops before Hydra writes anything into the folder."""
+    out = tmp_path / "run"
+    holder = _holder(out, 60)
+    try:
+        start = time.perf_counter()
+        proc = subprocess.run(
+            [sys.executable, "-m", "ptsf_torch.app.train", *TINY, f"hydra.run.dir={out}"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        elapsed = time.perf_counter() - start
+    finally:
+        holder.kill()
+        holder.wait()
+    assert proc.returncode != 0
+    assert f"held by pid {holder.pid}" in proc.stderr, proc.stderr[-2000:]
+    assert "hydra.run.dir: expected a folder no other run is writing into" in proc.stderr
+    assert sorted(p.name for p in out.iterdir()) == [jobs.LOCK_NAME]  # no .hydra/, no log
+    assert elapsed < 60  # at once, not after the holder
+
+
+def test_lock_is_released_when_the_holder_dies(tmp_path):
+    holder = _holder(tmp_path, 60)
+    with pytest.raises(RunFolderBusy, match=f"pid {holder.pid}"):
+        RunFolderLock(tmp_path).acquire()
+    os.kill(holder.pid, signal.SIGKILL)
+    holder.wait()
+    with RunFolderLock(tmp_path):  # the kernel dropped the dead process's lock
+        assert (tmp_path / jobs.LOCK_NAME).read_text().startswith(f"pid {os.getpid()} ")
+    assert (tmp_path / jobs.LOCK_NAME).read_text() == ""
+
+
+def test_lock_is_reentrant_within_a_process(tmp_path):
+    outer, inner = RunFolderLock(tmp_path), RunFolderLock(tmp_path / "." / "")
+    with outer, inner:
+        pass
+    with outer:  # fully released after both exits
+        pass
+
+
+def test_stale_temporary_files_are_removed(tmp_path):
+    """A SIGKILL during an atomic write leaves .<name>.*.tmp (51 MB for rollouts.npz)."""
+    for name in (".rollouts.npz.ab12.tmp", ".metrics.json.x.tmp"):
+        (tmp_path / name).write_bytes(b"x" * 10)
+    (tmp_path / "metrics.json").write_text("{}")
+    removed = jobs.clean_stale_temp_files(tmp_path)
+    assert removed == [".metrics.json.x.tmp", ".rollouts.npz.ab12.tmp"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json"]
+
+
+def test_metrics_json_is_written_once_and_complete(compose_cfg, tmp_path, monkeypatch):
+    """Before: three writes per run, a kill after the first left a file without `job` that the
+    report listed as finished."""
+    import ptsf_torch.core.io as io
+    import ptsf_torch.study.experiment as experiment
+
+    writes = []
+    real = io.atomic_write_json
+
+    def counting(path, obj):
+        writes.append(Path(path).name)
+        return real(path, obj)
+
+    monkeypatch.setattr(io, "atomic_write_json", counting)
+    monkeypatch.setattr(experiment, "atomic_write_json", counting, raising=False)
+    cfg = compose_cfg(TINY)
+    job = jobs.job_record(cfg, TINY)
+    train.run(cfg, tmp_path, job=job)
+    assert writes.count("metrics.json") == 1
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["complete"] is True and saved["job"]["config"] == job["config"]
+    assert list(saved)[-1] == "complete"  # the marker is the record's last key
+
+
+def _finished(tmp_path: Path, job: dict, **extra) -> None:
+    (tmp_path / "metrics.json").write_text(
+        json.dumps({"controllers": {}, "job": job, "complete": True, **extra})
+    )
+
+
+def test_skip_finished_sees_code_and_library_changes(compose_cfg, tmp_path, caplog):
+    cfg = compose_cfg(TINY)
+    job = jobs.job_record(cfg, TINY)
+    _finished(tmp_path, job)
+    assert jobs.is_finished(cfg, tmp_path, job)
+    for key, value in (("code_hash", "0" * 16), ("git_revision", "abc"), ("version", "0.0")):
+        old = json.loads(json.dumps(job))
+        old["provenance"][key] = value
+        _finished(tmp_path, old)
+        with caplog.at_level(logging.INFO, logger="ptsf_torch"):
+            caplog.clear()
+            assert not jobs.is_finished(cfg, tmp_path, job)
+        assert f"changed: {key} {value} -> {job['provenance'][key]}" in caplog.text
+    old = json.loads(json.dumps(job))
+    old["provenance"]["libraries"]["torch"] = "1.0.0"
+    _finished(tmp_path, old)
+    with caplog.at_level(logging.INFO, logger="ptsf_torch"):
+        caplog.clear()
+        assert not jobs.is_finished(cfg, tmp_path, job)
+    assert "torch 1.0.0 -> " in caplog.text
+
+
+def test_skip_finished_ignores_an_incomplete_record(compose_cfg, tmp_path):
+    cfg = compose_cfg(TINY)
+    job = jobs.job_record(cfg, TINY)
+    (tmp_path / "metrics.json").write_text(json.dumps({"controllers": {}, "job": job}))
+    assert jobs.is_finished(cfg, tmp_path, job)  # older versions wrote `job` last
+    (tmp_path / "metrics.json").write_text(json.dumps({"controllers": {}}))
+    assert not jobs.is_finished(cfg, tmp_path, job)
+
+
+def test_code_hash_changes_with_the_code(tmp_path, monkeypatch):
+    before = jobs.code_hash()
+    assert len(before) == 16 and before == jobs.code_hash()
+    jobs.code_hash.cache_clear()
+    fake = tmp_path / "ptsf_torch"
+    fake.mkdir()
+    (fake / "a.py").write_text("x = 1\n")
+    monkeypatch.setattr(jobs, "__file__", str(fake / "jobs.py"))
+    first = jobs.code_hash()
+    jobs.code_hash.cache_clear()
+    (fake / "a.py").write_text("x = 2\n")
+    assert jobs.code_hash() != first
+    jobs.code_hash.cache_clear()
+
+
+def test_report_lists_an_incomplete_record_as_incomplete(tmp_path):
+    for job, record in (("0", {"complete": True}), ("1", {})):
+        (tmp_path / job / ".hydra").mkdir(parents=True)
+        (tmp_path / job / ".hydra" / "overrides.yaml").write_text(f"- seed={job}\n")
+        (tmp_path / job / "metrics.json").write_text(json.dumps({"controllers": {}, **record}))
+    rows = collect(tmp_path)
+    assert [(r["job"], r["status"]) for r in rows] == [("0", "finished"), ("1", "incomplete")]
+
+
+def test_report_into_an_unwritable_folder_is_one_clear_error(tmp_path, capsys):
+    (tmp_path / "0").mkdir()
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(SystemExit) as info:
+        report_main([str(tmp_path), "--no-plots", "--out", str(blocker / "sub")])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--out: expected a folder the report can be written into" in err
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("mask", [0o022, 0o077, 0o002])
+def test_atomic_writes_get_the_users_umask(tmp_path, mask):
+    """Before: mkstemp's 0600 hid metrics.json, rollouts.npz and gp.pt from collaborators."""
+    import numpy as np
+    import torch
+
+    from ptsf_torch.core.io import atomic_savez, atomic_torch_save, atomic_write_json
+
+    old = os.umask(mask)
+    try:
+        paths = [
+            atomic_write_json(tmp_path / "m.json", {"a": 1}),
+            atomic_savez(tmp_path / "r.npz", x=np.zeros(2)),
+            atomic_torch_save({"t": torch.zeros(1)}, tmp_path / "g.pt"),
+        ]
+        plain = tmp_path / "plain.txt"
+        plain.write_text("x")
+    finally:
+        os.umask(old)
+    for path in paths:
+        assert path.stat().st_mode & 0o777 == 0o666 & ~mask == plain.stat().st_mode & 0o777
+
+
+def test_report_prints_a_compact_table(tmp_path, capsys):
+    """Before: report printed a 26-column markdown table to the terminal."""
+    for job, alpha, rates in (("0", 100, [1.0, 0.5]), ("1", 400, [1.0, 1.0])):
+        (tmp_path / job / ".hydra").mkdir(parents=True)
+        (tmp_path / job / ".hydra" / "overrides.yaml").write_text(f"- safety.alpha={alpha}\n")
+        c = {"ptsf_rate": rates, "ptsf_rate_strict": rates, "min_h": [0.1], "tracking_rmse": 1.0}
+        record = {"controllers": {"ptsgpc": c}, "complete": True}
+        (tmp_path / job / "metrics.json").write_text(json.dumps(record))
+    assert report_main([str(tmp_path), "--no-plots"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].split() == ["job", "status", "safety.alpha", "ptsgpc", "rate_strict"]
+    assert out[2].split() == ["0", "finished", "100", "1.00/0.50"]
+    assert out[3].split() == ["1", "finished", "400", "1.00/1.00"]
+    assert out[4] == "2 jobs: 2 finished, 0 failed, 0 missing, 0 incomplete"
+    assert max(len(line) for line in out[:4]) < 80
+
+
+def test_a_hydra_run_logs_its_summary_and_config_errors_in_one_line(tmp_path):
+    """Before: the summary table was printed but not logged (train.log started with matplotlib's
+    font-cache message), and a bad override printed its message inside a 15-line traceback."""
+    out = tmp_path / "ok"
+    cmd = [sys.executable, "-m", "ptsf_torch.app.train", *TINY]
+    proc = subprocess.run([*cmd, f"hydra.run.dir={out}"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    log_text = (out / "train.log").read_text()
+    assert "summary\ncontroller" in log_text and "tol/strict/cert" in log_text
+    bad = subprocess.run(
+        [*cmd, "sim.dt=-1", f"hydra.run.dir={tmp_path / 'bad'}"], capture_output=True, text=True
+    )
+    assert bad.returncode == 1
+    assert "ConfigError: sim.dt: expected a finite number > 0 (got -1)" in bad.stderr
+    assert "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) <= 5
