@@ -5,6 +5,7 @@ defaults:
   - uncertainty: paper
   - kernel: rbf
   - barrier: paper_joint
+  - nominal: linear_feedback
   - controller@controllers.nominal: nominal
   - controller@controllers.ptsc: ptsc
   - controller@controllers.ptsgpc: ptsgpc
@@ -40,10 +41,7 @@ reference:           # q_d,j(t) = amplitude_j sin(frequency_j t + phase_j) + off
   phase: [0.7853981633974483, -0.7853981633974483]
   offset: [1.5707963267948966, 0.0]
 
-nominal:             # u_nom = Kp (q_d - q) + Kd (dq_d - dq)
-  kp: [50.0, 50.0]
-  kd: [25.0, 25.0]
-  gains: null        # or one list per state block [[K_1], ..., [K_n]] (any order n; overrides kp/kd)
+# nominal: the config group conf/nominal/ (linear_feedback: the paper's PD; cascaded_pd)
 
 data:
   num_points: 900    # 30 x 30 grid

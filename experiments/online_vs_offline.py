@@ -29,9 +29,10 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
+from ptsf_torch.app.compose import build_setup
 from ptsf_torch.app.config import config_dir
-from ptsf_torch.app.train import build_setup
 from ptsf_torch.control.controllers import GPModel, SafetyFilterController, ZeroModel
+from ptsf_torch.core.seeding import seeded
 from ptsf_torch.dynamics.systems import Plant
 from ptsf_torch.learning import ErrorBound, MultiOutputGP, TrainingData, make_dataset
 from ptsf_torch.learning.coverage import uniform_check
@@ -40,7 +41,6 @@ from ptsf_torch.safety import BarrierChain, SafetyQP
 from ptsf_torch.safety.sampled_data import SampledDataMargin
 from ptsf_torch.sim.metrics import rollout_summary
 from ptsf_torch.sim.rollout import rollout
-from ptsf_torch.study.experiment import seeded
 
 DOMAIN = [[-2 * math.pi, 2 * math.pi]] * 2
 DATA_BOX = [[-2 * math.pi, -0.5], [-2 * math.pi, 2 * math.pi]]
@@ -137,7 +137,7 @@ def main() -> None:
     ]
     with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides)
-    setup, _, _ = build_setup(cfg)
+    setup, _ = build_setup(cfg)
     gp, bound = _gp(setup, cfg, DATA_BOX, 3)
     models = {
         "ptsc": ZeroModel(),

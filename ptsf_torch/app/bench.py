@@ -55,8 +55,9 @@ from omegaconf import DictConfig, OmegaConf
 from ptsf_torch.app.bench_finetune import finetune_item
 from ptsf_torch.app.bench_robots import robot_dynamics_item, robot_dynamics_markdown
 from ptsf_torch.app.config import config_dir
-from ptsf_torch.control.controllers import ControllerSpec
+from ptsf_torch.control.controllers import PTSGPC
 from ptsf_torch.core.io import atomic_write_bytes, atomic_write_json
+from ptsf_torch.core.memory import peak_rss_gib
 from ptsf_torch.dynamics.systems import Plant
 
 __all__ = [
@@ -80,20 +81,15 @@ GUARANTEE_VARIANTS = {
 }
 
 
-def _peak_rss_gib() -> float:
-    """Peak resident memory of this process (Linux reports KiB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-
-
 def _ptsgpc(cfg: DictConfig, runs: int):
-    from ptsf_torch.app.train import _train_gp, build_setup
+    from ptsf_torch.app.compose import build_setup, train_gp
 
     cfg = cfg.copy()
     OmegaConf.set_struct(cfg, False)
     cfg.runs = runs
-    setup, _, extra = build_setup(cfg)
-    setup.gp, setup.bound, _ = _train_gp(cfg, setup, extra["dtype"], extra["device"])
-    return setup, setup.controller(ControllerSpec("ptsgpc", True, "gp"))
+    setup, _ = build_setup(cfg)
+    setup.gp, setup.bound, _, _ = train_gp(cfg, setup)
+    return setup, setup.controller(PTSGPC)
 
 
 class _Timed:
@@ -271,7 +267,7 @@ def _gp_training_child(num_points: int, optimize: bool, iterations: int) -> dict
         gp.posterior(torch.zeros(1, 1, 2, dtype=torch.float64))
         out["seconds"] = time.perf_counter() - start
         out["structure"] = "kronecker" if "kron" in gp.posterior_cache() else "dense"
-    out["peak_rss_gib"] = _peak_rss_gib()
+    out["peak_rss_gib"] = peak_rss_gib()
     return out
 
 
@@ -512,7 +508,7 @@ def run_bench(cfg: DictConfig, out_dir: Path) -> dict:
     if quick:
         for row in res["targets"]:
             row["met"] = None
-    res["peak_rss_gib_bench_process"] = _peak_rss_gib()
+    res["peak_rss_gib_bench_process"] = peak_rss_gib()
     _write_and_print(res, out_dir, quick)
     return res
 

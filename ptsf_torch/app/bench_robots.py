@@ -127,7 +127,7 @@ def study_report(run_dir) -> dict:
     PTSf rates per window (tolerant, strict, certified), infeasible QP steps with the barrier
     rows that needed slack (steps and largest slack per row), and the torque-limit activity
     (fraction of steps with some input on its bound, per joint; the bounds from the run's
-    ``.hydra/config.yaml``, resolved as train.build_setup does)."""
+    ``.hydra/config.yaml``, resolved as compose.build_setup does)."""
     import json
     from pathlib import Path
 
@@ -168,7 +168,7 @@ def study_report(run_dir) -> dict:
 
 def _study_bounds(run_dir):
     """The study's QP input bounds from its Hydra record (robot.torque_limits=urdf: the URDF's
-    effort limits, resolved as train.build_setup does)."""
+    effort limits, resolved as compose.build_setup does)."""
     from hydra.utils import instantiate
 
     from ptsf_torch.dynamics.robots import resolve_input_limits

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ptsf_torch.core.exceptions import ConfigError, expected
+from ptsf_torch.sim.rollout import INTEGRATORS
 
 __all__ = ["config_dir", "validate_top_level", "validate_values", "check_device", "TORCH_DTYPES"]
 
@@ -99,7 +100,7 @@ class _Range:
 _POS = _Range(lo=0, lo_open=True)
 _NONNEG = _Range(lo=0)
 #: numeric keys checked before any work (more specific checks, e.g. bound.delta < 1/m, follow in
-#: train.build_setup once the robot is known); a key missing from a config is skipped
+#: compose.build_setup once the robot is known); a key missing from a config is skipped
 RANGES: dict[str, _Range] = {
     "runs": _Range(lo=1, integer=True),
     "seed": _Range(integer=True),
@@ -176,7 +177,7 @@ RANGES: dict[str, _Range] = {
 
 CHOICES: dict[str, tuple] = {
     "dtype": TORCH_DTYPES,
-    "sim.method": ("rk4", "euler"),
+    "sim.method": tuple(INTEGRATORS),
     "sim.on_fault": ("raise", "isolate"),
     "data.sampling": ("grid", "uniform"),
     "data.input": ("x1", "state"),
@@ -368,7 +369,7 @@ def validate_values(cfg) -> None:
         if value is not _MISSING and not isinstance(value, bool):
             raise ConfigError(expected(key, "true or false", _plain(value)))
     _check_names(cfg)
-    # safety.windows: WindowSchedule names the offending window and field (train.build_setup)
+    # safety.windows: WindowSchedule names the offending window and field (compose.build_setup)
     for key in cfg.keys():
         if key not in ("hydra", "safety"):
             _check_finite(cfg._get_node(key), str(key))

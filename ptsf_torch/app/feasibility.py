@@ -46,8 +46,8 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from ptsf_torch.app.compose import apply_threads, build_setup, train_gp
 from ptsf_torch.app.config import config_dir
-from ptsf_torch.app.train import _train_gp, apply_threads, build_setup
 from ptsf_torch.control.controllers import ControllerSpec
 from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.progress import progress as progress_bar
@@ -522,12 +522,12 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
     a filter uses it, compute the maps, write the outputs, print the table."""
     start = time.perf_counter()
     apply_threads(cfg)
-    setup, specs, extra = build_setup(cfg)
+    setup, specs = build_setup(cfg)
     opts = _options_from_cfg(cfg, setup)  # every key checked before any training
     filters = _filter_specs(specs)
     gp = bound = None
     if any(s.model == "gp" for s in filters.values()):
-        gp, bound, _ = _train_gp(cfg, setup, extra["dtype"], extra["device"])
+        gp, bound, _, _ = train_gp(cfg, setup)
     result = feasibility_maps(
         setup, specs, gp, bound, progress=bool(cfg.progress), seed=cfg.seed, **opts
     )

@@ -32,6 +32,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
+from ptsf_torch.app.compose import build_setup, error_bound, train_gp
 from ptsf_torch.control.controllers import GPModel, OracleModel
 from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.integrity import seal
@@ -120,12 +121,10 @@ class FinetuneOptions:
 
 # ------------------------------------------------------------------------------------- sets
 def _make_setup(cfg: DictConfig, seed: int, runs: int) -> tuple[MonteCarloSetup, DictConfig]:
-    from ptsf_torch.app.train import build_setup
-
     c = cfg.copy()
     OmegaConf.set_struct(c, False)
     c.seed, c.runs = seed, runs
-    setup, _, _ = build_setup(c)
+    setup, _ = build_setup(c)
     setup.progress = False
     return setup, c
 
@@ -133,19 +132,15 @@ def _make_setup(cfg: DictConfig, seed: int, runs: int) -> tuple[MonteCarloSetup,
 def _fit(c: DictConfig, setup: MonteCarloSetup, *, optimize: bool):
     """(gp, Lemma 1 bound) of ``setup``'s runs: the marginal-likelihood fit, or the config's
     fixed hyperparameters (``optimize=False``)."""
-    from ptsf_torch.app.train import _train_gp
-
     c = c.copy()
     c.gp.optimize = optimize
     c.gp.cache_dir = None
-    gp, bound, _ = _train_gp(c, setup, setup.x0.dtype, setup.x0.device)
+    gp, bound, _, _ = train_gp(c, setup)
     return gp, bound
 
 
 def _lemma1_bound(c: DictConfig, gp) -> ErrorBound:
-    from ptsf_torch.app.train import _error_bound
-
-    return _error_bound(c, gp)
+    return error_bound(c, gp)
 
 
 def _with_shared(gp, params: SharedHyperparameters, setup: MonteCarloSetup):
@@ -374,7 +369,7 @@ def _tuned_variants(sets: dict, params, resolution: int) -> tuple[dict, dict]:
 def run_finetune(cfg: DictConfig, out_dir: Path) -> dict:
     """Marginal-likelihood fits, tuning on the training runs, calibration on the calibration
     runs, evaluation of every GP on the held-out runs; writes finetune.json and the figures."""
-    from ptsf_torch.app.train import apply_threads
+    from ptsf_torch.app.compose import apply_threads
 
     apply_threads(cfg)
     opts = FinetuneOptions.from_config(cfg.finetune)

@@ -95,14 +95,14 @@ class Run:
         """The study's MonteCarloSetup rebuilt from the config, with the saved GP and its error
         bound (the bound is recomputed from the GP and the seed: the same numbers)."""
         if self._setup is None:
-            from ptsf_torch.app.train import _error_bound, build_setup
+            from ptsf_torch.app.compose import build_setup, error_bound
             from ptsf_torch.learning.gp import MultiOutputGP
 
-            setup, specs, _ = build_setup(self.config)
+            setup, specs = build_setup(self.config)
             gp_path = self.path / "gp.pt"
             if any(s.model == "gp" for s in specs.values()):
                 setup.gp = MultiOutputGP.load(gp_path, device=setup.x0.device)
-                setup.bound = _error_bound(self.config, setup.gp)
+                setup.bound = error_bound(self.config, setup.gp)
             self._setup, self._specs = setup, specs
         return self._setup
 

@@ -16,26 +16,28 @@ from dataclasses import dataclass
 
 import torch
 
+from ptsf_torch.control.models import MODELS, DisturbanceModel, GPModel, OracleModel, ZeroModel
 from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.dynamics.systems import ControlAffineSystem
-from ptsf_torch.learning.bound import ErrorBound
-from ptsf_torch.learning.data import InputMap
-from ptsf_torch.learning.gp import MultiOutputGP
 from ptsf_torch.safety.chain import BarrierChain
 from ptsf_torch.safety.filter import SafetyQP
 from ptsf_torch.safety.sampled_data import SampledDataMargin
 
 __all__ = [
+    "CONTROLLERS",
     "ControllerSpec",
+    "NOMINAL",
+    "NominalController",
+    "ORACLE",
+    "PTSC",
+    "PTSGPC",
+    "SafetyFilterController",
+    # the models of d live in control.models; re-exported for `from ...controllers import`
     "DisturbanceModel",
-    "ZeroModel",
     "GPModel",
     "OracleModel",
-    "NominalController",
-    "SafetyFilterController",
+    "ZeroModel",
 ]
-
-MODELS = ("none", "gp", "oracle")
 
 
 @dataclass
@@ -52,56 +54,22 @@ class ControllerSpec:
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
-            raise ConfigError(
-                expected(f"controller.{self.name}.model", f"one of {list(MODELS)}", self.model)
-            )
+            raise ConfigError(expected("model", f"one of {sorted(MODELS)}", self.model))
         if self.online is not None:
             if self.model != "gp":
-                raise ConfigError(
-                    expected(
-                        f"controller.{self.name}.online", "null unless model is 'gp'", self.online
-                    )
-                )
+                raise ConfigError(expected("online", "null unless model is 'gp'", self.online))
             self.online = dict(self.online)
         if not self.filter and self.model != "none":
-            raise ConfigError(
-                expected(f"controller.{self.name}.model", "'none' without a filter", self.model)
-            )
+            raise ConfigError(expected("model", "'none' without a filter", self.model))
 
 
-class DisturbanceModel:
-    """mu(x), eta(x) ``(R, m)`` each for ``x (R, m*n)`` (mean and error bound of d)."""
-
-    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        raise NotImplementedError
-
-
-class ZeroModel(DisturbanceModel):
-    def __call__(self, x):
-        return None, None
-
-
-class OracleModel(DisturbanceModel):
-    def __init__(self, d_true: Callable[[torch.Tensor], torch.Tensor]) -> None:
-        self.d_true = d_true
-
-    def __call__(self, x):
-        return self.d_true(x), None
-
-
-class GPModel(DisturbanceModel):
-    """GP mean and the Lemma 1 bound eta = sqrt(beta) sigma + gamma."""
-
-    def __init__(
-        self, gp: MultiOutputGP, bound: ErrorBound, input_map: InputMap, use_bound: bool = True
-    ) -> None:
-        self.gp, self.bound, self.input_map, self.use_bound = gp, bound, input_map, use_bound
-
-    def __call__(self, x):
-        mean, var = self.gp.posterior(self.input_map(x), return_var=self.use_bound)
-        if not self.use_bound:
-            return mean, None
-        return mean, self.bound.eta(var.sqrt())
+#: the four controllers of the paper's study (conf/controller/*.yaml build the same specs)
+NOMINAL = ControllerSpec(name="nominal", filter=False, model="none")
+PTSC = ControllerSpec(name="ptsc", filter=True, model="none")
+PTSGPC = ControllerSpec(name="ptsgpc", filter=True, model="gp")
+ORACLE = ControllerSpec(name="oracle", filter=True, model="oracle")
+#: name -> spec of the named controllers
+CONTROLLERS: dict[str, ControllerSpec] = {c.name: c for c in (NOMINAL, PTSC, PTSGPC, ORACLE)}
 
 
 class NominalController:

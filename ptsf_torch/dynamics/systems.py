@@ -104,7 +104,7 @@ class IntegratorChain(ControlAffineSystem):
         dtype: torch.dtype | None = None,
         device: str | torch.device | None = None,
     ) -> None:
-        # dtype/device are accepted so the config pipeline (train.build_setup) can build it like a
+        # dtype/device are accepted so the config pipeline (compose.build_setup) can build it like a
         # robot; f and g take both from the state.
         super().__init__(order, block_dim)
         self.input_gain = float(input_gain)

@@ -88,6 +88,24 @@ class Rollout:
         return {k: v.detach().cpu().numpy() for k, v in arrays.items()}
 
 
+def rk4_step(dynamics, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
+    """Classical Runge-Kutta 4 with u held over the step."""
+    k1 = dynamics(x, u)
+    k2 = dynamics(x + 0.5 * dt * k1, u)
+    k3 = dynamics(x + 0.5 * dt * k2, u)
+    k4 = dynamics(x + dt * k3, u)
+    return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def euler_step(dynamics, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
+    """Forward Euler."""
+    return x + dt * dynamics(x, u)
+
+
+#: integrator name -> step(dynamics, x, u, dt) (a new scheme is one function and one entry)
+INTEGRATORS: dict[str, Callable[..., torch.Tensor]] = {"rk4": rk4_step, "euler": euler_step}
+
+
 def integrator_step(
     dynamics: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     x: torch.Tensor,
@@ -95,16 +113,12 @@ def integrator_step(
     dt: float,
     method: str = "rk4",
 ) -> torch.Tensor:
-    """One step of ``x' = dynamics(x, u)`` with ``u`` held constant; ``x (..., mn)``."""
-    if method == "rk4":
-        k1 = dynamics(x, u)
-        k2 = dynamics(x + 0.5 * dt * k1, u)
-        k3 = dynamics(x + 0.5 * dt * k2, u)
-        k4 = dynamics(x + dt * k3, u)
-        return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    if method == "euler":
-        return x + dt * dynamics(x, u)
-    raise ConfigError(expected("sim.method", "'rk4' or 'euler'", method))
+    """One step of ``x' = dynamics(x, u)`` with ``u`` held constant; ``x (..., mn)``;
+    ``method`` a key of :data:`INTEGRATORS`."""
+    step = INTEGRATORS.get(method)
+    if step is None:
+        raise ConfigError(expected("method", f"one of {sorted(INTEGRATORS)}", method))
+    return step(dynamics, x, u, dt)
 
 
 def _check_sampling_period(controller, dt: float) -> None:

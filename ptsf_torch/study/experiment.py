@@ -16,7 +16,6 @@ import ctypes
 import dataclasses
 import functools
 import logging
-import math
 import shutil
 import time
 import zipfile
@@ -29,14 +28,13 @@ import torch
 
 from ptsf_torch.control.controllers import (
     ControllerSpec,
-    GPModel,
     NominalController,
-    OracleModel,
     SafetyFilterController,
-    ZeroModel,
 )
+from ptsf_torch.control.models import ModelContext, build_model
 from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.io import _atomic
+from ptsf_torch.core.memory import peak_rss_gib
 from ptsf_torch.dynamics.systems import ControlAffineSystem, Plant
 from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.coverage import WorstRatio, bound_ratio, uniform_check
@@ -148,25 +146,14 @@ class MonteCarloSetup:
     def controller(self, spec: ControllerSpec):
         if not spec.filter:
             return NominalController(self.nominal)
-        if spec.model == "gp":
-            if self.gp is None:
-                raise ValueError("controller model 'gp' needs a trained GP")
-            model = GPModel(self.gp, self.bound, self.input_map)
-            if spec.online is not None:  # beyond the paper: online data (learning/online.py)
-                from ptsf_torch.learning.online import OnlineGPModel
-
-                model = OnlineGPModel(
-                    self.gp,
-                    self.bound,
-                    self.input_map,
-                    self.system,
-                    d_true=self.d_true,
-                    **spec.online,
-                )
-        elif spec.model == "oracle":
-            model = OracleModel(self.d_true)
-        else:
-            model = ZeroModel()
+        context = ModelContext(
+            system=self.system,
+            d_true=self.d_true,
+            gp=self.gp,
+            bound=self.bound,
+            input_map=self.input_map,
+        )
+        model = build_model(spec.model, context, online=spec.online)
         chain = BarrierChain(
             self.barrier,
             order=self.system.order,
@@ -713,7 +700,7 @@ def _log_batch(rollouts: BatchedRollouts, j: int, offset: int, seconds: float) -
         offset,
         last,
         seconds,
-        _peak_rss_gib(),
+        peak_rss_gib(),
     )
 
 
@@ -784,15 +771,6 @@ def _controller_metrics(setup: MonteCarloSetup, red: dict, t: torch.Tensor) -> d
     if red["between"] is not None:
         out["between_samples"] = _between_samples_summary(red["between"], t, setup)
     return out
-
-
-def _peak_rss_gib() -> float:
-    """Peak resident memory of this process so far [GiB] (NaN where not measurable)."""
-    try:
-        import resource
-    except ImportError:  # not on Windows
-        return math.nan
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
 _SPOOLED = object()  # placeholder of an array kept in the batch spool files
@@ -1277,16 +1255,3 @@ def _gp_lines(g: dict) -> list[str]:
             + "; ".join(f"{n}: {health['checks'][n]['message']}" for n in failed)
         )
     return lines
-
-
-def seeded(seed: int, stream: int) -> torch.Generator:
-    """Independent generator per purpose (offsets, x0, data noise, ...) derived from the seed:
-    ``seed * 1_000_003 + stream`` where torch's generators accept it (every seed up to ~9e12,
-    so earlier results are unchanged), else that number modulo 2^64 (any int up to 2^63 - 1)."""
-    value = int(seed) * 1_000_003 + stream
-    if not -(2**63) <= value < 2**64:
-        value %= 2**64
-    return torch.Generator().manual_seed(value)
-
-
-__all__ += ["seeded"]

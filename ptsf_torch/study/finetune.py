@@ -148,7 +148,7 @@ def _step_cost(setup, t: float, x, info, weights: CostWeights, safety_from: floa
 
 
 def _controller(setup: MonteCarloSetup, model: DisturbanceModel):
-    ctrl = setup.controller(ControllerSpec("finetune", True, "oracle"))
+    ctrl = setup.controller(ControllerSpec(name="finetune", filter=True, model="oracle"))
     ctrl.model = model  # the filter of every controller, with this model of d
     return ctrl
 

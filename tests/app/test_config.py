@@ -7,8 +7,8 @@ import torch
 from hydra.errors import ConfigCompositionException
 from hydra.utils import instantiate
 
+from ptsf_torch.app.compose import build_setup
 from ptsf_torch.app.config import config_dir
-from ptsf_torch.app.train import build_setup
 from ptsf_torch.control.controllers import ControllerSpec
 from ptsf_torch.core.exceptions import PTSFError
 from ptsf_torch.dynamics.robots import Manipulator, TwoLinkArm
@@ -31,7 +31,7 @@ def test_config_dir_found():
 @pytest.mark.parametrize("name", _options("experiment"))
 def test_every_experiment_composes_and_builds(compose_cfg, name):
     cfg = compose_cfg([f"+experiment={name}", "runs=2"])
-    setup, specs, _ = build_setup(cfg)
+    setup, specs = build_setup(cfg)
     assert setup.x0.shape[0] == 2 and specs
 
 

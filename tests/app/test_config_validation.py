@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import pytest
 
+import ptsf_torch.app.compose as compose
 import ptsf_torch.app.train as train
+import ptsf_torch.study.study as study_module
 from ptsf_torch.core.exceptions import ConfigError, PTSFError
 from ptsf_torch.learning import MultiOutputGP
 
@@ -236,9 +238,9 @@ def no_training(monkeypatch):
     def forbidden(*args, **kwargs):
         raise AssertionError("a GP was trained / fitted for an invalid config")
 
-    monkeypatch.setattr(train, "_train_gp", forbidden)
+    monkeypatch.setattr(compose, "train_gp", forbidden)
     monkeypatch.setattr(MultiOutputGP, "fit", forbidden)
-    monkeypatch.setattr(train, "run_controllers", forbidden)
+    monkeypatch.setattr(study_module, "run_controllers", forbidden)
 
 
 @pytest.mark.parametrize("case", BAD, ids=[_id(c) for c in BAD])
@@ -259,7 +261,7 @@ def test_bad_config_fails_before_any_work(compose_cfg, tmp_path, no_training, ca
 def test_messages_are_config_errors_with_the_standard_form(compose_cfg, no_training):
     cfg = compose_cfg(["bound.tau=0"])
     with pytest.raises(ConfigError, match=r"^bound\.tau: expected a finite number > 0 \(got 0\)$"):
-        train.build_setup(cfg)
+        compose.build_setup(cfg)
 
 
 def test_valid_configs_pass(compose_cfg, no_training):
@@ -270,7 +272,7 @@ def test_valid_configs_pass(compose_cfg, no_training):
         ["kernel.ard=true", "kernel.lengthscale=[0.4,0.5]", "gp.noise_std=[0.01,0.02]"],
         ["safety.gains.fixed=[2.0]", "qp.u_min=-100", "qp.u_max=[100,100]"],
     ):
-        train.build_setup(compose_cfg(overrides))
+        compose.build_setup(compose_cfg(overrides))
 
 
 def test_feasible_gain_policy_needs_order_two(compose_cfg, tmp_path, no_training):
@@ -284,7 +286,7 @@ def test_feasible_gain_policy_needs_order_two(compose_cfg, tmp_path, no_training
 
 def test_seeds_up_to_2_63_minus_1_are_accepted_and_small_seeds_keep_their_streams():
     """Before: seed=9223372036854775807 -> 'Overflow when unpacking long long'."""
-    from ptsf_torch.study.experiment import seeded
+    from ptsf_torch.core.seeding import seeded
 
     assert seeded(5, 2).initial_seed() == 5 * 1_000_003 + 2  # earlier results unchanged
     assert seeded(-7, 1).initial_seed() == (-7 * 1_000_003 + 1) % 2**64
@@ -324,5 +326,5 @@ def test_every_packaged_experiment_passes_the_start_checks_at_full_size(
 ):
     """The schema, finite, memory and compatibility checks refuse no packaged experiment (the
     memory estimate once refused planar3's 301^3-point uniform check, which is chunked)."""
-    setup, specs, _ = train.build_setup(compose_cfg([f"+experiment={name}"]))
+    setup, specs = compose.build_setup(compose_cfg([f"+experiment={name}"]))
     assert specs and setup.x0.shape[0] >= 1

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from ptsf_torch.app.compose import build_setup
 from ptsf_torch.app.runs import load_arrays
-from ptsf_torch.app.train import build_setup, run
+from ptsf_torch.app.train import run
 
 FAST = ["progress=false", "output.formats=[png]", "bound.test_points=50"]
 FILES = ("metrics.json", "rollouts.npz", "gp.pt", "barriers.png", "control_inputs.png")
@@ -56,9 +57,9 @@ def test_integrator3_short_run(compose_cfg, tmp_path):
 
 def test_integrator3_barriers_and_bad_gains(compose_cfg):
     cfg = compose_cfg(["+experiment=integrator3", "runs=2"])
-    setup, _, _ = build_setup(cfg)
+    setup, _ = build_setup(cfg)
     assert setup.system.order == 3 and setup.nominal.order == 3 and setup.barrier.dim == 2
-    paper, _, _ = build_setup(
+    paper, _ = build_setup(
         compose_cfg(["+experiment=integrator3", "barrier=paper_joint", "runs=2"])
     )
     assert paper.barrier.dim == 4
@@ -81,7 +82,7 @@ def test_iiwa7_builds_and_steps(compose_cfg, tmp_path):
             *FAST,
         ]
     )
-    setup, _, _ = build_setup(cfg)
+    setup, _ = build_setup(cfg)
     assert setup.system.dof == 7 and setup.barrier.dim == 17  # 14 joint limits + 3 task rows
     lower = setup.barrier.parts[0].offsets[:7]
     torch.testing.assert_close(-lower[3], torch.tensor(-2.09439510239 + 0.25, dtype=torch.float64))

@@ -15,7 +15,7 @@ from omegaconf import OmegaConf
 from scipy.optimize import linprog
 
 from ptsf_torch.app import feasibility as tool
-from ptsf_torch.app.train import _train_gp, build_setup
+from ptsf_torch.app.compose import build_setup, train_gp
 from ptsf_torch.control.controllers import ControllerSpec
 from ptsf_torch.core.exceptions import ConfigError
 from ptsf_torch.safety.chain import BarrierChain
@@ -27,8 +27,8 @@ ROOT = Path(__file__).resolve().parents[2]
 def _maps(compose_cfg, overrides=()):
     """(result of feasibility_maps, setup, gp, bound) for the composed config."""
     cfg = compose_cfg([*BASE, *overrides])
-    setup, specs, extra = build_setup(cfg)
-    gp, bound, _ = _train_gp(cfg, setup, extra["dtype"], extra["device"])
+    setup, specs = build_setup(cfg)
+    gp, bound, _, _ = train_gp(cfg, setup)
     opts = OmegaConf.to_container(cfg.feasibility)
     return tool.feasibility_maps(setup, specs, gp, bound, **opts), setup, gp, bound
 
@@ -155,7 +155,7 @@ def test_bad_options_fail_before_gp_training(compose_cfg, tmp_path, monkeypatch,
     def no_training(*args, **kwargs):
         raise AssertionError("the GP was trained before the options were checked")
 
-    monkeypatch.setattr(tool, "_train_gp", no_training)
+    monkeypatch.setattr(tool, "train_gp", no_training)
     cfg = compose_cfg([*BASE, override])
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         tool.run(cfg, tmp_path)
@@ -163,7 +163,7 @@ def test_bad_options_fail_before_gp_training(compose_cfg, tmp_path, monkeypatch,
 
 
 def test_grid_needs_a_two_dimensional_block(compose_cfg):
-    setup, *_ = build_setup(compose_cfg(BASE))
+    setup, _ = build_setup(compose_cfg(BASE))
     common = dict(times=None, run=0, slice="q", fixed=None, box=None, resolution=5, runs=2)
     with pytest.raises(ConfigError, match="block_dim 2"):
         tool.check_options(**common, block_dim=3, order=2, schedule=setup.schedule)

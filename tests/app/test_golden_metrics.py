@@ -41,7 +41,9 @@ def _diff(a, b, path="") -> list[str]:
 def test_diff_finds_changes():
     stored = {"a": [1.0, 2, "x"], "b": {"c": True}}
     assert _diff(json.loads(json.dumps(stored)), stored) == []
-    assert _diff({"a": [1.0 + 1e-6, 2, "x"], "b": {"c": True}}, stored) == [".a[0]: 1.000001 != 1.0"]
+    assert _diff({"a": [1.0 + 1e-6, 2, "x"], "b": {"c": True}}, stored) == [
+        ".a[0]: 1.000001 != 1.0"
+    ]
     assert _diff({"a": [1.0, 3, "x"], "b": {"c": True}}, stored) == [".a[1]: 3 != 2"]
     assert _diff({"a": [1.0, 2, "x"], "b": {"c": 1}}, stored) == [".b.c: 1 != True"]
     assert len(_diff({"a": [1.0, 2, "x"]}, stored)) == 1

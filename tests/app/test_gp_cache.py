@@ -13,9 +13,10 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+from ptsf_torch.app.compose import build_setup, train_gp
 from ptsf_torch.app.config import config_dir
 from ptsf_torch.app.runs import load_arrays
-from ptsf_torch.app.train import _train_gp, build_setup, run
+from ptsf_torch.app.train import run
 from ptsf_torch.learning import MultiOutputGP
 
 TINY = [
@@ -38,8 +39,8 @@ def _cfg(cache, *overrides):
 
 def _train(cache, *overrides):
     cfg = _cfg(cache, *overrides)
-    setup, _, extra = build_setup(cfg)
-    gp, _, losses = _train_gp(cfg, setup, extra["dtype"], extra["device"])
+    setup, _ = build_setup(cfg)
+    gp, _, losses, _ = train_gp(cfg, setup)
     return gp, losses
 
 

@@ -107,6 +107,7 @@ def test_metrics_json_is_written_once_and_complete(compose_cfg, tmp_path, monkey
     report listed as finished."""
     import ptsf_torch.core.io as io
     import ptsf_torch.study.experiment as experiment
+    import ptsf_torch.study.study as study_module
 
     writes = []
     real = io.atomic_write_json
@@ -117,6 +118,7 @@ def test_metrics_json_is_written_once_and_complete(compose_cfg, tmp_path, monkey
 
     monkeypatch.setattr(io, "atomic_write_json", counting)
     monkeypatch.setattr(experiment, "atomic_write_json", counting, raising=False)
+    monkeypatch.setattr(study_module, "atomic_write_json", counting)
     cfg = compose_cfg(TINY)
     job = jobs.job_record(cfg, TINY)
     train.run(cfg, tmp_path, job=job)

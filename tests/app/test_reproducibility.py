@@ -11,9 +11,10 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+from ptsf_torch.app.compose import build_setup, train_gp
 from ptsf_torch.app.config import config_dir
 from ptsf_torch.app.runs import load_arrays
-from ptsf_torch.app.train import _train_gp, build_setup, run
+from ptsf_torch.app.train import run
 from ptsf_torch.dynamics.uncertainty import SinusoidalUncertainty, sample_offsets
 from ptsf_torch.learning import InputMap, MultiOutputGP, make_dataset, paper_box
 from ptsf_torch.study.experiment import run_controllers
@@ -78,8 +79,8 @@ def test_chunked_simulation_dense_gp_path_bit_identical():
     """The dense shared-factor GP posterior (matern52 on a grid) chunked as well; only the
     filter with the GP model is simulated (the other controllers need no GP)."""
     cfg = _cfg("kernel=matern52", "runs=3")
-    setup, specs, extra = build_setup(cfg)
-    setup.gp, setup.bound, _ = _train_gp(cfg, setup, extra["dtype"], extra["device"])
+    setup, specs = build_setup(cfg)
+    setup.gp, setup.bound, _, _ = train_gp(cfg, setup)
     specs = {"ptsgpc": specs["ptsgpc"]}
     one = run_controllers(setup, specs)["ptsgpc"]
     setup.batch_size = 2

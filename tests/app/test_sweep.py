@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
+from ptsf_torch.app.compose import build_setup
 from ptsf_torch.app.config import config_dir
 from ptsf_torch.app.report import collect, columns, write_report
-from ptsf_torch.app.train import build_setup, run
+from ptsf_torch.app.train import run
 
 TINY = [
     "+experiment=two_link",
@@ -155,7 +156,7 @@ def test_collect_lists_jobs_that_never_started(tmp_path):
 def test_experiment_configs_compose(compose_cfg, name):
     cfg = compose_cfg([f"+experiment={name}", "runs=2"])
     assert cfg.experiment_name == name
-    setup, specs, _ = build_setup(cfg)
+    setup, specs = build_setup(cfg)
     assert set(specs) == {"nominal", "ptsc", "ptsgpc", "oracle"}
     with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
         full = compose("config", [f"+experiment={name}"], return_hydra_config=True)

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import ptsf_torch.app.train as train
+import ptsf_torch.study.study as study_module
 from ptsf_torch.dynamics.uncertainty import SinusoidalUncertainty
 from ptsf_torch.learning import MultiOutputGP
 from ptsf_torch.learning.data import InputMap, make_dataset, paper_box
@@ -102,7 +103,7 @@ def test_one_data_point_stops_the_study_before_the_rollouts(compose_cfg, tmp_pat
     def forbidden(*args, **kwargs):
         raise AssertionError("rollouts started with an unhealthy GP")
 
-    monkeypatch.setattr(train, "run_controllers", forbidden)
+    monkeypatch.setattr(study_module, "run_controllers", forbidden)
     cfg = compose_cfg([*TINY, "data.num_points=1"])
     with pytest.raises(HealthError, match="uniform_coverage: uniform bound coverage 0 <"):
         train.run(cfg, tmp_path)
@@ -124,7 +125,9 @@ def test_warn_mode_runs_and_marks_the_failed_check(compose_cfg, tmp_path):
 def test_a_diverging_fit_is_a_health_error(compose_cfg, tmp_path, monkeypatch):
     """Before: gp.optimize=true gp.lr=1000 diverged (NaN Gram matrix) and the run died with a raw
     linear_operator NanError (or, for smaller rates, a risen loss went unnoticed)."""
-    monkeypatch.setattr(train, "run_controllers", lambda *a, **k: pytest.fail("rollouts ran"))
+    monkeypatch.setattr(
+        study_module, "run_controllers", lambda *a, **k: pytest.fail("rollouts ran")
+    )
     cfg = compose_cfg([*TINY, "gp.optimize=true", "gp.lr=1000", "gp.iterations=5"])
     with pytest.raises(HealthError, match="fit_loss: marginal-likelihood loss rose from"):
         train.run(cfg, tmp_path)

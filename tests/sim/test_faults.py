@@ -14,9 +14,10 @@ import torch
 from hydra import compose, initialize_config_dir
 
 import ptsf_torch.control.controllers as controllers
+from ptsf_torch.app.compose import build_setup, train_gp
 from ptsf_torch.app.config import config_dir
 from ptsf_torch.app.runs import load_arrays
-from ptsf_torch.app.train import _train_gp, build_setup, run
+from ptsf_torch.app.train import run
 from ptsf_torch.core.exceptions import SimulationError
 from ptsf_torch.dynamics.robots import TwoLinkArm
 from ptsf_torch.dynamics.robots.base import Manipulator
@@ -55,8 +56,8 @@ def study():
         "safety.sampled_data.constant=0.0",
         "safety.sampled_data.drift_factor=0.0",
     )
-    setup, specs, extra = build_setup(cfg)
-    setup.gp, setup.bound, _ = _train_gp(cfg, setup, extra["dtype"], extra["device"])
+    setup, specs = build_setup(cfg)
+    setup.gp, setup.bound, _, _ = train_gp(cfg, setup)
     clean = run_controllers(setup, specs)
     return setup, specs, clean
 

@@ -207,7 +207,7 @@ def test_integrator_step_orders():
 def test_unknown_method_rejected():
     chain = IntegratorChain(2, 1)
     x0 = torch.zeros(1, 2, dtype=F64)
-    with pytest.raises(ConfigError, match=r"sim\.method"):
+    with pytest.raises(ConfigError, match=r"^method: expected one of \['euler', 'rk4'\]"):
         rollout(Plant(chain), ConstantController(torch.ones(1, dtype=F64)), x0, 0.1, 0.01, "rk2")
 
 

@@ -98,9 +98,9 @@ def test_batched_figures_equal_unbatched(studies):
 
 
 def test_batched_run_controllers_is_lazy_and_indexable():
-    from ptsf_torch.app.train import build_setup
+    from ptsf_torch.app.compose import build_setup
 
-    setup, specs, _ = build_setup(_cfg("sim.batch_size=5"))
+    setup, specs = build_setup(_cfg("sim.batch_size=5"))
     specs = {"nominal": specs["nominal"]}
     lazy = experiment.run_controllers(setup, specs)
     assert isinstance(lazy, experiment.BatchedRollouts) and list(lazy) == ["nominal"]

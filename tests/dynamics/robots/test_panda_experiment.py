@@ -15,7 +15,8 @@ pytest.importorskip("pinocchio")
 pytest.importorskip("pybullet_data")
 
 from ptsf_torch.app.bench_robots import study_report  # noqa: E402
-from ptsf_torch.app.train import build_setup, run  # noqa: E402
+from ptsf_torch.app.compose import build_setup
+from ptsf_torch.app.train import run  # noqa: E402
 
 SMALL = [
     "+experiment=panda",
@@ -31,7 +32,7 @@ SMALL = [
 
 
 def test_panda_setup(compose_cfg):
-    setup, specs, _ = build_setup(compose_cfg(SMALL))
+    setup, specs = build_setup(compose_cfg(SMALL))
     robot = setup.system
     assert type(robot).__name__ == "PinocchioArm" and robot.dof == 7
     assert setup.qp_kwargs["u_max"] == [87.0] * 4 + [12.0] * 3

@@ -89,21 +89,21 @@ def test_bad_torque_limits_value_raises_before_parsing():
 
 
 def test_build_setup_takes_urdf_limits_and_checks_bounds_first(compose_cfg):
-    from ptsf_torch.app import train
+    from ptsf_torch.app import compose
 
     base = ["+experiment=planar3", "runs=2", "robot.backend=autograd"]
-    setup, _, _ = train.build_setup(compose_cfg(base + ["robot.torque_limits=urdf"]))
+    setup, _ = compose.build_setup(compose_cfg(base + ["robot.torque_limits=urdf"]))
     assert setup.qp_kwargs["u_max"] == [200.0] * 3 and setup.qp_kwargs["u_min"] == [-200.0] * 3
     bad = base + ["qp.u_min=[5.0,5.0,5.0]", "qp.u_max=[1.0,1.0,1.0]"]
     with pytest.raises(ConfigError, match=r"qp\.u_min/u_max: expected u_min < u_max"):
-        train.build_setup(compose_cfg(bad))
+        compose.build_setup(compose_cfg(bad))
 
 
 def test_unknown_backend_in_config_names_the_key(compose_cfg):
-    from ptsf_torch.app import train
+    from ptsf_torch.app import compose
 
     with pytest.raises(ConfigError, match=r"robot\.backend: expected did you mean 'autograd'"):
-        train.build_setup(compose_cfg(["+experiment=planar3", "robot.backend=autograt"]))
+        compose.build_setup(compose_cfg(["+experiment=planar3", "robot.backend=autograt"]))
 
 
 def test_input_saturation_counts_steps_on_a_bound():

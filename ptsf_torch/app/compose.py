@@ -1,0 +1,503 @@
+"""Composition root: a composed config -> library objects -> :class:`~ptsf_torch.study.Study`.
+
+The only place where config keys become constructor arguments (``hydra.utils.instantiate`` on
+``_target_`` nodes, structured values by hand). Everything is validated here, before any
+expensive work; a library error is re-raised with the config key it came from.
+
+    study = build(cfg)            # cheap: builds and checks, trains nothing
+    results = study.run(out_dir)  # GP, rollouts, metrics.json, figures
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import platform
+import sys
+
+import hydra
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from ptsf_torch._version import __version__
+from ptsf_torch.app.config import validate_top_level
+from ptsf_torch.app.jobs import provenance
+from ptsf_torch.control.controllers import ControllerSpec
+from ptsf_torch.core.exceptions import ConfigError, ShapeError, expected
+from ptsf_torch.core.seeding import seeded
+from ptsf_torch.dynamics.uncertainty import sample_offsets
+from ptsf_torch.learning.bound import ErrorBound, build_bound
+from ptsf_torch.learning.data import InputMap, make_dataset, paper_box
+from ptsf_torch.learning.health import HealthError
+from ptsf_torch.safety.blowup import PhiCap, WindowSchedule
+from ptsf_torch.safety.chain import BarrierChain
+from ptsf_torch.safety.gains import GainPolicy
+from ptsf_torch.sim.rollout import initial_states
+from ptsf_torch.study.experiment import MonteCarloSetup
+from ptsf_torch.study.study import LearnedGP, OutputOptions, QualityOptions, Study
+
+__all__ = ["apply_threads", "build", "build_setup", "error_bound", "train_gp"]
+
+log = logging.getLogger("ptsf_torch")
+
+
+def build(cfg: DictConfig) -> Study:
+    """Config -> :class:`Study` (typed; trains nothing). ``study.run(out_dir)`` runs it."""
+    setup, specs = build_setup(cfg)
+    needs_gp = any(s.model == "gp" for s in specs.values())
+    return Study(
+        setup=setup,
+        controllers=specs,
+        learner=(lambda: train_gp(cfg, setup)) if needs_gp else None,
+        quality=QualityOptions(
+            test_points=cfg.bound.test_points,
+            check_resolution=cfg.bound.check_resolution,
+            check_points=cfg.bound.check_points,
+            seed=cfg.seed,
+            on_failure=cfg.health.on_failure,
+        ),
+        output=OutputOptions(
+            save_arrays=cfg.output.save_arrays,
+            figures=cfg.output.figures,
+            formats=tuple(cfg.output.formats),
+            plot_runs=cfg.output.plot_runs,
+            animation=cfg.output.animation,
+            array_dtype=cfg.output.array_dtype,
+        ),
+        meta=_meta(cfg, setup),
+    )
+
+
+def apply_threads(cfg: DictConfig) -> None:
+    """``threads`` (top-level key): torch intra-op threads for this process; null keeps torch's."""
+    if cfg.get("threads") is not None:
+        if not (
+            isinstance(cfg.threads, int) and not isinstance(cfg.threads, bool) and cfg.threads >= 1
+        ):
+            raise ConfigError(expected("threads", "an integer >= 1 or null", cfg.threads))
+        torch.set_num_threads(cfg.threads)
+
+
+def _plain(value):
+    """OmegaConf containers -> Python lists/dicts; anything else unchanged."""
+    return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
+
+
+def _instantiate(node, name: str, **kwargs):
+    """``instantiate(node, **kwargs)``; a library error is re-raised with the config path
+    ``name`` in front of the argument it names (``gains: ...`` -> ``nominal.gains: ...``)."""
+    try:
+        return instantiate(node, **kwargs)
+    except hydra.errors.InstantiationException as err:
+        cause = err.__cause__ or err
+        if isinstance(cause, ConfigError | ShapeError | ValueError):
+            raise with_config_path(cause, name) from None
+        raise ConfigError(f"{name}: could not be built from its config ({cause})") from None
+
+
+def with_config_path(err: Exception, path: str) -> Exception:
+    """``err`` with ``path.`` before the argument its message starts with (library errors
+    name their arguments; the app knows the config key). Messages that already start with
+    ``path`` are kept."""
+    text = str(err)
+    if text.startswith(path):
+        return err
+    head = text.split(":", 1)[0]
+    sep = "" if head.startswith("[") else "."
+    new = (
+        f"{path}{sep}{text}"
+        if head.replace("_", "").replace(".", "").isalnum() or head.startswith("[")
+        else f"{path}: {text}"
+    )
+    return type(err)(new)
+
+
+def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict[str, ControllerSpec]]:
+    """Config -> (setup, controller specs). Cheap: validates everything, trains nothing."""
+    validate_top_level(cfg)
+    dtype = getattr(torch, cfg.dtype)
+    device = torch.device(cfg.device)  # config.check_device: valid and available
+    kw = dict(dtype=dtype, device=device)
+    robot = _instantiate(cfg.robot, "robot", **kw)
+    m, n = robot.block_dim, robot.order
+    family = _instantiate(cfg.uncertainty.model, "uncertainty.model", **kw)
+    if family.m != m:
+        raise ConfigError(
+            expected("uncertainty.model.constant", f"{m} components (robot dof)", family.m)
+        )
+    reference = _instantiate(cfg.reference, "reference", **kw)
+    if reference.dim != m:
+        raise ConfigError(expected("reference.amplitude", f"{m} values (robot dof)", reference.dim))
+    nominal = _instantiate(cfg.nominal, "nominal", reference=reference, order=n, **kw)
+    barrier = _instantiate(cfg.barrier, "barrier", robot=robot, **kw)
+    _probe_barrier(barrier, robot, reference.derivative(0.0)[:m].to(**kw))
+    schedule = WindowSchedule(_plain(cfg.safety.windows), cfg.safety.alpha)
+    gains = GainPolicy(**OmegaConf.to_container(cfg.safety.gains))
+    # one chain now so that gain lengths and the like fail before any work (safety.chain)
+    BarrierChain(
+        barrier, order=n, dof=m, schedule=schedule, gains=gains, dt=cfg.sim.dt, cap=_phi_cap(cfg)
+    )
+    if gains.kind == "feasible" and n != 2:  # safety.feasibility: c_1 enters affinely for n = 2
+        raise ConfigError(
+            expected(
+                "safety.gains.kind", f"theorem1 for a system of order n = {n} != 2", "feasible"
+            )
+        )
+    specs = {}
+    for name, node in cfg.controllers.items():
+        if node is None:
+            continue
+        spec = _instantiate(node, f"controllers.{name}")
+        if not isinstance(spec, ControllerSpec):
+            raise ConfigError(
+                expected(f"controllers.{name}", "a ControllerSpec", type(spec).__name__)
+            )
+        specs[name] = spec
+    if not specs:
+        raise ConfigError(expected("controllers", "at least one controller", {}))
+    # robot.torque_limits=urdf: the URDF's effort limits (robots.limits)
+    from ptsf_torch.dynamics.robots.limits import resolve_input_limits
+
+    u_min, u_max = resolve_input_limits(
+        robot, u_min=_plain(cfg.qp.u_min), u_max=_plain(cfg.qp.u_max)
+    )
+    qp_kwargs = dict(
+        solver=cfg.qp.solver,
+        u_min=u_min,
+        u_max=u_max,
+        slack_weight=cfg.qp.slack_weight,
+        polish=cfg.qp.polish,
+    )
+    # build one QP now so that a bad qp config fails before any work
+    from ptsf_torch.safety.filter import SafetyQP
+
+    SafetyQP(num_inputs=m, num_constraints=barrier.dim, **qp_kwargs, **kw)
+    input_map = InputMap(cfg.data.input, m, robot.state_dim)
+    _check_learning_config(cfg, m, input_map.dim)
+    _check_memory(cfg, robot, barrier, specs, input_map.dim)
+    width = float(cfg.uncertainty.offset_width)
+    offsets = sample_offsets(cfg.runs, m, width, seeded(cfg.seed, 1), **kw)
+    d_true = family.with_offset(offsets)
+    x0 = initial_states(
+        reference.derivative(0.0),
+        cfg.runs,
+        n,
+        cfg.initial_state.spread,
+        seeded(cfg.seed, 2),
+        cfg.initial_state.randomize,
+    )
+    setup = MonteCarloSetup(
+        system=robot,
+        d_true=d_true,
+        reference=reference,
+        nominal=nominal,
+        barrier=barrier,
+        schedule=schedule,
+        gains=gains,
+        qp_kwargs=qp_kwargs,
+        x0=x0.to(device),
+        dt=cfg.sim.dt,
+        horizon=cfg.sim.horizon,
+        method=cfg.sim.method,
+        kappa=cfg.safety.kappa,
+        cap=_phi_cap(cfg),
+        input_map=input_map,
+        tol=cfg.metrics.tol,
+        progress=cfg.progress,
+        batch_size=OmegaConf.select(cfg, "sim.batch_size", default=None),
+        on_fault=OmegaConf.select(cfg, "sim.on_fault", default="raise"),
+        sampled_data=_plain(OmegaConf.select(cfg, "safety.sampled_data", default=None)),
+        fine_substeps=OmegaConf.select(cfg, "metrics.fine_substeps", default=10),
+    )
+    return setup, specs
+
+
+def _check_memory(cfg: DictConfig, robot, barrier, specs: dict, d_in: int) -> None:
+    """Refuse a study whose estimated memory exceeds the machine's (ptsf_torch.app.memory)."""
+    from ptsf_torch.app.memory import StudySize, check_fits
+
+    batch = OmegaConf.select(cfg, "sim.batch_size", default=None) or cfg.runs
+    res = cfg.bound.check_resolution
+    size = StudySize(
+        runs=cfg.runs,
+        batch=min(batch, cfg.runs),
+        steps=round(cfg.sim.horizon / cfg.sim.dt),
+        controllers=len(specs),
+        order=robot.order,
+        dof=robot.block_dim,
+        rows=barrier.dim,
+        gp=any(s.model == "gp" for s in specs.values()),
+        d_in=d_in,
+        points=cfg.data.num_points,
+        dense=cfg.data.sampling != "grid",
+        test_points=cfg.bound.test_points,
+        check_points=res**d_in if d_in <= 3 else cfg.bound.check_points,
+    )
+    terms = check_fits(size)
+    log.debug("memory estimate [GiB]: %s", {k: round(v / 2**30, 3) for k, v in terms.items()})
+
+
+def _probe_barrier(barrier, robot, q: torch.Tensor) -> None:
+    """The barrier must evaluate on this robot's joint coordinates ``(1, m)`` to finite values
+    ``(1, d_h)`` (a barrier built for another arm used to fail as a raw IndexError later)."""
+    name = type(robot).__name__
+    try:
+        with torch.no_grad():
+            h = barrier(q.unsqueeze(0))
+    except Exception as err:  # noqa: BLE001 - any failure means: not a barrier for this robot
+        raise ConfigError(
+            expected(
+                "barrier",
+                f"a barrier for the robot {name} (m = {q.shape[-1]} joint coordinates); "
+                f"evaluating it at q_d(0) failed with {type(err).__name__}: {err}",
+                type(barrier).__name__,
+            )
+        ) from None
+    if h.shape != (1, barrier.dim) or not bool(torch.isfinite(h).all()):
+        raise ConfigError(
+            expected(
+                "barrier",
+                f"finite values of shape (1, {barrier.dim}) at q_d(0) for the robot {name}",
+                h.tolist(),
+            )
+        )
+
+
+def _phi_cap(cfg: DictConfig) -> PhiCap:
+    node = OmegaConf.select(cfg, "safety.cap", default=None)
+    if node is None:
+        return PhiCap(kappa=cfg.safety.kappa)
+    return PhiCap(
+        node.kind,
+        kappa=cfg.safety.kappa,
+        phi_max=node.phi_max,
+        dphi_max=node.dphi_max,
+        substeps=node.substeps,
+    )
+
+
+def _check_learning_config(cfg: DictConfig, m: int, d_in: int) -> None:
+    """The data / kernel / bound checks that need the robot's dof m and the GP input dimension
+    d_in (config.validate_values did types and ranges): cheap, before any GP is trained."""
+    delta = cfg.bound.delta
+    if not 0 < delta < 1 / m:
+        raise ConfigError(
+            expected("bound.delta", f"a number in (0, 1/m) = (0, {1 / m:.4g}) for m = {m}", delta)
+        )
+    if cfg.data.sampling == "grid":
+        k = round(cfg.data.num_points ** (1.0 / d_in))
+        if k**d_in != cfg.data.num_points:
+            raise ConfigError(
+                expected(
+                    "data.num_points",
+                    f"a perfect {d_in}-th power for a grid (e.g. {k**d_in})",
+                    cfg.data.num_points,
+                )
+            )
+    box = _plain(cfg.data.box)
+    if box is not None:
+        ok = isinstance(box, list) and len(box) == d_in
+        ok = ok and all(
+            isinstance(p, list)
+            and len(p) == 2
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in p)
+            and math.isfinite(p[0])
+            and math.isfinite(p[1])
+            and p[0] < p[1]
+            for p in box
+        )
+        if not ok:
+            raise ConfigError(
+                expected("data.box", f"null or {d_in} pairs [lower, upper], lower < upper", box)
+            )
+    _check_bound_config(cfg, m)
+    for key, size in (("data.noise_std", m), ("gp.noise_std", m)):
+        value = _plain(OmegaConf.select(cfg, key, default=None))
+        if isinstance(value, list) and len(value) != size:
+            raise ConfigError(expected(key, f"a number or {size} numbers (one per output)", value))
+    ls = _plain(OmegaConf.select(cfg, "kernel.lengthscale", default=None))
+    if isinstance(ls, list) and len(ls) != 1:
+        ard = bool(OmegaConf.select(cfg, "kernel.ard", default=False))
+        if not ard or len(ls) != d_in:
+            raise ConfigError(
+                expected(
+                    "kernel.lengthscale",
+                    f"a number, or {d_in} numbers with kernel.ard=true (GP input dim {d_in})",
+                    ls,
+                )
+            )
+
+
+def _check_bound_config(cfg: DictConfig, m: int) -> None:
+    """Keys that only make sense together (bound kind and its parameters, the prior mean and its
+    value / function): a value that would be silently ignored is an error too."""
+    rkhs = cfg.bound.kind == "rkhs"
+    norm = _plain(cfg.bound.rkhs_norm)
+    if rkhs != (norm is not None):
+        raise ConfigError(
+            expected(
+                "bound.rkhs_norm",
+                "a number > 0 (or one per output) with bound.kind=rkhs, null otherwise",
+                norm,
+            )
+        )
+    for key in ("bound.rkhs_norm", "bound.noise_bound"):
+        value = _plain(OmegaConf.select(cfg, key))
+        if isinstance(value, list) and len(value) != m:
+            raise ConfigError(expected(key, f"a number or {m} numbers (one per output)", value))
+    if not rkhs and _plain(cfg.bound.noise_bound) is not None:
+        raise ConfigError(
+            expected(
+                "bound.noise_bound", "null unless bound.kind=rkhs", _plain(cfg.bound.noise_bound)
+            )
+        )
+    mean = cfg.gp.mean
+    fixed = mean.kind == "constant" and mean.estimate == "fixed"
+    if fixed != (mean.value is not None):
+        raise ConfigError(
+            expected(
+                "gp.mean.value",
+                "a number (or one per output) exactly when gp.mean.kind=constant and "
+                "gp.mean.estimate=fixed",
+                _plain(mean.value),
+            )
+        )
+    if isinstance(_plain(mean.value), list) and len(mean.value) != m:
+        raise ConfigError(expected("gp.mean.value", f"a number or {m} numbers", _plain(mean.value)))
+    if (mean.kind == "function") != (mean.function is not None):
+        raise ConfigError(
+            expected(
+                "gp.mean.function",
+                "a node with _target_ (a callable of the GP input) exactly when "
+                "gp.mean.kind=function",
+                _plain(mean.function),
+            )
+        )
+
+
+def train_gp(cfg: DictConfig, setup: MonteCarloSetup) -> LearnedGP:
+    """The GP of ``kernel``/``gp`` on ``data`` (per run, from setup.d_true) and its ``bound``;
+    a ``gp.cache_dir`` hit skips the fit."""
+    dtype, device = setup.x0.dtype, setup.x0.device
+    kw = dict(dtype=dtype, device=device)
+    log.info(
+        "GP: %d run(s) x %d points (%s) x %d outputs",
+        cfg.runs,
+        cfg.data.num_points,
+        cfg.data.sampling,
+        setup.system.block_dim,
+    )
+    box = cfg.data.box if cfg.data.box is not None else paper_box(setup.input_map.dim)
+    box = OmegaConf.to_container(box) if not isinstance(box, list) else box
+    data = make_dataset(
+        setup.d_true,
+        cfg.runs,
+        setup.input_map,
+        box,
+        cfg.data.num_points,
+        cfg.data.sampling,
+        _plain(cfg.data.noise_std),
+        seeded(cfg.seed, 3),
+        dtype,
+        device,
+    )
+    make_gp = _instantiate(cfg.kernel, "kernel")
+    mean = cfg.gp.mean
+    gp = make_gp(
+        data=data,
+        noise_std=cfg.gp.noise_std,
+        learn_noise=cfg.gp.learn_noise,
+        variance_mode=cfg.gp.variance_mode,
+        prior_mean=mean.kind,
+        mean_estimate=mean.estimate,
+        mean_value=_plain(mean.value),
+        mean_function=None
+        if mean.function is None
+        else _instantiate(mean.function, "gp.mean.function", **kw),
+    )
+    losses = []
+    cache_dir = OmegaConf.select(cfg, "gp.cache_dir", default=None)
+    cached, key = None, None
+    if cache_dir is not None:  # learning/cache.py: skip the fit for known data + config
+        from ptsf_torch.app.gp_cache import gp_cache_key, load_cached_gp
+
+        gp_cfg = {k: v for k, v in _plain(cfg.gp).items() if k != "cache_dir"}
+        key = gp_cache_key(
+            data, {"kernel": _plain(cfg.kernel), "gp": gp_cfg, "device": str(device)}
+        )
+        cached = load_cached_gp(cache_dir, key, data, device)
+    if cached is not None:
+        gp, losses = cached
+    elif cfg.gp.optimize:
+        losses = _fit(gp, cfg)
+        log.info(
+            "GP marginal likelihood: final loss %.6g after %d steps",
+            losses[-1] if losses else math.nan,
+            len(losses),
+        )
+    if cache_dir is not None:
+        from ptsf_torch.app.gp_cache import cache_path, save_cached_gp
+
+        if cached is None:
+            save_cached_gp(cache_dir, key, gp, losses)
+        gp.cache_info = {
+            "hit": cached is not None,
+            "key": key,
+            "path": str(cache_path(cache_dir, key)),
+        }
+    fitted = bool(cfg.gp.optimize) and cached is None
+    return LearnedGP(gp=gp, bound=error_bound(cfg, gp), losses=losses, fitted=fitted)
+
+
+def _fit(gp, cfg: DictConfig) -> list[float]:
+    """The marginal-likelihood fit; a fit that breaks down numerically (NaN or a non-positive
+    definite Gram matrix: e.g. gp.lr=1000 diverged) is a HealthError naming the settings."""
+    from linear_operator.utils.errors import NanError, NotPSDError
+
+    try:
+        return gp.fit(cfg.gp.iterations, cfg.gp.lr, cfg.gp.optimizer, progress=cfg.progress)
+    except (NanError, NotPSDError, torch.linalg.LinAlgError) as err:
+        raise HealthError(
+            f"GP health check failed: the marginal-likelihood fit broke down ({type(err).__name__}"
+            f": {str(err)[:120]}); it diverged with gp.optimizer={cfg.gp.optimizer}, "
+            f"gp.lr={cfg.gp.lr}: lower gp.lr or gp.iterations"
+        ) from None
+
+
+def error_bound(cfg: DictConfig, gp) -> ErrorBound:
+    """The ``bound.kind`` error bound of a trained GP (learning.bound.BOUNDS)."""
+    if cfg.bound.kind == "rkhs":
+        return build_bound(
+            "rkhs",
+            gp,
+            norm_bound=_plain(cfg.bound.rkhs_norm),
+            noise_bound=_plain(cfg.bound.noise_bound),
+            delta=cfg.bound.delta,
+        )
+    return build_bound(
+        "lederer",
+        gp,
+        delta=cfg.bound.delta,
+        tau=cfg.bound.tau,
+        safety_factor=cfg.bound.safety_factor,
+        generator=seeded(cfg.seed, 4),
+    )
+
+
+def _meta(cfg: DictConfig, setup: MonteCarloSetup) -> dict:
+    prov = provenance()
+    return {
+        "experiment": cfg.get("experiment_name", None),
+        "runs": cfg.runs,
+        "seed": cfg.seed,
+        "version": __version__,
+        "git_revision": prov["git_revision"],
+        "code_hash": prov["code_hash"],
+        "device": str(setup.x0.device),
+        "dtype": cfg.dtype,
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "platform": platform.platform(),
+        "libraries": prov["libraries"],
+    }
