@@ -39,13 +39,27 @@ __all__ = [
     "Plant",
     "__version__",
     "load_run",
+    "build",
+    "compose_config",
+    "Study",
+    "Results",
 ]
 
 
-def __getattr__(name: str):
-    """``load_run`` (ptsf_torch.app.runs) on first use: importing the package stays light."""
-    if name == "load_run":
-        from ptsf_torch.app.runs import load_run
+#: the app-level names, imported on first use (importing the package stays light: no Hydra)
+_LAZY = {
+    "load_run": "ptsf_torch.app.runs",
+    "build": "ptsf_torch.app.compose",
+    "compose_config": "ptsf_torch.app.config",
+    "Study": "ptsf_torch.study.study",
+    "Results": "ptsf_torch.study.study",
+}
 
-        return load_run
+
+def __getattr__(name: str):
+    """``build``, ``compose_config``, ``load_run``, ``Study``, ``Results`` on first use."""
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'ptsf_torch' has no attribute {name!r}")

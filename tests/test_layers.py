@@ -25,6 +25,13 @@ ENTRY = (
 )
 
 
+#: (importer, imported) edges allowed against the order, each with its reason
+ALLOWED_UPWARD = {
+    # the spelling ptsf_torch.study.build(cfg): a lazy re-export of app.compose.build
+    ("ptsf_torch.study", "ptsf_torch.app.compose"),
+}
+
+
 def _module_name(path: Path) -> str:
     parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
@@ -73,7 +80,9 @@ def test_every_module_is_in_a_layer():
 
 @pytest.mark.parametrize("module", sorted(MODULES))
 def test_imports_point_down(module):
-    up = [m for m in GRAPH[module] if _layer(m) > _layer(module)]
+    up = [
+        m for m in GRAPH[module] if _layer(m) > _layer(module) and (module, m) not in ALLOWED_UPWARD
+    ]
     assert not up, f"{module} (layer {_layer(module)}) imports higher layers: {sorted(up)}"
 
 
@@ -85,7 +94,7 @@ def test_no_import_cycles():
     def visit(m):
         state[m] = "open"
         stack.append(m)
-        for n in sorted(GRAPH[m]):
+        for n in sorted(GRAPH[m] - {b for a, b in ALLOWED_UPWARD if a == m}):
             if state.get(n) == "open":
                 cycle = stack[stack.index(n) :] + [n]
                 raise AssertionError("import cycle: " + " -> ".join(cycle))

@@ -45,6 +45,7 @@ import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from types import SimpleNamespace
 
 import hydra
 import numpy as np
@@ -176,13 +177,26 @@ def baseline_step(cfg: DictConfig, steps: int) -> dict:
 
     Per step: the GP posterior of each output by a dense solve with the N x N Gram matrix, the
     hand-derived chain of the four linear barriers, a fresh cvxpy solve (Clarabel)."""
+    p = _baseline_problem(cfg)
+    x = p.x0.copy()
+    times = {"gp": [], "qp": [], "total": []}
+    for k in range(steps):
+        start = time.perf_counter()
+        xdot = _baseline_control(p, x, k * p.dt, times)
+        times["total"].append(time.perf_counter() - start)
+        x = x + p.dt * xdot
+    med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
+    return {"steps": steps, "step_ms": med["total"], "gp_ms": med["gp"], "qp_ms": med["qp"]}
+
+
+def _baseline_problem(cfg: DictConfig) -> SimpleNamespace:
+    """The baseline's one-run data, Gram matrix, bound constant, barrier rows and gains."""
     import cvxpy as cp
 
     from ptsf_torch.learning.bound import ErrorBound
     from ptsf_torch.learning.data import InputMap, make_dataset, paper_box
 
     setup, _ = _ptsgpc(cfg, 1)
-    robot, bar = setup.system, setup.barrier
     data = make_dataset(
         setup.d_true,
         1,
@@ -191,55 +205,63 @@ def baseline_step(cfg: DictConfig, steps: int) -> dict:
         cfg.data.num_points,
         generator=torch.Generator().manual_seed(0),
     )
-    X = data.inputs[0].numpy()
-    Y = data.targets[0].numpy()
+    X, Y = data.inputs[0].numpy(), data.targets[0].numpy()
     ls, sf2, sn2 = 0.4, 1.0, 0.01**2
-    K = sf2 * np.exp(-0.5 * ((X[:, None, :] - X[None, :, :]) ** 2).sum(-1) / ls**2) + sn2 * np.eye(
-        len(X)
+    K = sf2 * np.exp(-0.5 * ((X[:, None, :] - X[None, :, :]) ** 2).sum(-1) / ls**2)
+    return SimpleNamespace(
+        setup=setup,
+        X=X,
+        Y=Y,
+        K=K + sn2 * np.eye(len(X)),
+        ls=ls,
+        sf2=sf2,
+        sqrt_beta=math.sqrt(ErrorBound.from_gp(setup.gp).beta),
+        normals=setup.barrier.normals.numpy(),
+        offsets=setup.barrier.offsets.numpy(),
+        u=cp.Variable(2),
+        x0=setup.x0[0].numpy(),
+        kp=np.asarray(cfg.nominal.kp),
+        kd=np.asarray(cfg.nominal.kd),
+        c1=1.1,
+        c2=1.0,
+        alpha=cfg.safety.alpha,
+        T=setup.schedule.windows[0][1],
+        dt=cfg.sim.dt,
     )
-    sqrt_beta = math.sqrt(ErrorBound.from_gp(setup.gp).beta)
-    normals, offsets = bar.normals.numpy(), bar.offsets.numpy()
-    u = cp.Variable(2)
-    x = setup.x0[0].numpy().copy()
-    kp, kd = np.asarray(cfg.nominal.kp), np.asarray(cfg.nominal.kd)
-    c1, c2, alpha, T = 1.1, 1.0, cfg.safety.alpha, setup.schedule.windows[0][1]
-    times = {"gp": [], "qp": [], "total": []}
-    dt = cfg.sim.dt
-    for k in range(steps):
-        t = k * dt
-        start = time.perf_counter()
-        q, dq = x[:2], x[2:]
-        qd = setup.reference.derivative(t).numpy()
-        dqd = setup.reference.derivative(t, 1).numpy()
-        u_nom = kp * (qd - q) + kd * (dqd - dq)
-        ks = sf2 * np.exp(-0.5 * ((X - q) ** 2).sum(-1) / ls**2)
-        g0 = time.perf_counter()
-        mu = ks @ np.linalg.solve(K, Y)
-        var = sf2 - ks @ np.linalg.solve(K, ks)
-        eta = sqrt_beta * math.sqrt(max(var, 0.0)) + 0.08
-        times["gp"].append(time.perf_counter() - g0)
-        f, g = (v[0].numpy() for v in robot.f_and_g(torch.as_tensor(x).unsqueeze(0)))
-        s = min(t, 0.99 * T)
-        p = (T / (T - s)) ** 2 + alpha * s**2
-        dp = 2 * T**2 / (T - s) ** 3 + 2 * alpha * s
-        h = normals @ q + offsets
-        dh = normals @ dq
-        A = normals @ g
-        b = -(
-            normals @ (f + mu)
-            - np.abs(normals).sum(1) * eta
-            + (c1 * dp + c1 * c2 * p**2) * h
-            + (c1 + c2) * p * dh
-        )
-        q0 = time.perf_counter()
-        prob = cp.Problem(cp.Minimize(cp.sum_squares(u - u_nom)), [A @ u >= b])
-        prob.solve(solver="CLARABEL")
-        u_safe = u.value if u.value is not None else u_nom
-        times["qp"].append(time.perf_counter() - q0)
-        times["total"].append(time.perf_counter() - start)
-        x = x + dt * np.concatenate([dq, f + g @ u_safe + mu])
-    med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
-    return {"steps": steps, "step_ms": med["total"], "gp_ms": med["gp"], "qp_ms": med["qp"]}
+
+
+def _baseline_control(p: SimpleNamespace, x: np.ndarray, t: float, times: dict) -> np.ndarray:
+    """One baseline step at (t, x): nominal PD, dense GP posterior, the chain by hand, a fresh
+    cvxpy QP; returns the state derivative with the filtered input."""
+    import cvxpy as cp
+
+    q, dq = x[:2], x[2:]
+    ref = p.setup.reference
+    u_nom = p.kp * (ref.derivative(t).numpy() - q) + p.kd * (ref.derivative(t, 1).numpy() - dq)
+    ks = p.sf2 * np.exp(-0.5 * ((p.X - q) ** 2).sum(-1) / p.ls**2)
+    g0 = time.perf_counter()
+    mu = ks @ np.linalg.solve(p.K, p.Y)
+    var = p.sf2 - ks @ np.linalg.solve(p.K, ks)
+    eta = p.sqrt_beta * math.sqrt(max(var, 0.0)) + 0.08
+    times["gp"].append(time.perf_counter() - g0)
+    f, g = (v[0].numpy() for v in p.setup.system.f_and_g(torch.as_tensor(x).unsqueeze(0)))
+    T, s = p.T, min(t, 0.99 * p.T)
+    phi = (T / (T - s)) ** 2 + p.alpha * s**2
+    dphi = 2 * T**2 / (T - s) ** 3 + 2 * p.alpha * s
+    h, dh = p.normals @ q + p.offsets, p.normals @ dq
+    A = p.normals @ g
+    b = -(
+        p.normals @ (f + mu)
+        - np.abs(p.normals).sum(1) * eta
+        + (p.c1 * dphi + p.c1 * p.c2 * phi**2) * h
+        + (p.c1 + p.c2) * phi * dh
+    )
+    q0 = time.perf_counter()
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(p.u - u_nom)), [A @ p.u >= b])
+    prob.solve(solver="CLARABEL")
+    u_safe = p.u.value if p.u.value is not None else u_nom
+    times["qp"].append(time.perf_counter() - q0)
+    return np.concatenate([dq, f + g @ u_safe + mu])
 
 
 # --------------------------------------------------------------------------- child processes

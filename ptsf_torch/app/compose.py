@@ -10,9 +10,11 @@ expensive work; a library error is re-raised with the config key it came from.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import platform
+import re
 import sys
 
 import hydra
@@ -21,13 +23,14 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from ptsf_torch._version import __version__
+from ptsf_torch.app.config import plain as _plain
 from ptsf_torch.app.config import validate_top_level
 from ptsf_torch.app.jobs import provenance
 from ptsf_torch.control.controllers import ControllerSpec
 from ptsf_torch.core.exceptions import ConfigError, ShapeError, expected
 from ptsf_torch.core.seeding import seeded
 from ptsf_torch.dynamics.uncertainty import sample_offsets
-from ptsf_torch.learning.bound import ErrorBound, build_bound
+from ptsf_torch.learning.bound import ErrorBound, build_bound, check_delta
 from ptsf_torch.learning.data import InputMap, make_dataset, paper_box
 from ptsf_torch.learning.health import HealthError
 from ptsf_torch.safety.blowup import PhiCap, WindowSchedule
@@ -79,13 +82,8 @@ def apply_threads(cfg: DictConfig) -> None:
         torch.set_num_threads(cfg.threads)
 
 
-def _plain(value):
-    """OmegaConf containers -> Python lists/dicts; anything else unchanged."""
-    return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
-
-
 def _instantiate(node, name: str, **kwargs):
-    """``instantiate(node, **kwargs)``; a library error is re-raised with the config path
+    """``instantiate(node, **kwargs)``; a library error comes back with the config path
     ``name`` in front of the argument it names (``gains: ...`` -> ``nominal.gains: ...``)."""
     try:
         return instantiate(node, **kwargs)
@@ -96,29 +94,94 @@ def _instantiate(node, name: str, **kwargs):
         raise ConfigError(f"{name}: could not be built from its config ({cause})") from None
 
 
-def with_config_path(err: Exception, path: str) -> Exception:
-    """``err`` with ``path.`` before the argument its message starts with (library errors
-    name their arguments; the app knows the config key). Messages that already start with
-    ``path`` are kept."""
+@contextlib.contextmanager
+def config_path(section: str | None, **by_argument: str):
+    """Re-raise a library error (ConfigError, ShapeError, ValueError) with the config key in
+    front of the argument it names: in ``config_path("safety.gains")``, ``c_last: expected ...``
+    becomes ``safety.gains.c_last: expected ...``; ``by_argument`` maps an argument to another
+    section (``kappa="safety"``). With ``section=None`` only the arguments in ``by_argument``
+    are prefixed and every other error passes unchanged (for a whole run, where most errors
+    are not about the config). The library names its arguments; only the app knows keys."""
+    try:
+        yield
+    except (ConfigError, ShapeError, ValueError) as err:
+        new = with_config_path(err, section, by_argument)
+        if new is err:
+            raise
+        raise new from None
+
+
+_ARGUMENT = re.compile(r"^(?P<arg>[A-Za-z_]\w*)(?P<rest>(?:\[[^\]]*\]|\.\w+|/\w+)*): expected ")
+
+
+def with_config_path(
+    err: Exception, section: str | None, by_argument: dict | None = None
+) -> Exception:
+    """``err`` with the config path of the argument its message starts with (see
+    :func:`config_path`); a message that names no argument gets ``section: `` in front, and one
+    that already starts with its path is returned as it is."""
     text = str(err)
-    if text.startswith(path):
+    match = _ARGUMENT.match(text)
+    where = None if match is None else (by_argument or {}).get(match["arg"], section)
+    if where is not None:
+        new = text if text.startswith(f"{where}.") else f"{where}.{text}"
+    elif match is None and section is not None and not text.startswith(section):
+        new = f"{section}: {text}"
+    else:
         return err
-    head = text.split(":", 1)[0]
-    sep = "" if head.startswith("[") else "."
-    new = (
-        f"{path}{sep}{text}"
-        if head.replace("_", "").replace(".", "").isalnum() or head.startswith("[")
-        else f"{path}: {text}"
-    )
-    return type(err)(new)
+    try:
+        return type(err)(new)
+    except TypeError:  # an exception type with another signature
+        return ConfigError(new)
 
 
 def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict[str, ControllerSpec]]:
-    """Config -> (setup, controller specs). Cheap: validates everything, trains nothing."""
+    """Config -> (setup, controller specs). Cheap: validates everything, trains nothing.
+
+    Phases: the top-level checks (app.config), the models (robot, d, reference, nominal law,
+    barrier), the safety filter's parts (windows, gains, chain, QP options), the controllers,
+    the learning checks and the memory estimate, then the runs (offsets of d, x0)."""
     validate_top_level(cfg)
-    dtype = getattr(torch, cfg.dtype)
-    device = torch.device(cfg.device)  # config.check_device: valid and available
-    kw = dict(dtype=dtype, device=device)
+    kw = dict(dtype=getattr(torch, cfg.dtype), device=torch.device(cfg.device))
+    robot, family, reference, nominal, barrier = _models(cfg, kw)
+    m, n = robot.block_dim, robot.order
+    schedule, gains, cap = _safety_parts(cfg, barrier, order=n, dof=m)
+    specs = _controller_specs(cfg)
+    qp_kwargs = _qp_options(cfg, robot, barrier, kw)
+    with config_path("data"):
+        input_map = InputMap(cfg.data.input, m, robot.state_dim)
+    _check_learning_config(cfg, m, input_map.dim)
+    _check_memory(cfg, robot, barrier, specs, input_map.dim)
+    d_true, x0 = _runs(cfg, family, reference, order=n, kw=kw)
+    setup = MonteCarloSetup(
+        system=robot,
+        d_true=d_true,
+        reference=reference,
+        nominal=nominal,
+        barrier=barrier,
+        schedule=schedule,
+        gains=gains,
+        qp_kwargs=qp_kwargs,
+        x0=x0,
+        dt=cfg.sim.dt,
+        horizon=cfg.sim.horizon,
+        method=cfg.sim.method,
+        kappa=cfg.safety.kappa,
+        cap=cap,
+        input_map=input_map,
+        tol=cfg.metrics.tol,
+        progress=cfg.progress,
+        batch_size=OmegaConf.select(cfg, "sim.batch_size", default=None),
+        on_fault=OmegaConf.select(cfg, "sim.on_fault", default="raise"),
+        sampled_data=_plain(OmegaConf.select(cfg, "safety.sampled_data", default=None)),
+        fine_substeps=OmegaConf.select(cfg, "metrics.fine_substeps", default=10),
+    )
+    return setup, specs
+
+
+def _models(cfg: DictConfig, kw: dict) -> tuple:
+    """robot, the family of d, reference, nominal law and barrier (``_target_`` nodes), with
+    their sizes checked against the robot's dof m."""
     robot = _instantiate(cfg.robot, "robot", **kw)
     m, n = robot.block_dim, robot.order
     family = _instantiate(cfg.uncertainty.model, "uncertainty.model", **kw)
@@ -132,18 +195,32 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict[str, ControllerS
     nominal = _instantiate(cfg.nominal, "nominal", reference=reference, order=n, **kw)
     barrier = _instantiate(cfg.barrier, "barrier", robot=robot, **kw)
     _probe_barrier(barrier, robot, reference.derivative(0.0)[:m].to(**kw))
-    schedule = WindowSchedule(_plain(cfg.safety.windows), cfg.safety.alpha)
-    gains = GainPolicy(**OmegaConf.to_container(cfg.safety.gains))
-    # one chain now so that gain lengths and the like fail before any work (safety.chain)
-    BarrierChain(
-        barrier, order=n, dof=m, schedule=schedule, gains=gains, dt=cfg.sim.dt, cap=_phi_cap(cfg)
-    )
-    if gains.kind == "feasible" and n != 2:  # safety.feasibility: c_1 enters affinely for n = 2
+    return robot, family, reference, nominal, barrier
+
+
+def _safety_parts(cfg: DictConfig, barrier, *, order: int, dof: int):
+    """Window schedule, gain policy and phi cap; one chain is built now so that gain lengths
+    and the like fail before any work (safety.chain)."""
+    with config_path("safety"):
+        schedule = WindowSchedule(_plain(cfg.safety.windows), cfg.safety.alpha)
+    with config_path("safety.gains"):
+        gains = GainPolicy(**OmegaConf.to_container(cfg.safety.gains))
+    cap = _phi_cap(cfg)
+    with config_path("safety.gains", kappa="safety"):
+        BarrierChain(
+            barrier, order=order, dof=dof, schedule=schedule, gains=gains, dt=cfg.sim.dt, cap=cap
+        )
+    if gains.kind == "feasible" and order != 2:  # safety.feasibility: c_1 affine for n = 2
         raise ConfigError(
             expected(
-                "safety.gains.kind", f"theorem1 for a system of order n = {n} != 2", "feasible"
+                "safety.gains.kind", f"theorem1 for a system of order n = {order} != 2", "feasible"
             )
         )
+    return schedule, gains, cap
+
+
+def _controller_specs(cfg: DictConfig) -> dict[str, ControllerSpec]:
+    """``controllers.<name>``: one ControllerSpec each (null entries are switched off)."""
     specs = {}
     for name, node in cfg.controllers.items():
         if node is None:
@@ -156,61 +233,46 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict[str, ControllerS
         specs[name] = spec
     if not specs:
         raise ConfigError(expected("controllers", "at least one controller", {}))
-    # robot.torque_limits=urdf: the URDF's effort limits (robots.limits)
-    from ptsf_torch.dynamics.robots.limits import resolve_input_limits
+    return specs
 
-    u_min, u_max = resolve_input_limits(
-        robot, u_min=_plain(cfg.qp.u_min), u_max=_plain(cfg.qp.u_max)
-    )
-    qp_kwargs = dict(
-        solver=cfg.qp.solver,
-        u_min=u_min,
-        u_max=u_max,
-        slack_weight=cfg.qp.slack_weight,
-        polish=cfg.qp.polish,
-    )
-    # build one QP now so that a bad qp config fails before any work
+
+def _qp_options(cfg: DictConfig, robot, barrier, kw: dict) -> dict:
+    """The QP's options, input limits resolved (``robot.torque_limits=urdf``: the URDF's effort
+    limits, dynamics.robots.limits); one QP is built now so that a bad qp config fails first."""
+    from ptsf_torch.dynamics.robots.limits import resolve_input_limits
     from ptsf_torch.safety.filter import SafetyQP
 
-    SafetyQP(num_inputs=m, num_constraints=barrier.dim, **qp_kwargs, **kw)
-    input_map = InputMap(cfg.data.input, m, robot.state_dim)
-    _check_learning_config(cfg, m, input_map.dim)
-    _check_memory(cfg, robot, barrier, specs, input_map.dim)
-    width = float(cfg.uncertainty.offset_width)
-    offsets = sample_offsets(cfg.runs, m, width, seeded(cfg.seed, 1), **kw)
-    d_true = family.with_offset(offsets)
-    x0 = initial_states(
-        reference.derivative(0.0),
-        cfg.runs,
-        n,
-        cfg.initial_state.spread,
-        seeded(cfg.seed, 2),
-        cfg.initial_state.randomize,
-    )
-    setup = MonteCarloSetup(
-        system=robot,
-        d_true=d_true,
-        reference=reference,
-        nominal=nominal,
-        barrier=barrier,
-        schedule=schedule,
-        gains=gains,
-        qp_kwargs=qp_kwargs,
-        x0=x0.to(device),
-        dt=cfg.sim.dt,
-        horizon=cfg.sim.horizon,
-        method=cfg.sim.method,
-        kappa=cfg.safety.kappa,
-        cap=_phi_cap(cfg),
-        input_map=input_map,
-        tol=cfg.metrics.tol,
-        progress=cfg.progress,
-        batch_size=OmegaConf.select(cfg, "sim.batch_size", default=None),
-        on_fault=OmegaConf.select(cfg, "sim.on_fault", default="raise"),
-        sampled_data=_plain(OmegaConf.select(cfg, "safety.sampled_data", default=None)),
-        fine_substeps=OmegaConf.select(cfg, "metrics.fine_substeps", default=10),
-    )
-    return setup, specs
+    with config_path("qp", torque_limits="robot"):
+        u_min, u_max = resolve_input_limits(
+            robot, u_min=_plain(cfg.qp.u_min), u_max=_plain(cfg.qp.u_max)
+        )
+        options = dict(
+            solver=cfg.qp.solver,
+            u_min=u_min,
+            u_max=u_max,
+            slack_weight=cfg.qp.slack_weight,
+            polish=cfg.qp.polish,
+        )
+        SafetyQP(num_inputs=robot.block_dim, num_constraints=barrier.dim, **options, **kw)
+    return options
+
+
+def _runs(cfg: DictConfig, family, reference, *, order: int, kw: dict):
+    """Per-run d (the family with seeded offsets) and initial states x0 ``(R, m*n)``."""
+    with config_path("uncertainty"):
+        offsets = sample_offsets(
+            cfg.runs, family.m, float(cfg.uncertainty.offset_width), seeded(cfg.seed, 1), **kw
+        )
+    with config_path("initial_state"):
+        x0 = initial_states(
+            reference.derivative(0.0),
+            cfg.runs,
+            order,
+            cfg.initial_state.spread,
+            seeded(cfg.seed, 2),
+            cfg.initial_state.randomize,
+        )
+    return family.with_offset(offsets), x0.to(kw["device"])
 
 
 def _check_memory(cfg: DictConfig, robot, barrier, specs: dict, d_in: int) -> None:
@@ -265,26 +327,25 @@ def _probe_barrier(barrier, robot, q: torch.Tensor) -> None:
 
 
 def _phi_cap(cfg: DictConfig) -> PhiCap:
+    """``safety.cap`` (how phi is frozen under sampling; absent: the relative cap)."""
     node = OmegaConf.select(cfg, "safety.cap", default=None)
-    if node is None:
-        return PhiCap(kappa=cfg.safety.kappa)
-    return PhiCap(
-        node.kind,
-        kappa=cfg.safety.kappa,
-        phi_max=node.phi_max,
-        dphi_max=node.dphi_max,
-        substeps=node.substeps,
-    )
+    with config_path("safety.cap", kappa="safety"):
+        if node is None:
+            return PhiCap(kappa=cfg.safety.kappa)
+        return PhiCap(
+            node.kind,
+            kappa=cfg.safety.kappa,
+            phi_max=node.phi_max,
+            dphi_max=node.dphi_max,
+            substeps=node.substeps,
+        )
 
 
 def _check_learning_config(cfg: DictConfig, m: int, d_in: int) -> None:
     """The data / kernel / bound checks that need the robot's dof m and the GP input dimension
     d_in (config.validate_values did types and ranges): cheap, before any GP is trained."""
-    delta = cfg.bound.delta
-    if not 0 < delta < 1 / m:
-        raise ConfigError(
-            expected("bound.delta", f"a number in (0, 1/m) = (0, {1 / m:.4g}) for m = {m}", delta)
-        )
+    with config_path("bound"):
+        check_delta(cfg.bound.delta, m)
     if cfg.data.sampling == "grid":
         k = round(cfg.data.num_points ** (1.0 / d_in))
         if k**d_in != cfg.data.num_points:
@@ -378,9 +439,7 @@ def _check_bound_config(cfg: DictConfig, m: int) -> None:
 
 def train_gp(cfg: DictConfig, setup: MonteCarloSetup) -> LearnedGP:
     """The GP of ``kernel``/``gp`` on ``data`` (per run, from setup.d_true) and its ``bound``;
-    a ``gp.cache_dir`` hit skips the fit."""
-    dtype, device = setup.x0.dtype, setup.x0.device
-    kw = dict(dtype=dtype, device=device)
+    a ``gp.cache_dir`` hit skips the fit. Phases: data, model, fit (or cache), bound."""
     log.info(
         "GP: %d run(s) x %d points (%s) x %d outputs",
         cfg.runs,
@@ -388,45 +447,67 @@ def train_gp(cfg: DictConfig, setup: MonteCarloSetup) -> LearnedGP:
         cfg.data.sampling,
         setup.system.block_dim,
     )
+    data = _training_data(cfg, setup)
+    gp = _gp_model(cfg, data, dtype=setup.x0.dtype, device=setup.x0.device)
+    gp, losses, hit = _fit_or_cached(cfg, gp, data)
+    fitted = bool(cfg.gp.optimize) and not hit
+    return LearnedGP(gp=gp, bound=error_bound(cfg, gp), losses=losses, fitted=fitted)
+
+
+def _training_data(cfg: DictConfig, setup: MonteCarloSetup):
+    """``data``: noisy measurements of d per run on the GP input box (learning.data)."""
     box = cfg.data.box if cfg.data.box is not None else paper_box(setup.input_map.dim)
     box = OmegaConf.to_container(box) if not isinstance(box, list) else box
-    data = make_dataset(
-        setup.d_true,
-        cfg.runs,
-        setup.input_map,
-        box,
-        cfg.data.num_points,
-        cfg.data.sampling,
-        _plain(cfg.data.noise_std),
-        seeded(cfg.seed, 3),
-        dtype,
-        device,
-    )
+    with config_path("data"):
+        return make_dataset(
+            setup.d_true,
+            cfg.runs,
+            setup.input_map,
+            box,
+            cfg.data.num_points,
+            cfg.data.sampling,
+            _plain(cfg.data.noise_std),
+            seeded(cfg.seed, 3),
+            setup.x0.dtype,
+            setup.x0.device,
+        )
+
+
+def _gp_model(cfg: DictConfig, data, *, dtype, device):
+    """The ``kernel`` node (a partial MultiOutputGP) with the ``gp`` options and prior mean."""
     make_gp = _instantiate(cfg.kernel, "kernel")
     mean = cfg.gp.mean
-    gp = make_gp(
-        data=data,
-        noise_std=cfg.gp.noise_std,
-        learn_noise=cfg.gp.learn_noise,
-        variance_mode=cfg.gp.variance_mode,
-        prior_mean=mean.kind,
-        mean_estimate=mean.estimate,
-        mean_value=_plain(mean.value),
-        mean_function=None
-        if mean.function is None
-        else _instantiate(mean.function, "gp.mean.function", **kw),
-    )
-    losses = []
-    cache_dir = OmegaConf.select(cfg, "gp.cache_dir", default=None)
-    cached, key = None, None
-    if cache_dir is not None:  # learning/cache.py: skip the fit for known data + config
-        from ptsf_torch.app.gp_cache import gp_cache_key, load_cached_gp
+    function = None
+    if mean.function is not None:
+        function = _instantiate(mean.function, "gp.mean.function", dtype=dtype, device=device)
+    gp_keys = {k: "kernel" for k in ("kernel", "lengthscale", "signal_std", "rq_alpha", "ard")}
+    with config_path("gp", **gp_keys):
+        return make_gp(
+            data=data,
+            noise_std=cfg.gp.noise_std,
+            learn_noise=cfg.gp.learn_noise,
+            variance_mode=cfg.gp.variance_mode,
+            prior_mean=mean.kind,
+            mean_estimate=mean.estimate,
+            mean_value=_plain(mean.value),
+            mean_function=function,
+        )
 
+
+def _fit_or_cached(cfg: DictConfig, gp, data):
+    """(gp, losses, cache hit): the cached fit for known data + config (``gp.cache_dir``,
+    app.gp_cache), else the marginal-likelihood fit when ``gp.optimize``."""
+    from ptsf_torch.app.gp_cache import cache_path, gp_cache_key, load_cached_gp, save_cached_gp
+
+    cache_dir = OmegaConf.select(cfg, "gp.cache_dir", default=None)
+    cached, key, device = None, None, data.targets.device
+    if cache_dir is not None:
         gp_cfg = {k: v for k, v in _plain(cfg.gp).items() if k != "cache_dir"}
         key = gp_cache_key(
             data, {"kernel": _plain(cfg.kernel), "gp": gp_cfg, "device": str(device)}
         )
         cached = load_cached_gp(cache_dir, key, data, device)
+    losses: list[float] = []
     if cached is not None:
         gp, losses = cached
     elif cfg.gp.optimize:
@@ -437,8 +518,6 @@ def train_gp(cfg: DictConfig, setup: MonteCarloSetup) -> LearnedGP:
             len(losses),
         )
     if cache_dir is not None:
-        from ptsf_torch.app.gp_cache import cache_path, save_cached_gp
-
         if cached is None:
             save_cached_gp(cache_dir, key, gp, losses)
         gp.cache_info = {
@@ -446,8 +525,7 @@ def train_gp(cfg: DictConfig, setup: MonteCarloSetup) -> LearnedGP:
             "key": key,
             "path": str(cache_path(cache_dir, key)),
         }
-    fitted = bool(cfg.gp.optimize) and cached is None
-    return LearnedGP(gp=gp, bound=error_bound(cfg, gp), losses=losses, fitted=fitted)
+    return gp, losses, cached is not None
 
 
 def _fit(gp, cfg: DictConfig) -> list[float]:
@@ -456,7 +534,8 @@ def _fit(gp, cfg: DictConfig) -> list[float]:
     from linear_operator.utils.errors import NanError, NotPSDError
 
     try:
-        return gp.fit(cfg.gp.iterations, cfg.gp.lr, cfg.gp.optimizer, progress=cfg.progress)
+        with config_path("gp"):
+            return gp.fit(cfg.gp.iterations, cfg.gp.lr, cfg.gp.optimizer, progress=cfg.progress)
     except (NanError, NotPSDError, torch.linalg.LinAlgError) as err:
         raise HealthError(
             f"GP health check failed: the marginal-likelihood fit broke down ({type(err).__name__}"
@@ -467,22 +546,17 @@ def _fit(gp, cfg: DictConfig) -> list[float]:
 
 def error_bound(cfg: DictConfig, gp) -> ErrorBound:
     """The ``bound.kind`` error bound of a trained GP (learning.bound.BOUNDS)."""
-    if cfg.bound.kind == "rkhs":
-        return build_bound(
-            "rkhs",
-            gp,
-            norm_bound=_plain(cfg.bound.rkhs_norm),
-            noise_bound=_plain(cfg.bound.noise_bound),
-            delta=cfg.bound.delta,
+    b = cfg.bound
+    if b.kind == "rkhs":
+        options = dict(
+            norm_bound=_plain(b.rkhs_norm), noise_bound=_plain(b.noise_bound), delta=b.delta
         )
-    return build_bound(
-        "lederer",
-        gp,
-        delta=cfg.bound.delta,
-        tau=cfg.bound.tau,
-        safety_factor=cfg.bound.safety_factor,
-        generator=seeded(cfg.seed, 4),
-    )
+    else:
+        options = dict(
+            delta=b.delta, tau=b.tau, safety_factor=b.safety_factor, generator=seeded(cfg.seed, 4)
+        )
+    with config_path("bound"):
+        return build_bound(b.kind, gp, **options)
 
 
 def _meta(cfg: DictConfig, setup: MonteCarloSetup) -> dict:

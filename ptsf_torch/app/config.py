@@ -11,13 +11,22 @@ import functools
 import inspect
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.sim.rollout import INTEGRATORS
 
-__all__ = ["config_dir", "validate_top_level", "validate_values", "check_device", "TORCH_DTYPES"]
+__all__ = [
+    "compose_config",
+    "plain",
+    "config_dir",
+    "validate_top_level",
+    "validate_values",
+    "check_device",
+    "TORCH_DTYPES",
+]
 
 TORCH_DTYPES = ("float64", "float32")
 
@@ -45,10 +54,23 @@ def _select(cfg, key: str):
     return OmegaConf.select(cfg, key, default=_MISSING)
 
 
-def _plain(value):
+def plain(value):
+    """OmegaConf containers -> Python lists/dicts (interpolations resolved); else unchanged."""
     from omegaconf import OmegaConf
 
     return OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
+
+
+_plain = plain
+
+
+def compose_config(overrides: Sequence[str] = (), *, config_name: str = "config"):
+    """The packaged config composed with ``overrides`` (Hydra's command-line syntax), without
+    Hydra's decorator: ``build(compose_config(["+experiment=two_link", "runs=10"]))``."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+        return compose(config_name=config_name, overrides=list(overrides))
 
 
 def _finite_number(v) -> bool:

@@ -32,7 +32,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-from ptsf_torch.app.compose import build_setup, error_bound, train_gp
+from ptsf_torch.app.compose import apply_threads, build_setup, config_path, error_bound, train_gp
 from ptsf_torch.control.controllers import GPModel, OracleModel
 from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.integrity import seal
@@ -369,9 +369,13 @@ def _tuned_variants(sets: dict, params, resolution: int) -> tuple[dict, dict]:
 def run_finetune(cfg: DictConfig, out_dir: Path) -> dict:
     """Marginal-likelihood fits, tuning on the training runs, calibration on the calibration
     runs, evaluation of every GP on the held-out runs; writes finetune.json and the figures."""
-    from ptsf_torch.app.compose import apply_threads
-
     apply_threads(cfg)
+    # the library names its arguments; these two come from the finetune section
+    with config_path(None, loss_window="finetune", weights="finetune"):
+        return _run_finetune(cfg, out_dir)
+
+
+def _run_finetune(cfg: DictConfig, out_dir: Path) -> dict:
     opts = FinetuneOptions.from_config(cfg.finetune)
     start, cpu_start = time.perf_counter(), time.process_time()
     timings = {}

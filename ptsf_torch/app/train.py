@@ -17,7 +17,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.errors import CompactHydraException
 from omegaconf import DictConfig
 
-from ptsf_torch.app.compose import apply_threads, build
+from ptsf_torch.app.compose import apply_threads, build, config_path
 from ptsf_torch.app.config import config_dir
 from ptsf_torch.app.finetune_run import run_finetune
 from ptsf_torch.app.jobs import (
@@ -44,7 +44,10 @@ def run(cfg: DictConfig, out_dir: Path, *, job: dict | None = None) -> dict:
     metrics.json once, at the end (with ``job``, the record of train.main, and ``complete:
     true``), shows the summary and returns the metrics dict."""
     apply_threads(cfg)
-    results = build(cfg).run(out_dir, meta=None if job is None else {"job": job})
+    study = build(cfg)
+    # errors that only the run can raise, with their config keys (everything else unchanged)
+    with config_path(None, batch_size="sim", on_fault="sim", on_failure="health"):
+        results = study.run(out_dir, meta=None if job is None else {"job": job})
     _show(f"{summary_table(results.metrics)}\nresults: {out_dir}")
     return results.metrics
 

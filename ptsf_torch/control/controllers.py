@@ -40,7 +40,7 @@ __all__ = [
 ]
 
 
-@dataclass
+@dataclass(frozen=True)
 class ControllerSpec:
     """What a ``controller/`` config selects: a name, whether the safety filter is on and which
     model of d it uses (``none`` | ``gp`` | ``oracle``)."""
@@ -58,7 +58,7 @@ class ControllerSpec:
         if self.online is not None:
             if self.model != "gp":
                 raise ConfigError(expected("online", "null unless model is 'gp'", self.online))
-            self.online = dict(self.online)
+            object.__setattr__(self, "online", dict(self.online))  # frozen: a private copy
         if not self.filter and self.model != "none":
             raise ConfigError(expected("model", "'none' without a filter", self.model))
 

@@ -73,13 +73,13 @@ class LinearFeedbackController:
     ) -> None:
         m = reference.dim
         if len(gains) < 1:
-            raise ConfigError(expected("nominal.gains", "one list of gains per state block", gains))
+            raise ConfigError(expected("gains", "one list of gains per state block", gains))
         self.reference = reference
         self.order = len(gains)
         self.m = m
         self.gains = torch.stack(
             [
-                as_vector(f"nominal.gains[{i}]", k, m, dtype=dtype, device=device)
+                as_vector(f"gains[{i}]", k, m, dtype=dtype, device=device)
                 for i, k in enumerate(gains)
             ]
         )

@@ -17,7 +17,23 @@ __all__ = [
 ]
 
 
-def check_positive(name: str, value: float) -> float:
+def check_positive(
+    name: str,
+    value: float | Sequence[float] | torch.Tensor | None,
+    *,
+    elementwise: bool = False,
+    allow_none: bool = False,
+) -> float | torch.Tensor | None:
+    """``value`` as a float if it is a number > 0 (not NaN). With ``elementwise=True`` a number,
+    sequence or tensor whose every entry is finite and > 0, returned as a float64 tensor.
+    ``None`` is returned as is with ``allow_none=True``."""
+    if value is None and allow_none:
+        return None
+    if elementwise:
+        t = torch.as_tensor(value, dtype=torch.float64)
+        if not torch.isfinite(t).all() or not (t > 0).all():
+            raise ValueRangeError(expected(name, "positive number(s)", value))
+        return t
     if not (isinstance(value, (int, float)) and float(value) > 0 and value == value):
         raise ValueRangeError(expected(name, "a number > 0", value))
     return float(value)

@@ -29,7 +29,7 @@ import re
 import struct
 import warnings
 import zipfile
-from collections.abc import Collection, Mapping
+from collections.abc import Callable, Collection, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -213,6 +213,35 @@ def _load_reason(err: BaseException) -> str:
     return f"torch.load failed ({type(err).__name__}: {detail})"
 
 
+def _archive_bytes(path: Path, fail: Callable[[str], ArtifactError]) -> bytes:
+    """The bytes of path once it is a non-empty zip archive whose members match their CRC-32."""
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise fail("no such file") from None
+    except IsADirectoryError:
+        raise fail("expected a file (got a directory)") from None
+    except OSError as err:
+        raise fail(f"cannot be read ({type(err).__name__}: {err.strerror or err})") from None
+    if not raw:
+        raise fail("expected a zip archive written by torch.save (got an empty file)")
+    if not zipfile.is_zipfile(io.BytesIO(raw)):
+        raise fail(
+            f"expected a zip archive written by torch.save (got {len(raw)} bytes that are not one, "
+            "e.g. truncated or a raw pickle)"
+        )
+    try:
+        with zipfile.ZipFile(io.BytesIO(raw)) as archive:
+            bad = archive.testzip()
+    except Exception as err:  # noqa: BLE001 - any zip damage (BadZipFile, zlib.error, EOFError)
+        raise fail(f"damaged zip archive ({type(err).__name__}: {err})") from None
+    if bad is not None:
+        raise fail(
+            f"integrity check failed: zip member {bad!r} does not match its CRC-32 (corrupted)"
+        )
+    return raw
+
+
 def load_state(
     path: str | Path,
     *,
@@ -239,30 +268,7 @@ def load_state(
     def fail(reason: str) -> ArtifactError:
         return artifact_error(path, reason, what=what)
 
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise fail("no such file") from None
-    except IsADirectoryError:
-        raise fail("expected a file (got a directory)") from None
-    except OSError as err:
-        raise fail(f"cannot be read ({type(err).__name__}: {err.strerror or err})") from None
-    if not raw:
-        raise fail("expected a zip archive written by torch.save (got an empty file)")
-    if not zipfile.is_zipfile(io.BytesIO(raw)):
-        raise fail(
-            f"expected a zip archive written by torch.save (got {len(raw)} bytes that are not one, "
-            "e.g. truncated or a raw pickle)"
-        )
-    try:
-        with zipfile.ZipFile(io.BytesIO(raw)) as archive:
-            bad = archive.testzip()
-    except Exception as err:  # noqa: BLE001 - any zip damage (BadZipFile, zlib.error, EOFError)
-        raise fail(f"damaged zip archive ({type(err).__name__}: {err})") from None
-    if bad is not None:
-        raise fail(
-            f"integrity check failed: zip member {bad!r} does not match its CRC-32 (corrupted)"
-        )
+    raw = _archive_bytes(path, fail)
     try:
         state = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - every loader failure becomes one typed error

@@ -43,7 +43,7 @@ class SinusoidalUncertainty:
         self.C = torch.as_tensor(cos_coeffs, dtype=dtype, device=device)
         self.c = torch.as_tensor(constant, dtype=dtype, device=device)
         m = self.c.shape[0] if self.c.ndim == 1 else -1
-        for name, t in (("uncertainty.sin_coeffs", self.S), ("uncertainty.cos_coeffs", self.C)):
+        for name, t in (("sin_coeffs", self.S), ("cos_coeffs", self.C)):
             if t.shape != (m, m):
                 raise ShapeError(expected(name, f"a {m} x {m} matrix", t.tolist()))
         self.m = m
@@ -100,6 +100,6 @@ def sample_offsets(
 ) -> torch.Tensor:
     """Offsets ``(runs, dim)`` uniform on ``[-width, width]`` (paper: width 15)."""
     if width < 0:
-        raise ValueRangeError(expected("uncertainty.offset_width", "a number >= 0", width))
+        raise ValueRangeError(expected("offset_width", "a number >= 0", width))
     u = torch.rand(runs, dim, generator=generator, dtype=dtype)
     return ((2 * u - 1) * width).to(device)

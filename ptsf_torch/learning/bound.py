@@ -59,15 +59,29 @@ from ptsf_torch.core.settings import (
 from ptsf_torch.learning.gp import MultiOutputGP
 from ptsf_torch.learning.kernels import lipschitz_constant
 
-__all__ = ["ErrorBound", "beta_constant", "BOUNDS", "build_bound"]
+__all__ = ["ErrorBound", "beta_constant", "check_delta", "BOUNDS", "build_bound"]
+
+
+def check_delta(delta: float, num_outputs: int) -> float:
+    """``delta`` in (0, 1/m) (Theorem 1: the union bound over the m outputs gives probability
+    1 - m delta); the one owner of this rule (the app checks it before training a GP)."""
+    if not (0 < delta < 1.0 / num_outputs):
+        raise ValueRangeError(
+            expected(
+                "delta",
+                f"a number in (0, 1/m) = (0, {1.0 / num_outputs:.4g}) for m = {num_outputs}",
+                delta,
+            )
+        )
+    return float(delta)
 
 
 def beta_constant(delta: float, tau: float, box: torch.Tensor) -> float:
     """beta_delta(tau) of Lemma 1 for the input ``box (d, 2)``."""
     if not (0 < delta < 1):
-        raise ValueRangeError(expected("bound.delta", "a number in (0, 1)", delta))
+        raise ValueRangeError(expected("delta", "a number in (0, 1)", delta))
     if not tau > 0:
-        raise ValueRangeError(expected("bound.tau", "a number > 0", tau))
+        raise ValueRangeError(expected("tau", "a number > 0", tau))
     d = box.shape[0]
     width = (box[:, 1] - box[:, 0]).double()
     return float(2 * torch.log(0.5 * math.sqrt(d) * width / (tau * delta) + 1 / delta).sum())
@@ -109,15 +123,11 @@ class ErrorBound:
     ) -> ErrorBound:
         """Build the bound of a trained model. ``delta`` must lie in (0, 1/m) (Theorem 1: the
         union bound over the m outputs gives probability 1 - m delta)."""
-        m = num_outputs_union or gp.num_outputs
-        if not (0 < delta < 1.0 / m):
-            raise ValueRangeError(
-                expected("bound.delta", f"a number in (0, 1/m) = (0, {1.0 / m:.4g})", delta)
-            )
+        check_delta(delta, num_outputs_union or gp.num_outputs)
         if not tau > 0:
-            raise ValueRangeError(expected("bound.tau", "a number > 0", tau))
+            raise ValueRangeError(expected("tau", "a number > 0", tau))
         if not safety_factor >= 1:
-            raise ValueRangeError(expected("bound.safety_factor", "a number >= 1", safety_factor))
+            raise ValueRangeError(expected("safety_factor", "a number >= 1", safety_factor))
         beta = beta_constant(delta, tau, gp.data.box)
         with torch.no_grad():
             cache = gp.posterior_cache()
@@ -167,11 +177,7 @@ class ErrorBound:
         """The RKHS-norm bound (module docstring) for ||d_j - m_j||_k <= ``norm_bound`` (one
         number or one per output) and ``noise_bound``-sub-Gaussian noise (None: the data's
         noise std). ``delta`` in (0, 1/m) as for Lemma 1."""
-        m = num_outputs_union or gp.num_outputs
-        if not (0 < delta < 1.0 / m):
-            raise ValueRangeError(
-                expected("delta", f"a number in (0, 1/m) = (0, {1.0 / m:.4g})", delta)
-            )
+        check_delta(delta, num_outputs_union or gp.num_outputs)
         dtype, device = gp.data.targets.dtype, gp.data.targets.device
         B = as_vector("norm_bound", norm_bound, gp.num_outputs, dtype=dtype, positive=True)
         if noise_bound is None:

@@ -26,7 +26,7 @@ class InputMap:
 
     def __init__(self, kind: str, block_dim: int, state_dim: int) -> None:
         if kind not in ("x1", "state"):
-            raise ConfigError(expected("data.input", "'x1' or 'state'", kind))
+            raise ConfigError(expected("input", "'x1' or 'state'", kind))
         self.kind = kind
         self.block_dim = block_dim
         self.state_dim = state_dim
@@ -62,7 +62,7 @@ class TrainingData:
         ):
             raise ShapeError(
                 expected(
-                    "data.box",
+                    "box",
                     f"({self.inputs.shape[-1]}, 2) with lower < upper",
                     self.box.tolist(),
                 )
@@ -107,9 +107,7 @@ def grid_points(box: torch.Tensor, num_points: int) -> torch.Tensor:
     d = box.shape[0]
     k = round(num_points ** (1.0 / d))
     if k**d != num_points:
-        raise ConfigError(
-            expected("data.num_points", f"a perfect {d}-th power for a grid", num_points)
-        )
+        raise ConfigError(expected("num_points", f"a perfect {d}-th power for a grid", num_points))
     axes = [
         torch.linspace(float(lo), float(hi), k, dtype=box.dtype, device=box.device)
         for lo, hi in box
@@ -135,22 +133,20 @@ def make_dataset(
     """
     box_t = torch.as_tensor(box, dtype=dtype)
     if box_t.shape != (input_map.dim, 2):
-        raise ShapeError(
-            expected("data.box", f"{input_map.dim} pairs [lower, upper]", box_t.tolist())
-        )
+        raise ShapeError(expected("box", f"{input_map.dim} pairs [lower, upper]", box_t.tolist()))
     if not (isinstance(num_points, int) and num_points >= 1):
-        raise ValueRangeError(expected("data.num_points", "an integer >= 1", num_points))
+        raise ValueRangeError(expected("num_points", "an integer >= 1", num_points))
     m = input_map.block_dim
-    sigma = as_vector("data.noise_std", noise_std, m, dtype=dtype)
+    sigma = as_vector("noise_std", noise_std, m, dtype=dtype)
     if (sigma < 0).any():
-        raise ValueRangeError(expected("data.noise_std", "numbers >= 0", noise_std))
+        raise ValueRangeError(expected("noise_std", "numbers >= 0", noise_std))
     if sampling == "grid":
         inputs = grid_points(box_t, num_points).unsqueeze(0)
     elif sampling == "uniform":
         u = torch.rand(runs, num_points, input_map.dim, generator=generator, dtype=dtype)
         inputs = box_t[:, 0] + u * (box_t[:, 1] - box_t[:, 0])
     else:
-        raise ConfigError(expected("data.sampling", "'grid' or 'uniform'", sampling))
+        raise ConfigError(expected("sampling", "'grid' or 'uniform'", sampling))
     states = input_map.to_state(inputs)
     states = states.expand(runs, *states.shape[1:]).to(device)
     shape = (runs, states.shape[1], m)

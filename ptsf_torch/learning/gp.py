@@ -33,7 +33,7 @@ from pathlib import Path
 import gpytorch
 import torch
 
-from ptsf_torch.core.checks import check_finite
+from ptsf_torch.core.checks import check_finite, check_positive
 from ptsf_torch.core.exceptions import ConfigError, ShapeError, ValueRangeError, expected
 from ptsf_torch.core.progress import progress as progress_bar
 from ptsf_torch.core.settings import GP_JITTER, GP_MAX_CHOLESKY_SIZE, GP_NOISE_LOWER_BOUND
@@ -52,6 +52,8 @@ __all__ = ["MultiOutputGP"]
 _FORMAT = "ptsf_torch.gp/2"
 #: checkpoints of ptsf_torch 0.1 (zero prior mean, no mean parameter): still loaded
 _FORMAT_V1 = "ptsf_torch.gp/1"
+#: the training data's entries of a saved state (tensors)
+_STATE_TENSORS = ("inputs", "targets", "noise_std", "box")
 
 
 class _BatchExactGP(gpytorch.models.ExactGP):
@@ -91,13 +93,35 @@ def _query_blocks(op, rows: torch.Tensor) -> torch.Tensor:
     return torch.cat(out, dim=-1)[..., :C]
 
 
-def _positive(name: str, value, allow_none: bool = False):
-    if value is None and allow_none:
-        return None
-    t = torch.as_tensor(value, dtype=torch.float64)
-    if not torch.isfinite(t).all() or not (t > 0).all():
-        raise ValueRangeError(expected(name, "positive number(s)", value))
-    return t
+def _check_arguments(
+    kernel, structure, variance_mode, lengthscale, signal_std, noise_std, rq_alpha
+) -> torch.Tensor:
+    """The lengthscale as a float64 tensor, once kernel, modes and hyperparameters are checked."""
+    if kernel not in KERNELS:
+        raise ConfigError(expected("kernel", f"one of {list(KERNELS)}", kernel))
+    if structure not in ("auto", "dense"):
+        raise ConfigError(expected("structure", "'auto' or 'dense'", structure))
+    if variance_mode not in ("exact", "cached"):
+        raise ConfigError(expected("variance_mode", "'exact' or 'cached'", variance_mode))
+    ls = check_positive("lengthscale", lengthscale, elementwise=True)
+    check_positive("signal_std", signal_std, elementwise=True)
+    check_positive("noise_std", noise_std, elementwise=True, allow_none=True)
+    check_positive("rq_alpha", rq_alpha, elementwise=True)
+    return ls
+
+
+def _check_mean_function(state: dict, mean_function) -> None:
+    """Raise a ConfigError unless mean_function is given exactly when the saved model had one."""
+    if state.get("has_mean_function", False) != (mean_function is not None):
+        raise ConfigError(
+            expected(
+                "mean_function",
+                "the prior mean function the model was saved with"
+                if state.get("has_mean_function", False)
+                else "None (the model was saved without a prior mean function)",
+                mean_function,
+            )
+        )
 
 
 class MultiOutputGP(torch.nn.Module):
@@ -142,68 +166,25 @@ class MultiOutputGP(torch.nn.Module):
         _estimate_mean: bool = True,
     ) -> None:
         super().__init__()
-        if kernel not in KERNELS:
-            raise ConfigError(expected("kernel.name", f"one of {list(KERNELS)}", kernel))
-        if structure not in ("auto", "dense"):
-            raise ConfigError(expected("gp.structure", "'auto' or 'dense'", structure))
+        ls = _check_arguments(
+            kernel, structure, variance_mode, lengthscale, signal_std, noise_std, rq_alpha
+        )
         self.structure = structure
-        if variance_mode not in ("exact", "cached"):
-            raise ConfigError(expected("gp.variance_mode", "'exact' or 'cached'", variance_mode))
-        ls = _positive("kernel.lengthscale", lengthscale)
-        _positive("kernel.signal_std", signal_std)
-        _positive("gp.noise_std", noise_std, allow_none=True)
-        _positive("kernel.rq_alpha", rq_alpha)
         self.data = data
         self.kernel_name = kernel
         self.ard = bool(ard)
         self.learn_noise = bool(learn_noise)
         self.variance_mode = variance_mode
-        R, N, m = data.targets.shape
+        R, _, m = data.targets.shape
         d = data.inputs.shape[-1]
         self.runs, self.num_outputs, self.input_dim = R, m, d
         if ls.numel() not in (1, d) or (ls.numel() == d and d > 1 and not ard):
             raise ShapeError(
-                expected("kernel.lengthscale", f"a scalar or {d} values with ard=true", lengthscale)
+                expected("lengthscale", f"a scalar or {d} values with ard=true", lengthscale)
             )
-        dtype, device = data.targets.dtype, data.targets.device
-        batch = torch.Size([R, m])
-        train_x = data.inputs.unsqueeze(1).expand(R, m, N, d)
-        train_y = data.targets.permute(0, 2, 1)  # a view: fit() makes it contiguous per step
-        likelihood = gpytorch.likelihoods.GaussianLikelihood(
-            batch_shape=batch,
-            noise_constraint=gpytorch.constraints.GreaterThan(GP_NOISE_LOWER_BOUND),
-        )
-        covar = make_gpytorch_kernel(kernel, batch, d if ard else None)
-        mean = PriorMean(
-            prior_mean,
-            batch,
-            estimate=mean_estimate,
-            value=mean_value,
-            function=mean_function,
-            dtype=dtype,
-            device=device,
-        )
-        self.model = _BatchExactGP(train_x, train_y, likelihood, covar, mean).to(
-            dtype=dtype, device=device
-        )
+        self.model = self._batched_exact_gp(prior_mean, mean_estimate, mean_value, mean_function)
         self.likelihood = self.model.likelihood
-        with torch.no_grad():
-            base = self.model.covar_module.base_kernel
-            base.lengthscale = ls.to(dtype=dtype, device=device).expand(*base.lengthscale.shape)
-            self.model.covar_module.outputscale = torch.full(
-                batch, float(signal_std) ** 2, dtype=dtype, device=device
-            )
-            noise = (
-                data.noise_std
-                if noise_std is None
-                else torch.as_tensor(noise_std, dtype=dtype, device=device)
-            )
-            noise_var = (noise.to(dtype=dtype, device=device) ** 2).clamp_min(
-                GP_NOISE_LOWER_BOUND * 1.001
-            )
-            self.likelihood.noise = noise_var.expand(m).expand(R, m).unsqueeze(-1).clone()
-            if kernel == "rq":
-                base.alpha = torch.full_like(base.alpha, float(rq_alpha))
+        self._initialise_hyperparameters(ls, signal_std, noise_std, rq_alpha)
         self.likelihood.raw_noise.requires_grad_(self.learn_noise)
         self._cache = None
         self._cache_key = None
@@ -217,6 +198,55 @@ class MultiOutputGP(torch.nn.Module):
         self.prior_mean_std: torch.Tensor | None = None
         if _estimate_mean:
             self.estimate_prior_mean()
+
+    def _batched_exact_gp(
+        self, prior_mean, mean_estimate, mean_value, mean_function
+    ) -> _BatchExactGP:
+        """The GPyTorch model, batch_shape (R, m): likelihood, kernel and prior mean m_j."""
+        data, (R, m, d) = self.data, (self.runs, self.num_outputs, self.input_dim)
+        dtype, device = data.targets.dtype, data.targets.device
+        batch = torch.Size([R, m])
+        train_x = data.inputs.unsqueeze(1).expand(R, m, data.targets.shape[1], d)
+        train_y = data.targets.permute(0, 2, 1)  # a view: fit() makes it contiguous per step
+        likelihood = gpytorch.likelihoods.GaussianLikelihood(
+            batch_shape=batch,
+            noise_constraint=gpytorch.constraints.GreaterThan(GP_NOISE_LOWER_BOUND),
+        )
+        covar = make_gpytorch_kernel(self.kernel_name, batch, d if self.ard else None)
+        mean = PriorMean(
+            prior_mean,
+            batch,
+            estimate=mean_estimate,
+            value=mean_value,
+            function=mean_function,
+            dtype=dtype,
+            device=device,
+        )
+        return _BatchExactGP(train_x, train_y, likelihood, covar, mean).to(
+            dtype=dtype, device=device
+        )
+
+    def _initialise_hyperparameters(self, ls, signal_std, noise_std, rq_alpha) -> None:
+        """Write the initial lengthscale, sigma_f^2, sigma_n^2 and rq alpha into the model."""
+        data, (R, m) = self.data, (self.runs, self.num_outputs)
+        dtype, device = data.targets.dtype, data.targets.device
+        with torch.no_grad():
+            base = self.model.covar_module.base_kernel
+            base.lengthscale = ls.to(dtype=dtype, device=device).expand(*base.lengthscale.shape)
+            self.model.covar_module.outputscale = torch.full(
+                (R, m), float(signal_std) ** 2, dtype=dtype, device=device
+            )
+            noise = (
+                data.noise_std
+                if noise_std is None
+                else torch.as_tensor(noise_std, dtype=dtype, device=device)
+            )
+            noise_var = (noise.to(dtype=dtype, device=device) ** 2).clamp_min(
+                GP_NOISE_LOWER_BOUND * 1.001
+            )
+            self.likelihood.noise = noise_var.expand(m).expand(R, m).unsqueeze(-1).clone()
+            if self.kernel_name == "rq":
+                base.alpha = torch.full_like(base.alpha, float(rq_alpha))
 
     # ----------------------------------------------------------------------------- parameters
     @property
@@ -261,7 +291,7 @@ class MultiOutputGP(torch.nn.Module):
             if value is not None:
                 if not bool((value.detach() > 0).all()):
                     raise ValueRangeError(
-                        expected(f"gp.{name}", "positive values", value.detach().tolist())
+                        expected(f"{name}", "positive values", value.detach().tolist())
                     )
                 new[name] = value.expand(shape)
         self._override = new
@@ -313,8 +343,8 @@ class MultiOutputGP(torch.nn.Module):
         the sum over the batch, so each GP's gradient is its own). Returns the loss per step
         (negative log marginal likelihood per data point, summed over the batch)."""
         if not (isinstance(iterations, int) and iterations >= 0):
-            raise ValueRangeError(expected("gp.iterations", "an integer >= 0", iterations))
-        _positive("gp.lr", lr)
+            raise ValueRangeError(expected("iterations", "an integer >= 0", iterations))
+        check_positive("lr", lr, elementwise=True)
         mean = self.model.mean_module
         mean.constant.requires_grad_(mean.learnable)
         params = [p for p in self.model.parameters() if p.requires_grad]
@@ -323,7 +353,7 @@ class MultiOutputGP(torch.nn.Module):
         elif optimizer == "lbfgs":
             opt = torch.optim.LBFGS(params, lr=lr, max_iter=20, line_search_fn="strong_wolfe")
         else:
-            raise ConfigError(expected("gp.optimizer", "'adam' or 'lbfgs'", optimizer))
+            raise ConfigError(expected("optimizer", "'adam' or 'lbfgs'", optimizer))
         mll = gpytorch.mlls.ExactMarginalLogLikelihood(self.likelihood, self.model)
         self.model.train()
         losses: list[float] = []
@@ -606,31 +636,8 @@ class MultiOutputGP(torch.nn.Module):
         x = x.expand(R, *x.shape[1:])
         inner = x.shape[1:-1]
         if "kron" in c:
-            mean, var = c["kron"](x.reshape(R, -1, self.input_dim), return_var)
-            mean = mean.reshape(R, *inner, self.num_outputs)
-            if not self.prior_mean.is_zero:
-                mean = mean + self.prior_mean.values(x)
-            if var is None:
-                return mean, None
-            var = var.unsqueeze(-1).expand(*var.shape, self.num_outputs)
-            return mean, var.reshape(R, *inner, self.num_outputs)
-        xq = x.reshape(R, 1, -1, self.input_dim)  # (R, 1, Q, d)
-        if c["shared"]:
-            # one factorisation for all runs; the cross products run as one bmm over the runs
-            # (not one GEMM over all R*Q rows, whose per-row result depends on the row count in
-            # MKL): each run's arithmetic is independent of the batch (see _query_blocks)
-            ls = c["ls"].reshape(-1)
-            a = xq.reshape(R, -1, self.input_dim) / ls
-            Xt = c["X_scaled"].T
-            cross = torch.bmm(a, Xt.expand(R, *Xt.shape))
-            sq = a.pow(2).sum(-1, keepdim=True) + c["X_sqnorm"] - 2 * cross
-            alpha_rq = None if c["rq_alpha"] is None else c["rq_alpha"].reshape(())
-            ks = kernel_from_sqdist(self.kernel_name, sq, c["outputscale"].reshape(()), alpha_rq)
-            ks = ks.reshape(R, 1, xq.shape[2], -1)
-        else:
-            ks = kernel_matrix(
-                self.kernel_name, xq, c["X"], c["ls"], c["outputscale"], c["rq_alpha"]
-            )  # (R, mk, Q, N)
+            return self._kronecker_posterior(c, x, return_var)
+        ks = self._cross_kernel(c, x.reshape(R, 1, -1, self.input_dim))  # (R, mk, Q, N)
         # mean (eq. 3) as products batched over the runs (not einsum, whose contraction path
         # changes with the number of runs, e.g. for one run): the same arithmetic per run
         if ks.shape[1] == 1:  # one kernel row for all outputs
@@ -642,6 +649,45 @@ class MultiOutputGP(torch.nn.Module):
             mean = mean + self.prior_mean.values(x)
         if not return_var:
             return mean, None
+        var = self._posterior_variance(c, ks)  # (R, Q, m)
+        return mean, var.reshape(R, *inner, self.num_outputs)
+
+    def _kronecker_posterior(
+        self, c: dict, x: torch.Tensor, return_var: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Eqs. (3)-(4) at x (R, ..., d_in) by the cached Kronecker posterior, (R, ..., m)."""
+        R, inner = self.runs, x.shape[1:-1]
+        mean, var = c["kron"](x.reshape(R, -1, self.input_dim), return_var)
+        mean = mean.reshape(R, *inner, self.num_outputs)
+        if not self.prior_mean.is_zero:
+            mean = mean + self.prior_mean.values(x)
+        if var is None:
+            return mean, None
+        var = var.unsqueeze(-1).expand(*var.shape, self.num_outputs)
+        return mean, var.reshape(R, *inner, self.num_outputs)
+
+    def _cross_kernel(self, c: dict, xq: torch.Tensor) -> torch.Tensor:
+        """k(x, X) (R, mk, Q, N) between the queries xq (R, 1, Q, d) and the training inputs."""
+        R = self.runs
+        if not c["shared"]:
+            return kernel_matrix(
+                self.kernel_name, xq, c["X"], c["ls"], c["outputscale"], c["rq_alpha"]
+            )
+        # one factorisation for all runs; the cross products run as one bmm over the runs
+        # (not one GEMM over all R*Q rows, whose per-row result depends on the row count in
+        # MKL): each run's arithmetic is independent of the batch (see _query_blocks)
+        ls = c["ls"].reshape(-1)
+        a = xq.reshape(R, -1, self.input_dim) / ls
+        Xt = c["X_scaled"].T
+        cross = torch.bmm(a, Xt.expand(R, *Xt.shape))
+        sq = a.pow(2).sum(-1, keepdim=True) + c["X_sqnorm"] - 2 * cross
+        alpha_rq = None if c["rq_alpha"] is None else c["rq_alpha"].reshape(())
+        ks = kernel_from_sqdist(self.kernel_name, sq, c["outputscale"].reshape(()), alpha_rq)
+        return ks.reshape(R, 1, xq.shape[2], -1)
+
+    def _posterior_variance(self, c: dict, ks: torch.Tensor) -> torch.Tensor:
+        """Eq. (4), k(x, x) - |L^-1 k(x)|^2 clamped at 0, (R, Q, m), from ks = k(x, X)."""
+        R = self.runs
         prior = c["outputscale"].unsqueeze(-1)  # (Rk, mk, 1): stationary kernels have k(x, x) = s^2
         mk, Q, N = ks.shape[1], ks.shape[2], ks.shape[3]
         if c["L"].shape[0] == 1 and self._allow_shared:
@@ -669,9 +715,7 @@ class MultiOutputGP(torch.nn.Module):
                 ).transpose(-1, -2)
             vsq = v.pow(2).sum(-1)
         var = (prior - vsq).clamp_min(0.0)  # (R, mk, Q)
-        var = var.transpose(1, 2).expand(R, var.shape[2], self.num_outputs)
-        var = var.reshape(R, *inner, self.num_outputs)
-        return mean, var
+        return var.transpose(1, 2).expand(R, var.shape[2], self.num_outputs)
 
     def posterior_grid(
         self, axes: Sequence[torch.Tensor], return_var: bool = True
@@ -801,52 +845,11 @@ class MultiOutputGP(torch.nn.Module):
                 expected("format", f"{_FORMAT} or {_FORMAT_V1}", state.get("format")),
                 what=what,
             )
-        if state.get("has_mean_function", False) != (mean_function is not None):
-            raise ConfigError(
-                expected(
-                    "mean_function",
-                    "the prior mean function the model was saved with"
-                    if state.get("has_mean_function", False)
-                    else "None (the model was saved without a prior mean function)",
-                    mean_function,
-                )
-            )
-        if "constructor_args" in state:
-            names = state["constructor_args"]
-            needed = names
-        else:  # written before: the keys it has (/1 has the first four)
-            names = [n for n in cls._LEGACY_CONSTRUCTOR_ARGS if n in state]
-            needed = cls._LEGACY_CONSTRUCTOR_ARGS[:4]
-        if not (
-            isinstance(names, (list, tuple))
-            and all(isinstance(n, str) for n in names)
-            and not {"mean_function", "_estimate_mean"} & set(names)
-        ):
-            raise artifact_error(
-                path, expected("constructor_args", "a list of argument names", names), what=what
-            )
-        fields = ("inputs", "targets", "noise_std", "box")
-        missing = [k for k in (*needed, *fields, "model") if k not in state]
-        if missing:
-            raise artifact_error(
-                path, expected("keys", "a GP state", f"missing {missing}"), what=what
-            )
-        wrong = [k for k in fields if not isinstance(state[k], torch.Tensor)]
-        if not isinstance(state["model"], dict):
-            wrong.append("model")
-        else:
-            wrong += [
-                f"model[{k!r}]"
-                for k, v in state["model"].items()
-                if not isinstance(v, torch.Tensor)
-            ]
-        if wrong:
-            raise artifact_error(
-                path, expected(", ".join(wrong), "tensors", "other values"), what=what
-            )
+        _check_mean_function(state, mean_function)
+        names = cls._checked_state_keys(state, path, what)
         kwargs = {name: state[name] for name in names}
         model_state = {k: v.to(device) for k, v in state["model"].items()}
-        tensors = {k: state[k].to(device) for k in fields}
+        tensors = {k: state[k].to(device) for k in _STATE_TENSORS}
         try:
             if state["format"] == _FORMAT_V1:  # 0.1: zero prior mean, no mean parameter
                 R, m = tensors["targets"].shape[0], tensors["targets"].shape[-1]
@@ -868,6 +871,45 @@ class MultiOutputGP(torch.nn.Module):
                 what=what,
             ) from None
         return gp
+
+    @classmethod
+    def _checked_state_keys(cls, state: dict, path: str | Path, what: str) -> list[str]:
+        """The saved constructor arguments' names, once state's keys and tensors are checked."""
+        from ptsf_torch.core.integrity import artifact_error
+
+        if "constructor_args" in state:
+            names = state["constructor_args"]
+            needed = names
+        else:  # written before: the keys it has (/1 has the first four)
+            names = [n for n in cls._LEGACY_CONSTRUCTOR_ARGS if n in state]
+            needed = cls._LEGACY_CONSTRUCTOR_ARGS[:4]
+        if not (
+            isinstance(names, (list, tuple))
+            and all(isinstance(n, str) for n in names)
+            and not {"mean_function", "_estimate_mean"} & set(names)
+        ):
+            raise artifact_error(
+                path, expected("constructor_args", "a list of argument names", names), what=what
+            )
+        missing = [k for k in (*needed, *_STATE_TENSORS, "model") if k not in state]
+        if missing:
+            raise artifact_error(
+                path, expected("keys", "a GP state", f"missing {missing}"), what=what
+            )
+        wrong = [k for k in _STATE_TENSORS if not isinstance(state[k], torch.Tensor)]
+        if not isinstance(state["model"], dict):
+            wrong.append("model")
+        else:
+            wrong += [
+                f"model[{k!r}]"
+                for k, v in state["model"].items()
+                if not isinstance(v, torch.Tensor)
+            ]
+        if wrong:
+            raise artifact_error(
+                path, expected(", ".join(wrong), "tensors", "other values"), what=what
+            )
+        return names
 
     def check_inputs(self, x: torch.Tensor) -> None:
         check_finite("x", x)

@@ -117,7 +117,7 @@ def failed_checks(checks: dict) -> list[str]:
 def enforce(health: dict, *, on_failure: str = "raise") -> None:
     """Raise HealthError (``"raise"``) or warn (``"warn"``) if any check failed."""
     if on_failure not in ON_FAILURE:
-        raise ConfigError(expected("health.on_failure", f"one of {list(ON_FAILURE)}", on_failure))
+        raise ConfigError(expected("on_failure", f"one of {list(ON_FAILURE)}", on_failure))
     failed = health["failed"]
     if not failed:
         return

@@ -35,7 +35,7 @@ KERNELS = ("rbf", "matern32", "matern52", "rq")
 
 def _check(name: str) -> None:
     if name not in KERNELS:
-        raise ConfigError(expected("kernel.name", f"one of {list(KERNELS)}", name))
+        raise ConfigError(expected("kernel", f"one of {list(KERNELS)}", name))
 
 
 def make_gpytorch_kernel(

@@ -73,7 +73,7 @@ class OnlineGP:
 
     def __init__(self, gp: MultiOutputGP, budget: int = 200) -> None:
         if not (isinstance(budget, int) and budget >= 1):
-            raise ValueRangeError(expected("online.budget", "an integer >= 1", budget))
+            raise ValueRangeError(expected("budget", "an integer >= 1", budget))
         self.gp = gp
         self.kernel = gp.kernel_name
         self.runs, self.m, self.d = gp.runs, gp.num_outputs, gp.input_dim
@@ -187,9 +187,24 @@ class OnlineGP:
         if rr.numel() == 0:
             return 0
         K = rr.numel()
-        s = self.count[rr]
         xs = x[rr].detach().to(self.dtype)
         ys = y[rr].detach().to(self.dtype)
+        b, c, d = self._factor_row(rr, xs)
+        bw = (b.squeeze(-1) * self.w0[rr]).sum(-1)  # (K, m) (Hm broadcast)
+        cw = (c.squeeze(-1) * self.w1[rr]).sum(-1)
+        res = ys  # the new target minus the prior mean (the zero-mean part fits the residual)
+        if not self.gp.prior_mean.is_zero:
+            prior = self.gp.prior_mean.values(x.detach().to(self.dtype).unsqueeze(1)).squeeze(1)
+            res = ys - prior[rr].detach()
+        w_new = (res - bw - cw) / d.expand(K, self.m)
+        self._append(rr, xs, ys, b, c, d, w_new)
+        return K
+
+    def _factor_row(
+        self, rr: torch.Tensor, xs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The factor's new row for x_s (K, d): b = L0^-1 k_0, c = L1^-1 (k_n - B b) and d."""
+        K = rr.numel()
         X0 = self.X0 if self.X0.shape[0] == 1 else self.X0[rr]
         hyper_r = rr if self.os.shape[0] > 1 else torch.zeros_like(rr)
         ls = self.ls[hyper_r]
@@ -205,15 +220,11 @@ class OnlineGP:
         c = torch.linalg.solve_triangular(self.L1[rr], rhs, upper=False)  # zero beyond slot s
         kss = os_ + (self.noise[hyper_r] + GP_JITTER)  # (K, Hm)
         d2 = kss - b.pow(2).sum((-1, -2)) - c.pow(2).sum((-1, -2))
-        d = d2.clamp_min(1e-300).sqrt()  # (K, Hm)
-        bw = (b.squeeze(-1) * self.w0[rr]).sum(-1)  # (K, m) (Hm broadcast)
-        cw = (c.squeeze(-1) * self.w1[rr]).sum(-1)
-        res = ys  # the new target minus the prior mean (the zero-mean part fits the residual)
-        if not self.gp.prior_mean.is_zero:
-            prior = self.gp.prior_mean.values(x.detach().to(self.dtype).unsqueeze(1)).squeeze(1)
-            res = ys - prior[rr].detach()
-        w_new = (res - bw - cw) / d.expand(K, self.m)
-        # write row s of B, L1 and w1
+        return b, c, d2.clamp_min(1e-300).sqrt()  # (K, Hm, N0, 1), (K, Hm, n, 1), (K, Hm)
+
+    def _append(self, rr, xs, ys, b, c, d, w_new) -> None:
+        """Write row s (the next free slot) of B, L1 and w1 and the point (x_s, y_s) of runs rr."""
+        K, s = rr.numel(), self.count[rr]
         row = c.squeeze(-1).clone()  # (K, Hm, n)
         row.scatter_(-1, s.view(K, 1, 1).expand(K, self.Hm, 1), d.unsqueeze(-1))
         ar = torch.arange(K, device=self.device)
@@ -229,7 +240,6 @@ class OnlineGP:
         self.mask[rr, s] = True
         self.count[rr] += 1
         self._gamma = None
-        return K
 
     def data(self, run: int) -> tuple[torch.Tensor, torch.Tensor]:
         """All inputs ``(N0 + n_r, d)`` and targets ``(N0 + n_r, m)`` of one run (for refits)."""
@@ -303,13 +313,13 @@ class OnlineGPModel:
         seed: int = 0,
     ) -> None:
         if target not in ("residual", "exact"):
-            raise ConfigError(expected("online.target", "'residual' or 'exact'", target))
+            raise ConfigError(expected("target", "'residual' or 'exact'", target))
         if target == "exact" and d_true is None:
-            raise ConfigError(expected("online.target", "'residual' without d_true", target))
+            raise ConfigError(expected("target", "'residual' without d_true", target))
         if not (isinstance(every, int) and every >= 1):
-            raise ValueRangeError(expected("online.every", "an integer >= 1", every))
+            raise ValueRangeError(expected("every", "an integer >= 1", every))
         if not min_std >= 0:
-            raise ValueRangeError(expected("online.min_std", "a number >= 0", min_std))
+            raise ValueRangeError(expected("min_std", "a number >= 0", min_std))
         self.online = OnlineGP(gp, budget)
         self.bound, self.input_map, self.system = bound, input_map, system
         self.every, self.min_std, self.target = every, float(min_std), target

@@ -146,14 +146,14 @@ class LinearBarrier(Barrier):
         if N.ndim != 2 or o.shape != (N.shape[0],):
             raise ShapeError(
                 expected(
-                    "barrier.normals/offsets",
+                    "normals/offsets",
                     "(d_h, m) and (d_h,)",
                     (tuple(N.shape), tuple(o.shape)),
                 )
             )
         names = names or [f"h{i + 1}" for i in range(N.shape[0])]
         if len(names) != N.shape[0]:
-            raise ShapeError(expected("barrier.names", f"{N.shape[0]} names", list(names)))
+            raise ShapeError(expected("names", f"{N.shape[0]} names", list(names)))
         super().__init__(N.shape[1], names, robot)
         self.normals, self.offsets = N, o
 
@@ -195,9 +195,7 @@ class JointBoxBarrier(LinearBarrier):
         hi = torch.as_tensor(upper, dtype=dtype)
         if lo.shape != hi.shape or lo.ndim != 1 or not (hi > lo).all():
             raise ShapeError(
-                expected(
-                    "barrier.lower/upper", "equal-length lists with lower < upper", (lower, upper)
-                )
+                expected("lower/upper", "equal-length lists with lower < upper", (lower, upper))
             )
         m = lo.shape[0]
         eye = torch.eye(m, dtype=dtype)
@@ -225,7 +223,7 @@ class TaskSpaceBarrier(Barrier):
         device="cpu",
     ) -> None:
         if robot is None:
-            raise ConfigError(expected("barrier.robot", "a robot with frame_positions", None))
+            raise ConfigError(expected("robot", "a robot with frame_positions", None))
         self.robot = robot
         self.points = [int(p) for p in points]
         self.planes = torch.as_tensor(planes, dtype=dtype, device=device).reshape(-1, 4)
@@ -234,7 +232,7 @@ class TaskSpaceBarrier(Barrier):
         names += [f"p{p}:circle{c}" for p in self.points for c in range(self.circles.shape[0])]
         if not names:
             raise ConfigError(
-                expected("barrier.planes/circles", "at least one constraint", (planes, circles))
+                expected("planes/circles", "at least one constraint", (planes, circles))
             )
         super().__init__(robot.block_dim, names, robot)
         self.functorch = bool(getattr(robot, "functorch", True))
@@ -259,7 +257,7 @@ def joint_limit_barrier(
     ``margin`` on each side: lower + margin <= q <= upper - margin."""
     limits = getattr(robot, "joint_limits", None)
     if limits is None:
-        raise ConfigError(expected("barrier.robot", "a robot with joint_limits (a URDFArm)", robot))
+        raise ConfigError(expected("robot", "a robot with joint_limits (a URDFArm)", robot))
     lower, upper = (torch.as_tensor(v, dtype=dtype) for v in limits)
     return JointBoxBarrier(
         (lower + margin).tolist(), (upper - margin).tolist(), robot, dtype=dtype, device=device
@@ -278,13 +276,13 @@ class StackedBarrier(Barrier):
         for i, part in enumerate(parts):
             if not isinstance(part, Barrier):
                 if not callable(part):
-                    raise ConfigError(expected(f"barrier.parts[{i}]", "a barrier", part))
+                    raise ConfigError(expected(f"parts[{i}]", "a barrier", part))
                 part = part(robot=robot, dtype=dtype, device=device)
             built.append(part)
         if not built or len({b.input_dim for b in built}) != 1:
             raise ConfigError(
                 expected(
-                    "barrier.parts",
+                    "parts",
                     "barriers on the same coordinates",
                     [b.input_dim for b in built],
                 )

@@ -133,16 +133,14 @@ class PhiCap:
         substeps: int = 1,
     ) -> None:
         if kind not in CAP_KINDS:
-            raise ConfigError(expected("safety.cap.kind", f"one of {list(CAP_KINDS)}", kind))
+            raise ConfigError(expected("kind", f"one of {list(CAP_KINDS)}", kind))
         for name, value in (("kappa", kappa), ("phi_max", phi_max), ("dphi_max", dphi_max)):
             if not (isinstance(value, int | float) and not isinstance(value, bool) and value > 0):
-                raise ValueRangeError(expected(f"safety.cap.{name}", "a number > 0", value))
+                raise ValueRangeError(expected(f"{name}", "a number > 0", value))
         if not (isinstance(substeps, int) and not isinstance(substeps, bool) and substeps >= 1):
-            raise ValueRangeError(expected("safety.cap.substeps", "an integer >= 1", substeps))
+            raise ValueRangeError(expected("substeps", "an integer >= 1", substeps))
         if substeps > 1 and kind != "relative":
-            raise ConfigError(
-                expected("safety.cap.substeps", "1 unless safety.cap.kind=relative", substeps)
-            )
+            raise ConfigError(expected("substeps", "1 unless kind='relative'", substeps))
         self.kind, self.kappa = kind, float(kappa)
         self.phi_max, self.dphi_max, self.substeps = float(phi_max), float(dphi_max), substeps
 
@@ -184,28 +182,22 @@ class WindowSchedule:
     def __init__(self, windows: Sequence, alpha: float = 400.0) -> None:
         pairs = [self._pair(k, w, windows) for k, w in enumerate(windows or [])]
         if not pairs:
-            raise ConfigError(
-                expected("safety.windows", "at least one {t0, duration} window", windows)
-            )
+            raise ConfigError(expected("windows", "at least one {t0, duration} window", windows))
         for k, (t0, T) in enumerate(pairs):
             if not (math.isfinite(T) and T > 0):
-                raise ValueRangeError(
-                    expected(f"safety.windows[{k}].duration", "a finite number > 0", T)
-                )
+                raise ValueRangeError(expected(f"windows[{k}].duration", "a finite number > 0", T))
             if not (math.isfinite(t0) and t0 >= 0):
-                raise ValueRangeError(
-                    expected(f"safety.windows[{k}].t0", "a finite number >= 0", t0)
-                )
+                raise ValueRangeError(expected(f"windows[{k}].t0", "a finite number >= 0", t0))
             if k and not t0 >= pairs[k - 1][0] + pairs[k - 1][1] - 1e-12:
                 raise ValueRangeError(
                     expected(
-                        f"safety.windows[{k}].t0",
+                        f"windows[{k}].t0",
                         f"non-overlapping windows: t0 >= previous t0 + duration = {pairs[k - 1][0] + pairs[k - 1][1]}",
                         t0,
                     )
                 )
         if not (isinstance(alpha, (int, float)) and alpha >= 0):
-            raise ValueRangeError(expected("safety.alpha", "a number >= 0", alpha))
+            raise ValueRangeError(expected("alpha", "a number >= 0", alpha))
         self.windows = pairs
         self.alpha = float(alpha)
 
@@ -216,7 +208,7 @@ class WindowSchedule:
             if isinstance(window, Mapping):
                 if set(window) != {"t0", "duration"}:
                     raise ConfigError(
-                        expected(f"safety.windows[{k}]", "the keys t0 and duration", dict(window))
+                        expected(f"windows[{k}]", "the keys t0 and duration", dict(window))
                     )
                 return float(window["t0"]), float(window["duration"])
             t0, T = window
@@ -224,7 +216,7 @@ class WindowSchedule:
         except (TypeError, ValueError) as err:
             if isinstance(err, ConfigError):
                 raise
-            raise ConfigError(expected("safety.windows", form, windows)) from err
+            raise ConfigError(expected("windows", form, windows)) from err
 
     def describe(self, k: int, horizon: float | None = None) -> str:
         """Window ``k`` as its interval, e.g. ``"[1, 4)"``, with ``" (cut by the horizon at

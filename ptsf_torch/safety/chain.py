@@ -71,7 +71,7 @@ class BarrierChain:
                 expected("barrier", f"a barrier on {block_dim} coordinates", barrier.input_dim)
             )
         if not kappa > 0:
-            raise ConfigError(expected("safety.kappa", "a number > 0", kappa))
+            raise ConfigError(expected("kappa", "a number > 0", kappa))
         _check_gain_lengths(gains, order, barrier.dim)
         self.barrier = barrier
         self.n, self.m = order, block_dim
@@ -179,7 +179,7 @@ class BarrierChain:
         link is affine in c_1, so two evaluations give k0 and k1 of safety.feasibility."""
         if self.n != 2:
             raise ConfigError(
-                expected("safety.gains.kind", "'theorem1' for a system of order n != 2", "feasible")
+                expected("kind", "'theorem1' for a system of order n != 2", "feasible")
             )
         if f is None or g is None:
             raise ConfigError(
@@ -282,7 +282,7 @@ def _check_gain_lengths(gains: GainPolicy, order: int, rows: int) -> None:
     if c_last.ndim > 1 or (c_last.ndim == 1 and c_last.numel() not in (1, rows)):
         raise ConfigError(
             expected(
-                "safety.gains.c_last",
+                "c_last",
                 f"a number or {rows} numbers (one per barrier row)",
                 gains.c_last,
             )
@@ -292,7 +292,7 @@ def _check_gain_lengths(gains: GainPolicy, order: int, rows: int) -> None:
         if fixed.ndim > 1 or (fixed.ndim == 1 and fixed.numel() != order - 1):
             raise ConfigError(
                 expected(
-                    "safety.gains.fixed",
+                    "fixed",
                     f"null, a number or {order - 1} numbers (c_1..c_(n-1), order n = {order})",
                     gains.fixed,
                 )

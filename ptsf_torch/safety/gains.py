@@ -52,33 +52,29 @@ class GainPolicy:
 
     def __post_init__(self) -> None:
         if self.kind not in GAIN_POLICIES:
-            raise ValueRangeError(
-                expected("safety.gains.kind", f"one of {list(GAIN_POLICIES)}", self.kind)
-            )
+            raise ValueRangeError(expected("kind", f"one of {list(GAIN_POLICIES)}", self.kind))
         if not (isinstance(self.feasibility_margin, int | float) and self.feasibility_margin >= 0):
             raise ValueRangeError(
-                expected(
-                    "safety.gains.feasibility_margin", "a number >= 0", self.feasibility_margin
-                )
+                expected("feasibility_margin", "a number >= 0", self.feasibility_margin)
             )
         c = torch.as_tensor(self.c_last, dtype=torch.float64)
         if not (c > 0).all():
-            raise ValueRangeError(expected("safety.gains.c_last", "numbers > 0", self.c_last))
+            raise ValueRangeError(expected("c_last", "numbers > 0", self.c_last))
         if not self.floor > 0:
-            raise ValueRangeError(expected("safety.gains.floor", "a number > 0", self.floor))
+            raise ValueRangeError(expected("floor", "a number > 0", self.floor))
         if not self.margin > 0:
             raise ValueRangeError(
-                expected("safety.gains.margin", "a number > 0 (strict inequality)", self.margin)
+                expected("margin", "a number > 0 (strict inequality)", self.margin)
             )
         if self.ceiling is not None and not self.ceiling >= self.floor:
             raise ValueRangeError(
-                expected("safety.gains.ceiling", f"a number >= floor = {self.floor}", self.ceiling)
+                expected("ceiling", f"a number >= floor = {self.floor}", self.ceiling)
             )
         if (
             self.fixed is not None
             and not (torch.as_tensor(self.fixed, dtype=torch.float64) > 0).all()
         ):
-            raise ValueRangeError(expected("safety.gains.fixed", "numbers > 0", self.fixed))
+            raise ValueRangeError(expected("fixed", "numbers > 0", self.fixed))
 
     def choose(
         self, i: int, h: torch.Tensor, dh: torch.Tensor, default_ceiling: float

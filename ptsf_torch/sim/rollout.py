@@ -164,6 +164,10 @@ def _causes(info: dict, r: int, R: int) -> list[str]:
     return causes
 
 
+#: the rollout's progress bar: removed when done, redrawn at most twice a second
+_BAR = dict(leave=False, mininterval=0.5)
+
+
 def rollout(
     plant: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     controller: Controller,
@@ -196,41 +200,20 @@ def rollout(
     with the quantity and the controller's diagnostics that were non-finite (or a ``*failed``
     flag set) for the run at that step.
     """
-    if on_fault not in ON_FAULT:
-        raise ConfigError(expected("sim.on_fault", f"one of {list(ON_FAULT)}", on_fault))
-    isolate = on_fault == "isolate"
-    check_positive("sim.dt", dt)
-    check_positive("sim.horizon", horizon)
-    _check_sampling_period(controller, dt)
-    if x0.ndim != 2:
-        raise ConfigError(expected("x0", "a tensor of shape (R, m*n)", tuple(x0.shape)))
-    steps = int(round(horizon / dt))
-    if steps < 1:
-        raise ConfigError(expected("sim.horizon", f">= dt = {dt}", horizon))
-    R = x0.shape[0]
+    steps = _check_rollout_inputs(controller, x0, horizon, dt, on_fault)
     t_grid = t0 + dt * torch.arange(steps + 1, dtype=x0.dtype, device=x0.device)
     record = _Record(x0, steps, keep_graph)
-    x = x0
-    fault = torch.zeros(R, dtype=torch.bool, device=x0.device)
-    fault_time = torch.full((R,), math.nan, dtype=x0.dtype, device=x0.device)
-    faults: list[Fault] = []
+    guard = _FaultGuard(x0, isolate=on_fault == "isolate")
     controller.reset(t0, x0)
     max_sub = int(getattr(controller, "max_substeps", 1))
-    grad_ctx = torch.enable_grad() if keep_graph else torch.no_grad()
 
     def control(t: float, x: torch.Tensor):
         u, info = controller(t, x)
-        if isolate:
-            u = _isolate_input(u, info, t, fault, fault_time, faults)
-        else:
-            _check_finite("u", u, t, "control input", info)
-        return u, info
+        return guard.input(u, info, t), info
 
-    with grad_ctx:
-        bar = progress_bar(
-            range(steps), desc=desc, disable=not progress, leave=False, mininterval=0.5
-        )
-        for k in bar:
+    x = x0
+    with torch.enable_grad() if keep_graph else torch.no_grad():
+        for k in progress_bar(range(steps), desc=desc, disable=not progress, **_BAR):
             t = t0 + k * dt
             n_sub = controller.control_substeps(t) if max_sub > 1 else 1
             u, info = control(t, x)
@@ -239,17 +222,57 @@ def rollout(
             else:
                 x_next = integrator_step(plant, x, u, dt, method)
             record.step(k, u, info)
-            if isolate:
-                x = _isolate_state(x, x_next, t + dt, fault, fault_time, faults)
-            else:
-                _check_finite("x", x_next, t + dt, "state")
-                x = x_next
+            x = guard.state(x, x_next, t + dt)
             record.state(k + 1, x)
     x_rec, u_rec, info_rec = record.finish()
-    if isolate:
-        info_rec["fault"], info_rec["fault_time"] = fault, fault_time
-    faults.sort(key=lambda f: (f.time, f.run))
-    return Rollout(t=t_grid, x=x_rec, u=u_rec, info=info_rec, faults=faults)
+    return Rollout(t=t_grid, x=x_rec, u=u_rec, info=guard.finish(info_rec), faults=guard.sorted())
+
+
+def _check_rollout_inputs(controller, x0: torch.Tensor, horizon: float, dt: float, on_fault):
+    """The arguments of :func:`rollout`, before any step; returns the number of steps."""
+    if on_fault not in ON_FAULT:
+        raise ConfigError(expected("on_fault", f"one of {list(ON_FAULT)}", on_fault))
+    check_positive("dt", dt)
+    check_positive("horizon", horizon)
+    _check_sampling_period(controller, dt)
+    if x0.ndim != 2:
+        raise ConfigError(expected("x0", "a tensor of shape (R, m*n)", tuple(x0.shape)))
+    steps = int(round(horizon / dt))
+    if steps < 1:
+        raise ConfigError(expected("horizon", f">= dt = {dt}", horizon))
+    return steps
+
+
+class _FaultGuard:
+    """What a non-finite input or state does (``on_fault``): raise at once, or freeze the run
+    (``isolate``) and record ``fault (R,)``, ``fault_time (R,)`` and the :class:`Fault` list."""
+
+    def __init__(self, x0: torch.Tensor, *, isolate: bool) -> None:
+        R = x0.shape[0]
+        self.isolate = isolate
+        self.fault = torch.zeros(R, dtype=torch.bool, device=x0.device)
+        self.fault_time = torch.full((R,), math.nan, dtype=x0.dtype, device=x0.device)
+        self.faults: list[Fault] = []
+
+    def input(self, u: torch.Tensor, info: dict, t: float) -> torch.Tensor:
+        if self.isolate:
+            return _isolate_input(u, info, t, self.fault, self.fault_time, self.faults)
+        _check_finite("u", u, t, "control input", info)
+        return u
+
+    def state(self, x: torch.Tensor, x_next: torch.Tensor, t: float) -> torch.Tensor:
+        if self.isolate:
+            return _isolate_state(x, x_next, t, self.fault, self.fault_time, self.faults)
+        _check_finite("x", x_next, t, "state")
+        return x_next
+
+    def finish(self, info: dict) -> dict:
+        if self.isolate:
+            info["fault"], info["fault_time"] = self.fault, self.fault_time
+        return info
+
+    def sorted(self) -> list[Fault]:
+        return sorted(self.faults, key=lambda f: (f.time, f.run))
 
 
 class _Record:
@@ -390,7 +413,7 @@ def initial_states(
     q = q_ref0.expand(runs, m).clone()
     if randomize:
         if spread < 0:
-            raise ConfigError(expected("initial_state.spread", "a number >= 0", spread))
+            raise ConfigError(expected("spread", "a number >= 0", spread))
         q = q - spread * torch.rand(runs, m, generator=generator, dtype=q.dtype).to(q.device)
     rest = torch.zeros(runs, m * (order - 1), dtype=q.dtype, device=q.device)
     return torch.cat([q, rest], dim=-1)

@@ -136,7 +136,7 @@ class MonteCarloSetup:
         if sub is None:
             raise ConfigError(
                 expected(
-                    "sim.batch_size",
+                    "batch_size",
                     "null for an uncertainty without a subset(index) method",
                     self.batch_size,
                 )
@@ -194,7 +194,7 @@ def run_controllers(
     R = setup.x0.shape[0]
     B = setup.batch_size
     if B is not None and not (isinstance(B, int) and not isinstance(B, bool) and B >= 1):
-        raise ConfigError(expected("sim.batch_size", "null or an integer >= 1", B))
+        raise ConfigError(expected("batch_size", "null or an integer >= 1", B))
     if B is not None and B < R:
         return BatchedRollouts(setup, specs)
     out = {}
@@ -634,18 +634,23 @@ def write_results(
     if arrays is not None:
         arrays.finish()
     if figures:
-        start = time.perf_counter()
-        q_ref = setup.reference.derivative(t).to(setup.x0)
-        metrics["figures"] = _figures(
-            setup, shown, t, q_ref, out_dir, formats, plot_runs, animation=animation
+        metrics["figures"] = _all_figures(
+            setup, shown, t, out_dir, formats, plot_runs, bound_map, animation
         )
-        if bound_map is not None and bound_map["points"].shape[-1] == 2:
-            metrics["figures"] += _ratio_figure(
-                setup, bound_map, shown, out_dir, formats, plot_runs
-            )
-        setup.timings["plotting"] = time.perf_counter() - start
         metrics["timings_s"] = dict(setup.timings)
-    return metrics  # train.run writes metrics.json once, complete, at the very end
+    return metrics  # Study.run writes metrics.json once, complete, at the very end
+
+
+def _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animation) -> list:
+    """The run figures (:func:`_figures`) and, for a 2-D GP input, the bound-ratio map; their
+    time goes to ``setup.timings["plotting"]``."""
+    start = time.perf_counter()
+    q_ref = setup.reference.derivative(t).to(setup.x0)
+    names = _figures(setup, shown, t, q_ref, out_dir, formats, plot_runs, animation=animation)
+    if bound_map is not None and bound_map["points"].shape[-1] == 2:
+        names += _ratio_figure(setup, bound_map, shown, out_dir, formats, plot_runs)
+    setup.timings["plotting"] = time.perf_counter() - start
+    return names
 
 
 @dataclass
@@ -1017,7 +1022,7 @@ def _gp_arrays(gp_report: dict, bound_map: dict | None) -> dict[str, np.ndarray]
 def _ratio_figure(setup, bound_map, shown, out_dir, formats, plot_runs) -> list[str]:
     """|d - mu| / eta over the GP input box for the worst run, with that run's trajectories (and
     up to ``plot_runs`` others in grey) of the first learned controller."""
-    from ptsf_torch.study import plots
+    import ptsf_torch.study.plots as plots
 
     run = bound_map["run"]
     name = shown.learned
@@ -1042,7 +1047,7 @@ def _figures(
     """The run figures' file names: joint space (2-dof systems, over the configured barrier's
     safe set), task space (robots), barriers, GP error and bound (a learned controller), control
     inputs; with ``animation``, run 0's arm with min h(t) as GIF/MP4 (robots only)."""
-    from ptsf_torch.study import plots
+    import ptsf_torch.study.plots as plots
 
     rollouts, hs, traj_gp = shown.rollouts(), shown.h(), shown.traj()
     t = t.cpu().numpy()
@@ -1086,7 +1091,7 @@ def _barrier_unit(barrier) -> str | None:
 
 def _joint_space_figure(setup, rollouts, names, t, q_ref, plot_runs):
     """Joint-space figure over the safe set of ``setup.barrier`` (evaluated on a grid)."""
-    from ptsf_torch.study import plots
+    import ptsf_torch.study.plots as plots
 
     m = setup.system.block_dim
     return plots.joint_space_figure(
@@ -1101,7 +1106,7 @@ def _joint_space_figure(setup, rollouts, names, t, q_ref, plot_runs):
 
 def _task_space_figure(setup, rollouts, names, q_ref, plot_runs, steps: int):
     """Task-space figure of a robot (top view of a planar arm, else x-z)."""
-    from ptsf_torch.study import plots
+    import ptsf_torch.study.plots as plots
 
     m, stride = setup.system.block_dim, max(1, steps // 300)
     ref = plots.robot_frames(setup.system, q_ref, stride)
@@ -1116,7 +1121,7 @@ def _task_space_figure(setup, rollouts, names, q_ref, plot_runs, steps: int):
 def _animation(setup, rollouts, hs, names, t, out_dir) -> list[str]:
     """output.animation: run 0's arm and min h(t) per shown controller (robots only; skipped
     with a logged message for other systems or without a writer)."""
-    from ptsf_torch.study import plots
+    import ptsf_torch.study.plots as plots
 
     if not callable(getattr(setup.system, "frame_positions", None)):
         log.info("output.animation: the system is not a robot (no forward kinematics); skipped")

@@ -87,7 +87,7 @@ class CostWeights:
         for name in COST_TERMS:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
-                raise ConfigError(expected(f"finetune.weights.{name}", "a number >= 0", value))
+                raise ConfigError(expected(f"weights.{name}", "a number >= 0", value))
 
 
 class ExactModel(DisturbanceModel):
@@ -124,8 +124,8 @@ def _steps(setup: MonteCarloSetup, window: Sequence[float]) -> tuple[int, int]:
     if not (0 <= a < b <= setup.horizon + 1e-9):
         raise ConfigError(
             expected(
-                "finetune.loss_window",
-                f"[start, stop] with 0 <= start < stop <= sim.horizon = {setup.horizon:g}",
+                "loss_window",
+                f"[start, stop] with 0 <= start < stop <= horizon = {setup.horizon:g}",
                 list(window),
             )
         )
@@ -197,7 +197,7 @@ def closed_loop_cost(
     call: the steps before the window are then not simulated again; the filter starts afresh
     there, which at a window start is what a continuous run does too)."""
     if not (isinstance(tbptt_steps, int) and tbptt_steps >= 1):
-        raise ConfigError(expected("finetune.tbptt_steps", "an integer >= 1", tbptt_steps))
+        raise ConfigError(expected("tbptt_steps", "an integer >= 1", tbptt_steps))
     k0, k1 = _steps(setup, window)
     stop = int(round(setup.horizon / setup.dt)) if record else k1
     ctx = _context(setup, k0, k1, weights, record)
@@ -344,7 +344,7 @@ class SharedHyperparameters(torch.nn.Module):
         super().__init__()
         bad = [t for t in trainable if t not in TRAINABLE]
         if bad:
-            raise ConfigError(expected("finetune.trainable", f"names from {list(TRAINABLE)}", bad))
+            raise ConfigError(expected("trainable", f"names from {list(TRAINABLE)}", bad))
         self.trainable = tuple(trainable)
         with torch.no_grad():
             init = {

@@ -37,9 +37,12 @@ F64 = torch.float64
 
 
 class BarrierContract:
-    """Pytest checks of a barrier (module docstring); override :meth:`make_barrier`.
+    """Pytest checks of a barrier (module docstring); override :meth:`make_barrier` and,
+    where your barrier needs them, the tolerance attributes below::
 
-    Tolerances and options are class attributes (override in the subclass).
+        class TestMyBarrier(BarrierContract):
+            def make_barrier(self):
+                return MyBarrier(...)
     """
 
     #: test points are drawn uniformly from [-q_range, q_range]^m (see sample_points)

@@ -66,9 +66,12 @@ class ZeroInput:
 
 
 class RobotContract:
-    """Pytest checks of a manipulator model (module docstring); override :meth:`make_robot`.
+    """Pytest checks of a manipulator model (module docstring); override :meth:`make_robot`
+    and, where your model needs them, the tolerance attributes below::
 
-    Tolerance attributes (class attributes; override in the subclass):
+        class TestMyArm(RobotContract):
+            def make_robot(self):
+                return MyArm(...)
     """
 
     #: central-difference step for dM/dq

@@ -94,7 +94,7 @@ BAD = [
     (
         ["safety.cap.kind=absolute", "safety.cap.substeps=2"],
         "safety.cap.substeps",
-        "1 unless safety.cap.kind=relative",
+        "1 unless kind='relative'",
         "2",
     ),
     (

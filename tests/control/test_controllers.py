@@ -50,6 +50,24 @@ def test_spec_defaults_and_a_valid_gp_spec():
     assert ControllerSpec(name="nominal", filter=False).model == "none"
 
 
+def test_named_specs_of_the_paper_study():
+    from ptsf_torch.control import controllers as module
+
+    expected = {
+        "nominal": (False, "none"),  # u = u_nom
+        "ptsc": (True, "none"),  # the filter with mu = 0, eta = 0
+        "ptsgpc": (True, "gp"),  # the filter with the GP mean and bound (Theorem 1)
+        "oracle": (True, "oracle"),  # the filter with the exact d
+    }
+    assert set(module.CONTROLLERS) == set(expected)
+    for name, (filter_on, model) in expected.items():
+        spec = module.CONTROLLERS[name]
+        assert (spec.name, spec.filter, spec.model, spec.online) == (name, filter_on, model, None)
+    assert module.PTSGPC == ControllerSpec(name="ptsgpc", filter=True, model="gp")
+    assert module.CONTROLLERS["ptsc"] is module.PTSC and module.ORACLE.model == "oracle"
+    assert module.NOMINAL.filter is False
+
+
 @pytest.mark.parametrize(
     "kwargs, value",
     [

@@ -212,7 +212,7 @@ def test_bound_covers_gp_prior_draws(kernel, seed):
 @pytest.mark.parametrize("delta", [0.0, -0.1, 0.5, 0.7, 1.0, float("nan")])
 def test_delta_outside_range_raises(delta):
     gp = _gp()
-    with pytest.raises(ValueError, match=r"bound\.delta") as info:
+    with pytest.raises(ValueError, match=r"delta") as info:
         ErrorBound.from_gp(gp, delta=delta, samples=8)
     assert isinstance(info.value, ValueRangeError)
 
@@ -220,17 +220,17 @@ def test_delta_outside_range_raises(delta):
 @pytest.mark.parametrize("tau", [0.0, -1e-10, float("nan")])
 def test_tau_nonpositive_raises(tau):
     gp = _gp()
-    with pytest.raises(ValueRangeError, match=r"bound\.tau"):
+    with pytest.raises(ValueRangeError, match=r"tau"):
         ErrorBound.from_gp(gp, delta=0.01, tau=tau, samples=8)
     box = torch.tensor(paper_box(2), dtype=F64)
-    with pytest.raises(ValueRangeError, match=r"bound\.tau"):
+    with pytest.raises(ValueRangeError, match=r"tau"):
         beta_constant(0.01, tau, box)
 
 
 def test_beta_constant_delta_range():
     box = torch.tensor(paper_box(2), dtype=F64)
     for delta in (0.0, 1.0, 1.5):
-        with pytest.raises(ValueRangeError, match=r"bound\.delta"):
+        with pytest.raises(ValueRangeError, match=r"delta"):
             beta_constant(delta, 1e-10, box)
     # delta in [1/m, 1) is valid for beta itself, only the m-output bound excludes it
     assert beta_constant(0.6, 1e-10, box) > 0

@@ -92,15 +92,15 @@ def test_uniform_dataset_has_per_run_inputs_in_box():
 def test_make_dataset_argument_errors():
     g = torch.Generator().manual_seed(0)
     imap = InputMap("x1", 2, 4)
-    with pytest.raises(ConfigError, match=r"data\.num_points"):
+    with pytest.raises(ConfigError, match=r"num_points"):
         make_dataset(PAPER_D, 1, imap, paper_box(), 901, "grid", 0.01, g)
-    with pytest.raises(ConfigError, match=r"data\.sampling"):
+    with pytest.raises(ConfigError, match=r"sampling"):
         make_dataset(PAPER_D, 1, imap, paper_box(), 900, "sobol", 0.01, g)
-    with pytest.raises(ValueRangeError, match=r"data\.noise_std"):
+    with pytest.raises(ValueRangeError, match=r"noise_std"):
         make_dataset(PAPER_D, 1, imap, paper_box(), 900, "grid", -0.01, g)
-    with pytest.raises(ShapeError, match=r"data\.box"):
+    with pytest.raises(ShapeError, match=r"box"):
         make_dataset(PAPER_D, 1, imap, [[-1, 1]], 900, "grid", 0.01, g)
-    with pytest.raises(ConfigError, match=r"data\.input"):
+    with pytest.raises(ConfigError, match=r"input"):
         InputMap("q", 2, 4)
 
 
@@ -132,9 +132,9 @@ def test_mismatched_shapes_raise():
         make_data(x.expand(3, 10, 2), y, s, box)  # 3 input sets for 2 runs
     with pytest.raises(ShapeError, match=r"^inputs:"):
         make_data(x[0], y, s, box)
-    with pytest.raises(ShapeError, match=r"^data\.box"):
+    with pytest.raises(ShapeError, match=r"^box"):
         make_data(x, y, s, [[0.0, 1.0]])
-    with pytest.raises(ShapeError, match=r"^data\.box"):
+    with pytest.raises(ShapeError, match=r"^box"):
         make_data(x, y, s, [[1.0, 0.0], [0.0, 1.0]])
 
 
@@ -155,17 +155,17 @@ def test_wrong_input_dim_at_prediction_raises():
 @pytest.mark.parametrize(
     "kwargs,name,exc",
     [
-        (dict(lengthscale=0.0), "kernel.lengthscale", ValueRangeError),
-        (dict(lengthscale=-0.4), "kernel.lengthscale", ValueRangeError),
-        (dict(lengthscale=float("nan")), "kernel.lengthscale", ValueRangeError),
-        (dict(lengthscale=[0.4, -0.1], ard=True), "kernel.lengthscale", ValueRangeError),
-        (dict(lengthscale=[0.4, 0.5]), "kernel.lengthscale", ShapeError),  # 2 values, no ARD
-        (dict(noise_std=0.0), "gp.noise_std", ValueRangeError),
-        (dict(noise_std=-0.01), "gp.noise_std", ValueRangeError),
-        (dict(signal_std=0.0), "kernel.signal_std", ValueRangeError),
-        (dict(kernel="rq", rq_alpha=-1.0), "kernel.rq_alpha", ValueRangeError),
-        (dict(kernel="periodic"), "kernel.name", ConfigError),
-        (dict(variance_mode="love"), "gp.variance_mode", ConfigError),
+        (dict(lengthscale=0.0), "lengthscale", ValueRangeError),
+        (dict(lengthscale=-0.4), "lengthscale", ValueRangeError),
+        (dict(lengthscale=float("nan")), "lengthscale", ValueRangeError),
+        (dict(lengthscale=[0.4, -0.1], ard=True), "lengthscale", ValueRangeError),
+        (dict(lengthscale=[0.4, 0.5]), "lengthscale", ShapeError),  # 2 values, no ARD
+        (dict(noise_std=0.0), "noise_std", ValueRangeError),
+        (dict(noise_std=-0.01), "noise_std", ValueRangeError),
+        (dict(signal_std=0.0), "signal_std", ValueRangeError),
+        (dict(kernel="rq", rq_alpha=-1.0), "rq_alpha", ValueRangeError),
+        (dict(kernel="periodic"), "kernel", ConfigError),
+        (dict(variance_mode="love"), "variance_mode", ConfigError),
     ],
 )
 def test_invalid_hyperparameters_raise(kwargs, name, exc):

@@ -134,9 +134,9 @@ def test_fit_zero_iterations_changes_nothing(prior_data):
 
 def test_fit_argument_errors(prior_data):
     gp = MultiOutputGP(prior_data)
-    with pytest.raises(ConfigError, match=r"gp\.optimizer"):
+    with pytest.raises(ConfigError, match=r"^optimizer: expected"):
         gp.fit(iterations=1, optimizer="sgd", progress=False)
-    with pytest.raises(ValueRangeError, match=r"gp\.iterations"):
+    with pytest.raises(ValueRangeError, match=r"^iterations: expected"):
         gp.fit(iterations=-1, progress=False)
-    with pytest.raises(ValueRangeError, match=r"gp\.lr"):
+    with pytest.raises(ValueRangeError, match=r"^lr: expected"):
         gp.fit(iterations=1, lr=0.0, progress=False)

@@ -137,11 +137,11 @@ def test_substeps_move_the_relative_cap_by_the_rate_factor():
 @pytest.mark.parametrize(
     "kwargs, key",
     [
-        ({"kind": "clip"}, "safety.cap.kind"),
-        ({"phi_max": 0.0}, "safety.cap.phi_max"),
-        ({"dphi_max": -1.0}, "safety.cap.dphi_max"),
-        ({"substeps": 0}, "safety.cap.substeps"),
-        ({"kind": "absolute", "substeps": 2}, "safety.cap.substeps"),
+        ({"kind": "clip"}, "kind"),
+        ({"phi_max": 0.0}, "phi_max"),
+        ({"dphi_max": -1.0}, "dphi_max"),
+        ({"substeps": 0}, "substeps"),
+        ({"kind": "absolute", "substeps": 2}, "substeps"),
     ],
 )
 def test_bad_caps(kwargs, key):

@@ -214,9 +214,9 @@ def test_unknown_method_rejected():
 @pytest.mark.parametrize(
     "kwargs, name",
     [
-        (dict(dt=0.0), "sim.dt"),
-        (dict(horizon=-1.0), "sim.horizon"),
-        (dict(horizon=1e-5), "sim.horizon"),
+        (dict(dt=0.0), "dt"),
+        (dict(horizon=-1.0), "horizon"),
+        (dict(horizon=1e-5), "horizon"),
     ],
 )
 def test_bad_horizon_or_dt_rejected(kwargs, name):
@@ -313,7 +313,7 @@ def test_initial_states_higher_order_and_not_randomized():
 
 
 def test_initial_states_negative_spread_rejected():
-    with pytest.raises(ConfigError, match=r"initial_state\.spread"):
+    with pytest.raises(ConfigError, match=r"^spread: expected"):
         initial_states(torch.zeros(2, dtype=F64), 3, 2, spread=-0.1)
 
 

@@ -199,7 +199,7 @@ def test_cost_terms_follow_their_definitions():
     # independently: the library's rollout of the oracle filter, averaged by hand
     ro = rollout(
         Plant(setup.system, setup.d_true),
-        setup.controller(ControllerSpec("o", True, "oracle")),
+        setup.controller(ControllerSpec(name="o", filter=True, model="oracle")),
         setup.x0,
         0.02,
         setup.dt,
@@ -207,9 +207,9 @@ def test_cost_terms_follow_their_definitions():
     err = ro.x[:, :20, :2] - setup.reference.derivative(ro.t[:20]).to(ro.x)
     assert torch.allclose(cost.terms["tracking"], 2.0 * err.pow(2).sum(-1).mean(-1), rtol=1e-12)
     assert torch.allclose(cost.h[:, :20], setup.barrier(ro.x[:, :20, :2]), rtol=1e-12, atol=1e-14)
-    with pytest.raises(ConfigError, match="finetune.loss_window"):
+    with pytest.raises(ConfigError, match=r"^loss_window: expected"):
         closed_loop_cost(setup, OracleModel(setup.d_true), weights=w, window=(0.0, 0.5))
-    with pytest.raises(ConfigError, match="finetune.weights.safety"):
+    with pytest.raises(ConfigError, match=r"^weights\.safety: expected"):
         CostWeights(safety=-1.0)
 
 

@@ -37,7 +37,7 @@ def backend_class(name: str) -> type:
     if name not in BACKENDS:
         close = difflib.get_close_matches(str(name), list(BACKENDS), n=1, cutoff=0.5)
         hint = f"did you mean {close[0]!r}? " if close else ""
-        raise ConfigError(expected("robot.backend", f"{hint}one of {list(BACKENDS)}", name))
+        raise ConfigError(expected("backend", f"{hint}one of {list(BACKENDS)}", name))
     module, cls = BACKENDS[name].split(":")
     return getattr(importlib.import_module(module), cls)
 
@@ -63,13 +63,11 @@ def urdf_robot(
     cls = backend_class(backend)
     if torque_limits not in TORQUE_LIMIT_SOURCES:
         raise ConfigError(
-            expected("robot.torque_limits", f"one of {list(TORQUE_LIMIT_SOURCES)}", torque_limits)
+            expected("torque_limits", f"one of {list(TORQUE_LIMIT_SOURCES)}", torque_limits)
         )
     if locked_joints is not None and not isinstance(locked_joints, Mapping):
         raise ConfigError(
-            expected(
-                "robot.locked_joints", "null or a mapping joint name -> position", locked_joints
-            )
+            expected("locked_joints", "null or a mapping joint name -> position", locked_joints)
         )
     xml = URDFArm._read(urdf)
     if locked_joints:

@@ -35,9 +35,9 @@ def _from_urdf(robot, u_min: Bound, u_max: Bound) -> tuple[list[float], list[flo
     if u_min is not None or u_max is not None:
         raise ConfigError(
             expected(
-                "qp.u_min/u_max",
-                "null with robot.torque_limits=urdf (the limits come from the URDF; set "
-                "robot.torque_limits=null to give them here)",
+                "u_min/u_max",
+                "null with torque_limits='urdf' (the limits come from the URDF; set "
+                "torque_limits=None to give them here)",
                 (u_min, u_max),
             )
         )
@@ -45,8 +45,8 @@ def _from_urdf(robot, u_min: Bound, u_max: Bound) -> tuple[list[float], list[flo
     if effort is None:
         raise ConfigError(
             expected(
-                "robot.torque_limits",
-                "null for a robot without a URDF (give qp.u_min/u_max instead)",
+                "torque_limits",
+                "null for a robot without a URDF (give u_min/u_max instead)",
                 "urdf",
             )
         )
@@ -54,7 +54,7 @@ def _from_urdf(robot, u_min: Bound, u_max: Bound) -> tuple[list[float], list[flo
     missing = [n for n, e in zip(robot.joint_names, effort) if not math.isfinite(e)]
     if missing:
         raise ConfigError(
-            expected("robot.torque_limits", "urdf only for joints with <limit effort> > 0", missing)
+            expected("torque_limits", "urdf only for joints with <limit effort> > 0", missing)
         )
     return [-e for e in effort], effort
 
@@ -67,20 +67,18 @@ def resolve_input_limits(
     checked here, before any work."""
     source = getattr(robot, "torque_limits", None)
     if source not in TORQUE_LIMIT_SOURCES:
-        raise ConfigError(
-            expected("robot.torque_limits", f"one of {list(TORQUE_LIMIT_SOURCES)}", source)
-        )
+        raise ConfigError(expected("torque_limits", f"one of {list(TORQUE_LIMIT_SOURCES)}", source))
     m = robot.block_dim
     if source == "urdf":
         lo, hi = _from_urdf(robot, u_min, u_max)
     else:
-        lo, hi = _per_joint("qp.u_min", u_min, m), _per_joint("qp.u_max", u_max, m)
+        lo, hi = _per_joint("u_min", u_min, m), _per_joint("u_max", u_max, m)
     if lo is not None and hi is not None:
         bad = [j for j in range(m) if not lo[j] < hi[j]]
         if bad:
             raise ConfigError(
                 expected(
-                    "qp.u_min/u_max",
+                    "u_min/u_max",
                     f"u_min < u_max for every joint (fails for joints {bad})",
                     (lo, hi),
                 )

@@ -58,20 +58,16 @@ class PayloadFrictionUncertainty:
     ) -> None:
         engine = getattr(robot, "engine", None)
         if engine is None:
-            raise ConfigError(
-                expected("uncertainty.model.robot", "a robot with backend: pinocchio", robot)
-            )
+            raise ConfigError(expected("robot", "a robot with backend: pinocchio", robot))
         m = robot.dof
         if not payload_mass >= 0:
-            raise ConfigError(expected("uncertainty.model.payload_mass", ">= 0", payload_mass))
+            raise ConfigError(expected("payload_mass", ">= 0", payload_mass))
         if not coulomb_velocity > 0:
-            raise ConfigError(
-                expected("uncertainty.model.coulomb_velocity", "> 0", coulomb_velocity)
-            )
+            raise ConfigError(expected("coulomb_velocity", "> 0", coulomb_velocity))
         self.robot, self.m, self.state_dim = robot, m, 2 * m
         self.dtype, self.device = dtype, torch.device(device)
-        self.viscous = _per_joint("uncertainty.model.viscous", viscous, m)
-        self.coulomb = _per_joint("uncertainty.model.coulomb", coulomb, m)
+        self.viscous = _per_joint("viscous", viscous, m)
+        self.coulomb = _per_joint("coulomb", coulomb, m)
         self.coulomb_velocity = float(coulomb_velocity)
         self.spec = dict(
             payload_mass=float(payload_mass),
@@ -147,7 +143,7 @@ def _payload_pools(engine, link: str, mass: float, com: Sequence[float]):
     model = engine.model
     if not model.existFrame(link):
         names = [f.name for f in model.frames]
-        raise ConfigError(expected("uncertainty.model.payload_link", f"one of {names}", link))
+        raise ConfigError(expected("payload_link", f"one of {names}", link))
     frame = model.frames[model.getFrameId(link)]
     only = model.copy()
     for j in range(only.njoints):  # RNEA of this model at dq = ddq = 0 is G_p(q) alone

@@ -58,8 +58,7 @@ def import_pinocchio():
         import pinocchio
     except ImportError as err:
         raise ConfigError(
-            "robot.backend: the 'pinocchio' backend needs Pinocchio (PyPI package 'pin'); "
-            + EXTRA_HINT
+            "backend: the 'pinocchio' backend needs Pinocchio (PyPI package 'pin'); " + EXTRA_HINT
         ) from err
     return pinocchio
 
@@ -181,7 +180,7 @@ class PinocchioArm(URDFArm):
         if sorted(self.engine.names) != sorted(self.joint_names):
             raise ConfigError(
                 expected(
-                    "robot.urdf",
+                    "urdf",
                     f"the same movable joints in Pinocchio and pytorch-kinematics "
                     f"({self.joint_names})",
                     self.engine.names,

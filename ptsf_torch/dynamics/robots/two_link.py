@@ -40,23 +40,21 @@ class TwoLinkArm(Manipulator):
     ) -> None:
         super().__init__(dof=2, dtype=dtype, device=device)
         kw = dict(dtype=dtype, device=self.device)
-        self.masses = as_vector("robot.masses", masses, 2, positive=True, **kw)
-        self.lengths = as_vector("robot.lengths", lengths, 2, positive=True, **kw)
+        self.masses = as_vector("masses", masses, 2, positive=True, **kw)
+        self.lengths = as_vector("lengths", lengths, 2, positive=True, **kw)
         self.com = (
-            0.5 * self.lengths
-            if com is None
-            else as_vector("robot.com", com, 2, positive=True, **kw)
+            0.5 * self.lengths if com is None else as_vector("com", com, 2, positive=True, **kw)
         )
         if (self.com > self.lengths).any():
-            raise ValueRangeError(expected("robot.com", "0 < com <= length", com))
+            raise ValueRangeError(expected("com", "0 < com <= length", com))
         self.inertias = (
             self.masses * self.lengths**2 / 12.0
             if inertias is None
-            else as_vector("robot.inertias", inertias, 2, **kw)
+            else as_vector("inertias", inertias, 2, **kw)
         )
         if (self.inertias < 0).any():
-            raise ValueRangeError(expected("robot.inertias", "numbers >= 0", inertias))
-        self.g0 = check_positive("robot.gravity", gravity) if gravity != 0 else 0.0
+            raise ValueRangeError(expected("inertias", "numbers >= 0", inertias))
+        self.g0 = check_positive("gravity", gravity) if gravity != 0 else 0.0
 
     def _constants(self) -> tuple[float, ...]:
         """Lumped parameters as Python floats (the control loop evaluates the model thousands of

@@ -38,7 +38,7 @@ def asset_path(name: str) -> Path:
     path = _ASSETS / name
     if not path.is_file():
         available = sorted(p.name for p in _ASSETS.glob("*.urdf"))
-        raise ConfigError(expected("robot.urdf", f"one of {available} or a file path", name))
+        raise ConfigError(expected("urdf", f"one of {available} or a file path", name))
     return path
 
 
@@ -61,7 +61,7 @@ def pybullet_data_path(relative: str) -> Path:
     path = Path(pybullet_data.getDataPath()) / relative
     if not path.is_file():
         raise ConfigError(
-            expected("robot.urdf", "a file inside pybullet_data", PYBULLET_DATA_PREFIX + relative)
+            expected("urdf", "a file inside pybullet_data", PYBULLET_DATA_PREFIX + relative)
         )
     return path
 
@@ -84,6 +84,17 @@ def _rpy_matrix(rpy: Sequence[float], dtype) -> torch.Tensor:
             torch.stack([-sp, cp * sr, cp * cr]),
         ]
     )
+
+
+def _moving_ancestors(link: str, parent_joint: dict) -> set[str]:
+    """Names of the non-fixed joints between ``link`` and the root."""
+    names = set()
+    while link in parent_joint:
+        joint = parent_joint[link]
+        if joint.type != "fixed":
+            names.add(joint.name)
+        link = joint.parent
+    return names
 
 
 class URDFArm(Manipulator):
@@ -117,23 +128,27 @@ class URDFArm(Manipulator):
         super().__init__(dof=len(joint_names), dtype=dtype, device=device)
         self.chain = chain
         self.joint_names = joint_names
-        self.gravity_vector = as_vector(
-            "robot.gravity", gravity, 3, dtype=dtype, device=self.device
-        )
+        self.gravity_vector = as_vector("gravity", gravity, 3, dtype=dtype, device=self.device)
         model = URDF.from_xml_string(xml)
         frame_index = {name: i for i, name in chain.idx_to_frame.items()}
         joints = {j.name: j for j in model.joints}
         parent_joint = {j.child: j for j in model.joints}
+        self._set_joints(model, joints, parent_joint, frame_index, dtype)
+        self._set_links(model, parent_joint, frame_index, dtype)
+        self._set_point_frames(tip_link, joints, frame_index)
+        lower, upper = chain.get_joint_limits()
+        self.joint_limits = (
+            torch.as_tensor(lower, dtype=dtype, device=self.device),
+            torch.as_tensor(upper, dtype=dtype, device=self.device),
+        )
+        #: ``<limit effort>`` per joint ``(m,)`` [Nm or N], inf where the file gives none
+        self.effort_limits = torch.tensor(
+            effort_limits(xml, joint_names), dtype=dtype, device=self.device
+        )
 
-        def ancestors(link: str) -> set[str]:
-            names = set()
-            while link in parent_joint:
-                joint = parent_joint[link]
-                if joint.type != "fixed":
-                    names.add(joint.name)
-                link = joint.parent
-            return names
-
+    def _set_joints(self, model, joints, parent_joint, frame_index, dtype) -> None:
+        """Frame, unit axis z_k and type of every joint k; the chain's static offsets in dtype."""
+        joint_names = self.joint_names
         self._joint_frames = torch.tensor([frame_index[joints[n].child] for n in joint_names])
         axes = torch.stack(
             [torch.tensor(joints[n].axis or [1.0, 0.0, 0.0], dtype=dtype) for n in joint_names]
@@ -144,13 +159,16 @@ class URDFArm(Manipulator):
         self._revolute = torch.tensor(
             [joints[n].type in ("revolute", "continuous") for n in joint_names], device=self.device
         )
+
+    def _set_links(self, model, parent_joint, frame_index, dtype) -> None:
+        """Frame, mass m_i, centre of mass, inertia I_i and ancestor joints of each link i."""
         # A link counts if it has mass or a rotational inertia: URDF gives mass and inertia tensor
         # independently, and pybullet (like other rigid-body libraries) keeps the inertia of a
         # zero-mass link (franka_panda's panda_link8: mass 0, I = 0.1 * eye(3)). Dropping such
         # links made M differ from pybullet's by 0.2 on the panda (tests/robots/test_iiwa.py).
         links = [link for link in model.links if _has_inertia(link)]
         if not any(link.inertial.mass > 0 for link in links):
-            raise ConfigError(expected("robot.urdf", "links with <inertial> mass > 0", "none"))
+            raise ConfigError(expected("urdf", "links with <inertial> mass > 0", "none"))
         self._link_frames = torch.tensor([frame_index[link.name] for link in links])
         self._masses = torch.tensor([link.inertial.mass for link in links], dtype=dtype).to(
             self.device
@@ -167,26 +185,24 @@ class URDFArm(Manipulator):
         self._coms = torch.stack(coms).to(self.device)
         self._inertias = torch.stack(inertias).to(self.device)
         self._ancestor_mask = torch.tensor(
-            [[n in ancestors(link.name) for n in joint_names] for link in links],
+            [
+                [n in _moving_ancestors(link.name, parent_joint) for n in self.joint_names]
+                for link in links
+            ],
             dtype=dtype,
             device=self.device,
         )
-        point_links = [joints[n].child for n in joint_names]
+
+    def _set_point_frames(self, tip_link, joints, frame_index) -> None:
+        """The frames reported by :meth:`frame_positions`: each joint's child link, then the tip."""
+        chain = self.chain
+        point_links = [joints[n].child for n in self.joint_names]
         tip = tip_link or chain.idx_to_frame[max(chain.idx_to_frame)]
         if tip not in frame_index:
-            raise ConfigError(expected("robot.tip_link", f"one of {sorted(frame_index)}", tip))
+            raise ConfigError(expected("tip_link", f"one of {sorted(frame_index)}", tip))
         if tip not in point_links:
             point_links.append(tip)
         self._point_frames = torch.tensor([frame_index[name] for name in point_links])
-        lower, upper = chain.get_joint_limits()
-        self.joint_limits = (
-            torch.as_tensor(lower, dtype=dtype, device=self.device),
-            torch.as_tensor(upper, dtype=dtype, device=self.device),
-        )
-        #: ``<limit effort>`` per joint ``(m,)`` [Nm or N], inf where the file gives none
-        self.effort_limits = torch.tensor(
-            effort_limits(xml, joint_names), dtype=dtype, device=self.device
-        )
 
     def _exact_offsets(self, model, parent_joint, dtype) -> None:
         """pytorch-kinematics builds joint origins and axes in float32 (its URDF converter hard-codes

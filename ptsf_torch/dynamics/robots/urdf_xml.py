@@ -35,7 +35,7 @@ def _parse(xml: str) -> ET.Element:
     try:
         return ET.fromstring(xml)
     except ET.ParseError as err:
-        raise ConfigError(expected("robot.urdf", "well-formed URDF XML", str(err))) from None
+        raise ConfigError(expected("urdf", "well-formed URDF XML", str(err))) from None
 
 
 def _has_inertia(link: ET.Element) -> bool:
@@ -65,7 +65,7 @@ def check_structure(xml: str, *, backend: str = "autograd") -> None:
         if joint.get("type") not in SUPPORTED_JOINTS:
             raise ConfigError(
                 expected(
-                    "robot.urdf",
+                    "urdf",
                     f"joints of type {list(SUPPORTED_JOINTS)} for the {backend!r} backend (a "
                     "fixed-base arm)",
                     f"joint {joint.get('name')!r} of type {joint.get('type')!r}",
@@ -89,7 +89,7 @@ def check_structure(xml: str, *, backend: str = "autograd") -> None:
             if not body_has_inertia(child):
                 raise ConfigError(
                     expected(
-                        "robot.urdf",
+                        "urdf",
                         "an <inertial> (mass or inertia > 0) on the link moved by every movable "
                         "joint, or on a link fixed to it",
                         f"link {child!r} of joint {joint.get('name')!r} without one",
@@ -149,7 +149,7 @@ def lock_joints(xml: str, locked: Mapping[str, float] | None) -> str:
     for name, value in dict(locked).items():
         if name not in movable:
             raise ConfigError(
-                expected("robot.locked_joints", f"names of movable joints from {movable}", name)
+                expected("locked_joints", f"names of movable joints from {movable}", name)
             )
         joint = joints[name]
         limit = joint.find("limit")
@@ -157,7 +157,7 @@ def lock_joints(xml: str, locked: Mapping[str, float] | None) -> str:
             lo, hi = float(limit.get("lower", "-inf")), float(limit.get("upper", "inf"))
             if not lo <= float(value) <= hi:
                 raise ConfigError(
-                    expected(f"robot.locked_joints.{name}", f"a position in [{lo}, {hi}]", value)
+                    expected(f"locked_joints.{name}", f"a position in [{lo}, {hi}]", value)
                 )
         _fix_joint(joint, float(value))
     return ET.tostring(root, encoding="unicode")

@@ -211,7 +211,7 @@ def test_forward_without_grad_is_detached():
 
 
 def test_unknown_backend_suggests_closest():
-    with pytest.raises(ConfigError, match=r"robot\.backend: expected did you mean 'pinocchio'"):
+    with pytest.raises(ConfigError, match=r"backend: expected did you mean 'pinocchio'"):
         urdf_robot("planar3.urdf", backend="pinochio")
     with pytest.raises(ConfigError, match=r"one of \['autograd', 'pinocchio'\]"):
         urdf_robot("planar3.urdf", backend="mujoco")
@@ -220,7 +220,7 @@ def test_unknown_backend_suggests_closest():
 @pytest.mark.parametrize("backend", ["autograd", "pinocchio"])
 def test_unsupported_joint_type_raises_before_parsing(backend):
     xml = SPATIAL_URDF.replace('name="j3" type="prismatic"', 'name="j3" type="planar"')
-    with pytest.raises(ConfigError, match=r"robot\.urdf: expected joints of type .*'j3'.*planar"):
+    with pytest.raises(ConfigError, match=r"urdf: expected joints of type .*'j3'.*planar"):
         urdf_robot(xml, backend=backend)
 
 
@@ -241,15 +241,15 @@ def test_massless_link_with_massive_fixed_child_is_accepted():
 
 def test_locked_joint_errors():
     urdf = ROBOTS["panda"][0]
-    with pytest.raises(ConfigError, match=r"robot\.locked_joints: expected names of movable"):
+    with pytest.raises(ConfigError, match=r"locked_joints: expected names of movable"):
         urdf_robot(urdf, locked_joints={"panda_joint8": 0.0})  # a fixed joint
-    with pytest.raises(ConfigError, match=r"robot\.locked_joints\.panda_finger_joint1"):
+    with pytest.raises(ConfigError, match=r"locked_joints\.panda_finger_joint1"):
         urdf_robot(urdf, locked_joints={"panda_finger_joint1": 0.5})  # outside [0, 0.04]
 
 
 def test_missing_pinocchio_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "pinocchio", None)  # import pinocchio -> ImportError
-    with pytest.raises(ConfigError, match=r'robot\.backend: .*pip install -e "\.\[robots\]"'):
+    with pytest.raises(ConfigError, match=r'backend: .*pip install -e "\.\[robots\]"'):
         urdf_robot("planar3.urdf", backend="pinocchio")
 
 

@@ -66,25 +66,23 @@ def test_config_limits_without_urdf_source():
 
 
 def test_u_min_above_u_max_raises_naming_the_joints():
-    with pytest.raises(ConfigError, match=r"qp\.u_min/u_max: expected u_min < u_max .*\[1\]"):
+    with pytest.raises(ConfigError, match=r"u_min/u_max: expected u_min < u_max .*\[1\]"):
         resolve_input_limits(TwoLinkArm(), u_min=[-1.0, 3.0], u_max=[1.0, 2.0])
 
 
 def test_wrong_number_of_limits_raises():
-    with pytest.raises(ConfigError, match=r"qp\.u_max: expected null, a number or 2 numbers"):
+    with pytest.raises(ConfigError, match=r"u_max: expected null, a number or 2 numbers"):
         resolve_input_limits(TwoLinkArm(), u_max=[1.0, 2.0, 3.0])
 
 
 def test_urdf_limits_and_config_limits_together_raise():
     arm = urdf_robot("planar3.urdf", gravity=PLANAR_GRAVITY, torque_limits="urdf")
-    with pytest.raises(ConfigError, match=r"qp\.u_min/u_max: expected null with robot\.torque"):
+    with pytest.raises(ConfigError, match=r"u_min/u_max: expected null with torque"):
         resolve_input_limits(arm, u_max=[1.0, 1.0, 1.0])
 
 
 def test_bad_torque_limits_value_raises_before_parsing():
-    with pytest.raises(
-        ConfigError, match=r"robot\.torque_limits: expected one of \[None, 'urdf'\]"
-    ):
+    with pytest.raises(ConfigError, match=r"torque_limits: expected one of \[None, 'urdf'\]"):
         urdf_robot("no_such_file.urdf", torque_limits="file")
 
 

@@ -145,15 +145,15 @@ def test_coriolis_matrix_uses_custom_parameters():
 @pytest.mark.parametrize(
     "kwargs, name",
     [
-        (dict(masses=-1.0), "robot.masses"),
-        (dict(masses=[1.0, 0.0]), "robot.masses"),
-        (dict(masses=[1.0, float("nan")]), "robot.masses"),
-        (dict(lengths=[1.0, 1.0, 1.0]), "robot.lengths"),
-        (dict(lengths=[1.0, -2.0]), "robot.lengths"),
-        (dict(com=[0.5, 1.5]), "robot.com"),
-        (dict(com=[0.5]), "robot.com"),
-        (dict(inertias=[0.1, -0.1]), "robot.inertias"),
-        (dict(gravity=-9.81), "robot.gravity"),
+        (dict(masses=-1.0), "masses"),
+        (dict(masses=[1.0, 0.0]), "masses"),
+        (dict(masses=[1.0, float("nan")]), "masses"),
+        (dict(lengths=[1.0, 1.0, 1.0]), "lengths"),
+        (dict(lengths=[1.0, -2.0]), "lengths"),
+        (dict(com=[0.5, 1.5]), "com"),
+        (dict(com=[0.5]), "com"),
+        (dict(inertias=[0.1, -0.1]), "inertias"),
+        (dict(gravity=-9.81), "gravity"),
     ],
 )
 def test_invalid_parameters_name_the_parameter(kwargs, name):
