@@ -1,4 +1,4 @@
-"""Your own robot, barrier and disturbance: PTSC vs PTSGPC in < 60 lines (README "Guide").
+"""Your own robot, barrier, disturbance and nominal law: PTSC vs PTSGPC (README "Guide").
 Run: python experiments/your_robot.py [runs] [horizon]   (CI runs it with 2 runs, 0.3 s)."""
 
 import sys
@@ -6,10 +6,8 @@ import tempfile
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
 
-from ptsf_torch.app.config import config_dir
-from ptsf_torch.app.train import run
+import ptsf_torch
 from ptsf_torch.safety import Barrier
 
 LINK = """<link name="l{i}"><inertial><origin xyz="{c} 0 0"/><mass value="{m}"/><inertia ixx="0"
@@ -55,13 +53,18 @@ class Payload:
         return d if self.offset is None else d + self.offset.view(-1, *[1] * (x.dim() - 2), 2)
 
 
-if __name__ == "__main__":  # 4. compose the paper's study with the three parts and run it
+def damped_pd(reference, *, order, kp, kd, dtype=torch.float64, device="cpu"):
+    """4. The nominal law u_nom(t, x) = kp (q_d - q) - kd dq (no velocity feedforward)."""
+    return lambda t, x: kp * (reference(t, 1).to(x) - x[..., :2]) - kd * x[..., 2:]
+
+
+if __name__ == "__main__":  # 5. compose the paper's study with the four parts and run it
     runs, horizon = (sys.argv[1:] + ["20", "3.0"])[:2]
     out = Path(tempfile.mkdtemp(prefix="your_robot_"))
-    overrides = [f"runs={runs}", f"sim.horizon={horizon}", "output.figures=false", "progress=false",
-                 "reference.amplitude=[1.0,1.0]", "reference.offset=[1.5,0.0]"]  # fmt: skip
-    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
-        cfg = compose("config", overrides=["+experiment=two_link", *overrides])
+    cfg = ptsf_torch.compose_config(
+        ["+experiment=two_link", f"runs={runs}", f"sim.horizon={horizon}", "progress=false",
+         "output.figures=false", "reference.amplitude=[1.0,1.0]", "reference.offset=[1.5,0.0]"]
+    )  # fmt: skip
     cfg.robot = {"_target_": "ptsf_torch.dynamics.robots.urdf_robot", "urdf": str(write_urdf(out / "a.urdf")),
                  "gravity": [0.0, -9.81, 0.0]}  # fmt: skip
     cfg.barrier = {"_target_": "__main__.DiscBarrier", "centre": [1.5, 0.0], "radius": 0.8}
@@ -69,8 +72,7 @@ if __name__ == "__main__":  # 4. compose the paper's study with the three parts 
         "model": {"_target_": "__main__.Payload", "weight": 8.0},
         "offset_width": 3.0,
     }
-    metrics = run(cfg, out)  # trains the GP, simulates nominal / PTSC / PTSGPC / oracle
+    cfg.nominal = {"_target_": "__main__.damped_pd", "kp": 50.0, "kd": 25.0}
+    results = ptsf_torch.build(cfg).run(out)  # GP, nominal / PTSC / PTSGPC / oracle, metrics
     for name in ("ptsc", "ptsgpc"):
-        print(
-            name, "strict PTSf rate per window:", metrics["controllers"][name]["ptsf_rate_strict"]
-        )
+        print(name, "strict PTSf rate per window:", results.rates(name)["strict"])
