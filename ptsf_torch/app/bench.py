@@ -53,7 +53,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from ptsf_torch.app.bench_finetune import finetune_item
+from ptsf_torch.app.bench_finetune import finetune_item, train_child
 from ptsf_torch.app.bench_robots import robot_dynamics_item, robot_dynamics_markdown
 from ptsf_torch.app.config import config_dir
 from ptsf_torch.control.controllers import PTSGPC
@@ -299,14 +299,9 @@ def _in_child(fn, *args):
 
 
 def full_experiment(overrides: list[str]) -> dict:
-    with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "ptsf_torch.app.train", *overrides, f"hydra.run.dir={tmp}"]
-        start = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        wall = time.perf_counter() - start
-        if proc.returncode != 0:
-            return {"error": proc.stderr[-2000:], "wall_s": wall}
-        metrics = json.loads((Path(tmp) / "metrics.json").read_text())
+    metrics, wall, error = train_child(overrides, "metrics.json")
+    if error:
+        return {"error": error, "wall_s": wall}
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     return {
         "wall_s": wall,

@@ -24,6 +24,19 @@ from omegaconf import DictConfig
 __all__ = ["finetune_item"]
 
 
+def train_child(overrides: list[str], result: str) -> tuple[dict | None, float, str | None]:
+    """``python -m ptsf_torch.train <overrides>`` in a temporary run folder: (its ``result``
+    JSON file, wall seconds, None) or (None, wall, the end of stderr) when it failed."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "ptsf_torch.train", *overrides, f"hydra.run.dir={tmp}"]
+        start = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        wall = time.perf_counter() - start
+        if proc.returncode != 0:
+            return None, wall, proc.stderr[-2000:]
+        return json.loads((Path(tmp) / result).read_text()), wall, None
+
+
 def finetune_item(b: DictConfig, quick: bool, targets: list[dict]) -> dict | None:
     """Run the item if ``bench.finetune.enabled``; appends its row to ``targets``."""
     if not b.enabled:
@@ -38,17 +51,8 @@ def finetune_item(b: DictConfig, quick: bool, targets: list[dict]) -> dict | Non
             }
         )
         return {"skipped": "quick mode; finetune_item(b, quick=False, ...) or the full bench"}
-    overrides = list(b.overrides)
-    with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "ptsf_torch.app.train", *overrides, f"hydra.run.dir={tmp}"]
-        start = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        wall = time.perf_counter() - start
-        if proc.returncode != 0:
-            out = {"error": proc.stderr[-2000:], "wall_s": wall}
-        else:
-            res = json.loads((Path(tmp) / "finetune.json").read_text())
-            out = _summary(res, wall)
+    res, wall, error = train_child(list(b.overrides), "finetune.json")
+    out = {"error": error, "wall_s": wall} if error else _summary(res, wall)
     met = "error" not in out and wall <= float(b.target_s)
     targets.append(
         {

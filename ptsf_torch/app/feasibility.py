@@ -221,17 +221,9 @@ def sampled_data_constant(setup: MonteCarloSetup) -> float:
 
 
 def make_chain(setup: MonteCarloSetup) -> BarrierChain:
-    """A fresh chain, built exactly as ``MonteCarloSetup.controller`` builds a filter's."""
-    s = setup
-    return BarrierChain(
-        s.barrier,
-        order=s.system.order,
-        dof=s.system.block_dim,
-        schedule=s.schedule,
-        gains=s.gains,
-        dt=s.dt,
-        kappa=s.kappa,
-    )
+    """A fresh chain, built exactly as ``MonteCarloSetup.controller`` builds a filter's
+    (``MonteCarloSetup.chain``: with the study's phi cap, which this tool used to leave out)."""
+    return setup.chain()
 
 
 def window_constraint(setup, qp: SafetyQP, t: float, x: torch.Tensor, mu, eta) -> dict:

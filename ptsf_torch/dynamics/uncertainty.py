@@ -48,13 +48,7 @@ class SinusoidalUncertainty:
                 raise ShapeError(expected(name, f"a {m} x {m} matrix", t.tolist()))
         self.m = m
         self.state_dim = state_dim
-        self.offset = None
-        if offset is not None:
-            self.offset = torch.as_tensor(offset, dtype=dtype, device=device)
-            if self.offset.shape[-1] != m:
-                raise ShapeError(
-                    expected("offset", f"shape (R, {m}) or ({m},)", tuple(self.offset.shape))
-                )
+        self.offset = as_offset(offset, m, dtype=dtype, device=device)
 
     def with_offset(self, offset: torch.Tensor) -> SinusoidalUncertainty:
         """Same d plus a per-run ``offset (R, m)``."""
@@ -88,6 +82,16 @@ class SinusoidalUncertainty:
                 off = off.reshape(off.shape[0], *([1] * (d.ndim - 2)), off.shape[1])
             d = d + off
         return d
+
+
+def as_offset(offset, m: int, *, dtype, device) -> torch.Tensor | None:
+    """A per-run offset of d as a tensor ``(R, m)`` or ``(m,)`` (None stays None)."""
+    if offset is None:
+        return None
+    out = torch.as_tensor(offset, dtype=dtype, device=device)
+    if out.shape[-1] != m:
+        raise ShapeError(expected("offset", f"shape (R, {m}) or ({m},)", tuple(out.shape)))
+    return out
 
 
 def sample_offsets(

@@ -143,6 +143,19 @@ class MonteCarloSetup:
             )
         return sub
 
+    def chain(self) -> BarrierChain:
+        """A fresh barrier chain of this study (every filter and the feasibility tool use it)."""
+        return BarrierChain(
+            self.barrier,
+            order=self.system.order,
+            dof=self.system.block_dim,
+            schedule=self.schedule,
+            gains=self.gains,
+            dt=self.dt,
+            kappa=self.kappa,
+            cap=self.cap,
+        )
+
     def controller(self, spec: ControllerSpec):
         if not spec.filter:
             return NominalController(self.nominal)
@@ -154,15 +167,7 @@ class MonteCarloSetup:
             input_map=self.input_map,
         )
         model = build_model(spec.model, context, online=spec.online)
-        chain = BarrierChain(
-            self.barrier,
-            order=self.system.order,
-            dof=self.system.block_dim,
-            schedule=self.schedule,
-            gains=self.gains,
-            dt=self.dt,
-            cap=self.cap,
-        )
+        chain = self.chain()
         qp = SafetyQP(
             num_inputs=self.system.block_dim,
             num_constraints=self.barrier.dim,

@@ -24,8 +24,9 @@ import numpy as np
 import torch
 
 from ptsf_torch.core.checks import check_last_dim
-from ptsf_torch.core.exceptions import ConfigError, ShapeError, expected
+from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.settings import DEFAULT_DTYPE
+from ptsf_torch.dynamics.uncertainty import as_offset
 
 __all__ = ["PayloadFrictionUncertainty"]
 
@@ -78,13 +79,7 @@ class PayloadFrictionUncertainty:
             coulomb_velocity=self.coulomb_velocity,
         )
         self._pools = _payload_pools(engine, payload_link, float(payload_mass), payload_com)
-        self.offset = None
-        if offset is not None:
-            self.offset = torch.as_tensor(offset, dtype=dtype, device=device)
-            if self.offset.shape[-1] != m:
-                raise ShapeError(
-                    expected("offset", f"shape (R, {m}) or ({m},)", tuple(self.offset.shape))
-                )
+        self.offset = as_offset(offset, m, dtype=dtype, device=device)
 
     def _copy(self, offset) -> PayloadFrictionUncertainty:
         new = object.__new__(PayloadFrictionUncertainty)
