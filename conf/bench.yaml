@@ -35,6 +35,8 @@ bench:
     experiment_speedup: 10.0
     throughput_r1000: 100000.0
     peak_memory_gib: 4.0
+    import_s: 2.0           # issue 19: start-up on this 2-core machine
+    help_s: 3.0
   robot_dynamics:           # issue 15: one batched M, C, G call per backend and robot (conf/robot)
     enabled: true
     robots: [iiwa7, panda, planar3, two_link_urdf]

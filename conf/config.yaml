@@ -10,6 +10,7 @@ defaults:
   - controller@controllers.ptsc: ptsc
   - controller@controllers.ptsgpc: ptsgpc
   - controller@controllers.oracle: oracle
+  - override hydra/help: ptsf
   - _self_
 
 experiment_name: default

@@ -298,6 +298,26 @@ def _in_child(fn, *args):
         return pool.submit(fn, *args).result()
 
 
+def startup_times(repeats: int) -> dict:
+    """Item 0 (issue 19): wall seconds of ``python -c "import ptsf_torch"`` and of
+    ``python -m ptsf_torch.train --help`` in fresh processes, the median of ``repeats`` each."""
+
+    def wall(cmd: list[str]) -> float:
+        start = time.perf_counter()
+        subprocess.run(cmd, capture_output=True, check=True)
+        return time.perf_counter() - start
+
+    commands = {
+        "import_s": [sys.executable, "-c", "import ptsf_torch"],
+        "help_s": [sys.executable, "-m", "ptsf_torch.train", "--help"],
+    }
+    out = {
+        key: statistics.median(wall(cmd) for _ in range(repeats)) for key, cmd in commands.items()
+    }
+    out["repeats"] = repeats
+    return out
+
+
 def full_experiment(overrides: list[str]) -> dict:
     metrics, wall, error = train_child(overrides, "metrics.json")
     if error:
@@ -452,6 +472,11 @@ def _targets(res: dict, tg: DictConfig) -> list[dict]:
         ("control step p99 (1 robot)", lat["p99_ms"], tg.step_p99_ms, "ms", True),
         ("robot-steps/s at R = 1000", r1000, tg.throughput_r1000, "/s", False),
     ]
+    if "startup" in res:
+        rows += [
+            ("import ptsf_torch", res["startup"]["import_s"], tg.import_s, "s", True),
+            ("python -m ptsf_torch.train --help", res["startup"]["help_s"], tg.help_s, "s", True),
+        ]
     if exp and "wall_s" in exp and "error" not in exp:
         rows += [
             ("full experiment wall", exp["wall_s"], tg.experiment_s, "s", True),
@@ -559,6 +584,7 @@ def _items(cfg: DictConfig, quick: bool, streaming: dict) -> list:
         return lambda res: res.__setitem__(key, fn())
 
     items = [
+        ("start-up (child processes)", put("startup", lambda: startup_times(1 if quick else 3))),
         ("control-step latency", put("latency", lambda: control_step_latency(cfg, steps_lat))),
         (
             "batched throughput",

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.optimize import linprog
 
 from ptsf_torch.core.settings import FARKAS_TOL
 
@@ -76,6 +75,8 @@ def farkas_certificate(A: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, 
     for r in range(R):
         A_eq = np.vstack([An[r].T, np.ones((1, k))])
         b_eq = np.concatenate([np.zeros(m), [1.0]])
+        from scipy.optimize import linprog  # on first use: importing the package stays light
+
         res = linprog(-bn[r], A_eq=A_eq, b_eq=b_eq, bounds=[(0, None)] * k, method="highs")
         if res.status == 0 and -res.fun > FARKAS_TOL:
             feasible[r] = False
@@ -120,6 +121,8 @@ def feasible_gains(
         b_ub = K0[r] - rho[r]
         cost = np.concatenate([np.zeros(m), 1.0 / np.maximum(lo[r], 1e-12)])
         bounds = ub + [(float(lo[r, i]), max(float(c_high), float(lo[r, i]))) for i in range(dh)]
+        from scipy.optimize import linprog
+
         res = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs")
         if res.status == 0:
             c[r] = np.maximum(res.x[m:], lo[r])
