@@ -39,7 +39,7 @@ from ptsf_torch.core.progress import progress as progress_bar
 from ptsf_torch.core.settings import GP_JITTER, GP_MAX_CHOLESKY_SIZE, GP_NOISE_LOWER_BOUND
 from ptsf_torch.learning.data import TrainingData
 from ptsf_torch.learning.kernels import (
-    KERNELS,
+    check_kernel,
     kernel_from_sqdist,
     kernel_matrix,
     make_gpytorch_kernel,
@@ -97,8 +97,7 @@ def _check_arguments(
     kernel, structure, variance_mode, lengthscale, signal_std, noise_std, rq_alpha
 ) -> torch.Tensor:
     """The lengthscale as a float64 tensor, once kernel, modes and hyperparameters are checked."""
-    if kernel not in KERNELS:
-        raise ConfigError(expected("kernel", f"one of {list(KERNELS)}", kernel))
+    check_kernel(kernel)
     if structure not in ("auto", "dense"):
         raise ConfigError(expected("structure", "'auto' or 'dense'", structure))
     if variance_mode not in ("exact", "cached"):

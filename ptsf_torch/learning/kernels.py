@@ -15,7 +15,10 @@ variance s^2 (GPyTorch ``outputscale``):
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import gpytorch
 import torch
@@ -24,33 +27,85 @@ from ptsf_torch.core.exceptions import ConfigError, expected
 
 __all__ = [
     "KERNELS",
+    "Kernel",
+    "check_kernel",
     "make_gpytorch_kernel",
     "kernel_matrix",
     "kernel_from_sqdist",
     "lipschitz_constant",
 ]
 
-KERNELS = ("rbf", "matern32", "matern52", "rq")
+
+def _rbf(sq, s, a):
+    return s * torch.exp(-0.5 * sq)
 
 
-def _check(name: str) -> None:
+def _rq(sq, s, a):
+    return s * (1 + sq / (2 * a)).pow(-a)
+
+
+def _matern(nu: float):
+    """Matern 3/2 or 5/2 of the squared distance; sqrt is not differentiable at 0, the tiny
+    floor keeps gradients finite there."""
+
+    def k(sq, s, a):
+        r = (sq + 1e-30).sqrt()
+        if nu == 1.5:
+            z = math.sqrt(3) * r
+            return s * (1 + z) * torch.exp(-z)
+        z = math.sqrt(5) * r
+        return s * (1 + z + z**2 / 3) * torch.exp(-z)
+
+    return k
+
+
+def _rq_slope(a):
+    r = torch.sqrt(2 * a / (2 * a + 1))
+    return r * (1 + r**2 / (2 * a)).pow(-a - 1)
+
+
+_P = (1 + math.sqrt(5)) / 2  # where the Matern 5/2 profile is steepest
+
+
+@dataclass(frozen=True)
+class Kernel:
+    """One stationary kernel: its GPyTorch base kernel, k(sq) with outputscale s (and the rq
+    alpha a), and the max slope max_r |dk/dr| / s (for L_k)."""
+
+    gpytorch: Callable[..., gpytorch.kernels.Kernel]
+    of_sqdist: Callable[..., torch.Tensor]
+    max_slope: Callable[[torch.Tensor | None], float | torch.Tensor]
+
+
+#: kernel name -> Kernel (a new kernel is one entry; the config's ``kernel.kernel`` choices and
+#: every check come from here)
+KERNELS: dict[str, Kernel] = {
+    "rbf": Kernel(gpytorch.kernels.RBFKernel, _rbf, lambda a: math.exp(-0.5)),
+    "matern32": Kernel(
+        functools.partial(gpytorch.kernels.MaternKernel, nu=1.5),
+        _matern(1.5),
+        lambda a: math.sqrt(3) * math.exp(-1.0),
+    ),
+    "matern52": Kernel(
+        functools.partial(gpytorch.kernels.MaternKernel, nu=2.5),
+        _matern(2.5),
+        lambda a: math.sqrt(5) / 3 * _P * (1 + _P) * math.exp(-_P),
+    ),
+    "rq": Kernel(gpytorch.kernels.RQKernel, _rq, _rq_slope),
+}
+
+
+def check_kernel(name: str) -> Kernel:
+    """The registry entry of ``name`` (the one check of a kernel name)."""
     if name not in KERNELS:
         raise ConfigError(expected("kernel", f"one of {list(KERNELS)}", name))
+    return KERNELS[name]
 
 
 def make_gpytorch_kernel(
     name: str, batch_shape: torch.Size, ard_num_dims: int | None
 ) -> gpytorch.kernels.ScaleKernel:
-    _check(name)
-    kw = dict(batch_shape=batch_shape, ard_num_dims=ard_num_dims)
-    if name == "rbf":
-        base = gpytorch.kernels.RBFKernel(**kw)
-    elif name == "matern32":
-        base = gpytorch.kernels.MaternKernel(nu=1.5, **kw)
-    elif name == "matern52":
-        base = gpytorch.kernels.MaternKernel(nu=2.5, **kw)
-    else:
-        base = gpytorch.kernels.RQKernel(**kw)
+    base = check_kernel(name).gpytorch(batch_shape=batch_shape, ard_num_dims=ard_num_dims)
     return gpytorch.kernels.ScaleKernel(base, batch_shape=batch_shape)
 
 
@@ -64,7 +119,7 @@ def kernel_matrix(
 ) -> torch.Tensor:
     """k(x1, x2) ``(..., Q, N)`` for ``x1 (..., Q, d)``, ``x2 (..., N, d)``,
     ``lengthscale (..., 1, d or 1)``, ``outputscale (...)``, ``rq_alpha (...)``."""
-    _check(name)
+    check_kernel(name)
     a = x1 / lengthscale
     b = x2 / lengthscale
     sq = (
@@ -85,21 +140,7 @@ def kernel_from_sqdist(
 ) -> torch.Tensor:
     """k as a function of the squared scaled distance ``sq`` (any shape, broadcast with
     ``outputscale`` and ``rq_alpha``)."""
-    sq = sq.clamp_min(0.0)
-    if name == "rbf":
-        return outputscale * torch.exp(-0.5 * sq)
-    if name == "rq":
-        return outputscale * (1 + sq / (2 * rq_alpha)).pow(-rq_alpha)
-    # Matern: sqrt is not differentiable at 0; the tiny floor keeps gradients finite there.
-    r = (sq + 1e-30).sqrt()
-    if name == "matern32":
-        z = math.sqrt(3) * r
-        return outputscale * (1 + z) * torch.exp(-z)
-    if name == "matern52":
-        z = math.sqrt(5) * r
-        return outputscale * (1 + z + z**2 / 3) * torch.exp(-z)
-    _check(name)
-    raise AssertionError
+    return check_kernel(name).of_sqdist(sq.clamp_min(0.0), outputscale, rq_alpha)
 
 
 def lipschitz_constant(
@@ -114,16 +155,7 @@ def lipschitz_constant(
     p = (1 + sqrt(5))/2; rq: s^2 r* (1 + r*^2/(2a))^(-a-1), r* = sqrt(2a / (2a + 1)).
     ``lengthscale (..., 1, d)``, ``outputscale (...)``.
     """
-    _check(name)
+    kernel = check_kernel(name)
     lmin = lengthscale.amin(dim=(-1, -2))
-    if name == "rbf":
-        c = math.exp(-0.5) * torch.ones_like(lmin)
-    elif name == "matern32":
-        c = math.sqrt(3) * math.exp(-1.0) * torch.ones_like(lmin)
-    elif name == "matern52":
-        p = (1 + math.sqrt(5)) / 2
-        c = math.sqrt(5) / 3 * p * (1 + p) * math.exp(-p) * torch.ones_like(lmin)
-    else:
-        r = torch.sqrt(2 * rq_alpha / (2 * rq_alpha + 1))
-        c = r * (1 + r**2 / (2 * rq_alpha)).pow(-rq_alpha - 1)
+    c = kernel.max_slope(rq_alpha) * torch.ones_like(lmin)
     return outputscale * c / lmin

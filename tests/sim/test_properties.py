@@ -228,7 +228,7 @@ def test_phi_is_monotone_and_at_least_one(T, alpha, a, b, cap):
 # ------------------------------------------------------------------------------- GP posterior
 @SETTINGS
 @given(
-    st.sampled_from(KERNELS),
+    st.sampled_from(list(KERNELS)),
     st.integers(1, 25),
     st.floats(0.1, 3.0),
     st.floats(0.1, 3.0),
