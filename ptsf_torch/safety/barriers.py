@@ -63,29 +63,27 @@ class Barrier(ABC):
         return len(self.names)
 
     def __init_subclass__(cls, **kwargs) -> None:
-        """Every subclass's ``__call__`` checks its input's last dimension first: a full state
-        ``x (..., m*n)`` passed for the positions ``x_1 (..., m)`` is a ShapeError naming the
-        fix, not a bare broadcasting RuntimeError from deep inside h."""
+        """Every subclass's ``__call__``, ``jacobian`` and ``curvature`` check their input's
+        last dimension first: a full state ``x (..., m*n)`` passed for the positions ``x_1
+        (..., m)`` is a ShapeError naming the fix, not a bare broadcasting RuntimeError (or a
+        silently wrong shape) from deep inside h."""
         super().__init_subclass__(**kwargs)
-        call = cls.__dict__.get("__call__")
-        if call is None or getattr(call, "_checks_input", False):
-            return
+        for name in ("__call__", "jacobian", "curvature"):
+            method = cls.__dict__.get(name)
+            if method is not None and not getattr(method, "_checks_input", False):
+                setattr(cls, name, _checking_input(method))
 
-        def checked(self, x1, *args, **kw):
-            if x1.shape[-1:] != (self.input_dim,):
-                raise ShapeError(
-                    expected(
-                        "x1",
-                        f"positions of shape (..., {self.input_dim}); for a full state x pass "
-                        f"x[..., :{self.input_dim}]",
-                        tuple(x1.shape),
-                    )
+    def check_positions(self, x1: torch.Tensor) -> None:
+        """``x1`` must be positions ``(..., m)`` (ShapeError naming the fix otherwise)."""
+        if x1.shape[-1:] != (self.input_dim,):
+            raise ShapeError(
+                expected(
+                    "x1",
+                    f"positions of shape (..., {self.input_dim}); for a full state x pass "
+                    f"x[..., :{self.input_dim}]",
+                    tuple(x1.shape),
                 )
-            return call(self, x1, *args, **kw)
-
-        checked._checks_input = True
-        checked.__doc__, checked.__name__ = call.__doc__, call.__name__
-        cls.__call__ = checked
+            )
 
     @abstractmethod
     def __call__(self, x1: torch.Tensor) -> torch.Tensor:
@@ -93,6 +91,7 @@ class Barrier(ABC):
 
     def jacobian(self, x1: torch.Tensor) -> torch.Tensor:
         """dh/dx_1 ``(..., d_h, m)`` (autograd default; override when analytic)."""
+        self.check_positions(x1)
         flat = x1.reshape(-1, self.input_dim)
         if self.functorch:
             J = vmap(jacfwd(self.__call__))(flat)
@@ -113,6 +112,7 @@ class Barrier(ABC):
     def curvature(self, x1: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """v^T (d^2 h / dx_1^2) v per output ``(..., d_h)`` for ``x1, v (..., m)`` (the second
         directional derivative; autograd default)."""
+        self.check_positions(x1)
 
         def jv(q):
             return (self.jacobian(q) @ v.unsqueeze(-1)).squeeze(-1)
@@ -127,6 +127,18 @@ class Barrier(ABC):
             return autograd_jvp(self.__call__, (q,), (v,))[1]
 
         return autograd_jvp(dir1, (x1,), (v,))[1]
+
+
+def _checking_input(method):
+    """``method(self, x1, ...)`` preceded by ``self.check_positions(x1)``."""
+
+    def checked(self, x1, *args, **kw):
+        self.check_positions(x1)
+        return method(self, x1, *args, **kw)
+
+    checked._checks_input = True
+    checked.__doc__, checked.__name__ = method.__doc__, method.__name__
+    return checked
 
 
 class LinearBarrier(Barrier):

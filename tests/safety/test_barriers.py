@@ -65,3 +65,18 @@ def test_paper_joint_set_lies_inside_task_space_quadrant_set():
     assert (a & ~b).any()  # and strictly larger
     q_counter = torch.tensor([math.pi / 4, -math.pi / 4 - 0.1], dtype=D)
     assert (ts(q_counter) > 0).all() and js(q_counter)[2] < 0
+
+
+def test_jacobian_and_curvature_of_a_full_state_name_the_fix():
+    """Before: LinearBarrier.jacobian of x (3, 4) silently returned (3, 4, 2) and the autograd
+    default raised a bare reshape RuntimeError."""
+    import pytest
+    import torch
+
+    from ptsf_torch.core.exceptions import ShapeError
+    from ptsf_torch.safety import paper_joint_barrier
+
+    b, x = paper_joint_barrier(), torch.zeros(3, 4, dtype=torch.float64)
+    for call in (lambda: b.jacobian(x), lambda: b.curvature(x, x), lambda: b(x)):
+        with pytest.raises(ShapeError, match=r"x\[\.\.\., :2\]"):
+            call()
