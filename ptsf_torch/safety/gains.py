@@ -34,6 +34,18 @@ __all__ = ["GainPolicy", "GAIN_POLICIES"]
 GAIN_POLICIES = ("theorem1", "feasible")
 
 
+def _positive_numbers(value, *, scalar: bool = False) -> bool:
+    """Finite numbers > 0: one number, or (unless ``scalar``) any nested list of them; no bools
+    or strings."""
+    if isinstance(value, bool) or (scalar and not isinstance(value, int | float)):
+        return False
+    try:
+        t = torch.as_tensor(value, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        return False
+    return t.numel() > 0 and bool(torch.isfinite(t).all() and (t > 0).all())
+
+
 @dataclass
 class GainPolicy:
     """How chain gains are chosen. ``c_last``: c_n (scalar or one per barrier). ``fixed``: if
@@ -57,24 +69,22 @@ class GainPolicy:
             raise ValueRangeError(
                 expected("feasibility_margin", "a number >= 0", self.feasibility_margin)
             )
-        c = torch.as_tensor(self.c_last, dtype=torch.float64)
-        if not (c > 0).all():
-            raise ValueRangeError(expected("c_last", "numbers > 0", self.c_last))
-        if not self.floor > 0:
-            raise ValueRangeError(expected("floor", "a number > 0", self.floor))
-        if not self.margin > 0:
+        if not _positive_numbers(self.c_last):
+            raise ValueRangeError(expected("c_last", "finite numbers > 0", self.c_last))
+        if not _positive_numbers(self.floor, scalar=True):
+            raise ValueRangeError(expected("floor", "a finite number > 0", self.floor))
+        if not _positive_numbers(self.margin, scalar=True):
             raise ValueRangeError(
-                expected("margin", "a number > 0 (strict inequality)", self.margin)
+                expected("margin", "a finite number > 0 (strict inequality)", self.margin)
             )
-        if self.ceiling is not None and not self.ceiling >= self.floor:
-            raise ValueRangeError(
-                expected("ceiling", f"a number >= floor = {self.floor}", self.ceiling)
-            )
-        if (
-            self.fixed is not None
-            and not (torch.as_tensor(self.fixed, dtype=torch.float64) > 0).all()
+        if self.ceiling is not None and not (
+            _positive_numbers(self.ceiling, scalar=True) and self.ceiling >= self.floor
         ):
-            raise ValueRangeError(expected("fixed", "numbers > 0", self.fixed))
+            raise ValueRangeError(
+                expected("ceiling", f"a number >= floor = {self.floor} (finite)", self.ceiling)
+            )
+        if self.fixed is not None and not _positive_numbers(self.fixed):
+            raise ValueRangeError(expected("fixed", "finite numbers > 0", self.fixed))
 
     def choose(
         self, i: int, h: torch.Tensor, dh: torch.Tensor, default_ceiling: float

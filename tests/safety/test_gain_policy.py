@@ -216,3 +216,19 @@ def test_feasible_kind_keeps_the_rule_gains_when_they_are_feasible():
             assert chain.gains_feasible is None
     torch.testing.assert_close(gains["theorem1"], _col(2.3, 1.0), rtol=1e-14, atol=0)
     torch.testing.assert_close(gains["feasible"], gains["theorem1"], rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(margin=float("inf")), "margin"),
+        (dict(c_last=float("inf")), "c_last"),
+        (dict(fixed=[float("inf")]), "fixed"),
+        (dict(floor="1"), "floor"),
+        (dict(ceiling=float("nan")), "ceiling"),
+    ],
+)
+def test_non_finite_or_non_numeric_gains_are_refused(kwargs, name):
+    """Before: inf was accepted for margin, c_last and fixed; floor="1" raised a bare TypeError."""
+    with pytest.raises(ValueRangeError, match=rf"^{name}: expected"):
+        GainPolicy(**kwargs)
