@@ -118,17 +118,16 @@ def with_config_path(
     err: Exception, section: str | None, by_argument: dict | None = None
 ) -> Exception:
     """``err`` with the config path of the argument its message starts with (see
-    :func:`config_path`); a message that names no argument gets ``section: `` in front, and one
-    that already starts with its path is returned as it is."""
+    :func:`config_path`): ``c_last: ...`` in section ``safety.gains`` -> ``safety.gains.c_last:
+    ...``; an argument mapped to ``""`` is a top-level key and keeps its name. A message that
+    names no argument gets ``section: `` in front; one that already starts with its section,
+    or is left as it is, comes back as the same object."""
     text = str(err)
     match = _ARGUMENT.match(text)
-    where = None if match is None else (by_argument or {}).get(match["arg"], section)
-    if where is not None:
-        new = text if text.startswith(f"{where}.") else f"{where}.{text}"
-    elif match is None and section is not None and not text.startswith(section):
-        new = f"{section}: {text}"
-    else:
+    where = section if match is None else (by_argument or {}).get(match["arg"], section)
+    if not where or text.startswith(f"{where}." if match is not None else where):
         return err
+    new = f"{where}.{text}" if match is not None else f"{where}: {text}"
     try:
         return type(err)(new)
     except TypeError:  # an exception type with another signature
@@ -206,7 +205,7 @@ def _safety_parts(cfg: DictConfig, barrier, *, order: int, dof: int):
     with config_path("safety.gains"):
         gains = GainPolicy(**OmegaConf.to_container(cfg.safety.gains))
     cap = _phi_cap(cfg)
-    with config_path("safety.gains", kappa="safety"):
+    with config_path("safety.gains", kappa="safety", barrier=""):
         BarrierChain(
             barrier, order=order, dof=dof, schedule=schedule, gains=gains, dt=cfg.sim.dt, cap=cap
         )
