@@ -617,7 +617,7 @@ def write_results(
     learned = _gp_controllers(rollouts, specs) if setup.gp is not None else []
     batched = isinstance(rollouts, BatchedRollouts)
     arrays = _Arrays(out_dir, batched, array_dtype) if save_arrays else None
-    shown = _FigureRuns(plot_runs, learned, bound_map) if figures else None
+    shown = _FigureRuns(plot_runs, learned, bound_map, specs) if figures else None
     outputs = _Outputs(specs, learned, arrays, shown, gp_arrays=gp_report is not None)
     reduced, t = _reduce_study(setup, rollouts, outputs)
     metrics: dict[str, object] = {**meta, "tol": setup.tol}
@@ -960,9 +960,22 @@ class _FigureRuns:
     are freed): per controller the first ``plot_runs`` runs' x, u and h; the GP error and eta
     of the first learned controller, and its x of the ratio figure's worst run."""
 
-    def __init__(self, plot_runs: int, learned: list[str], bound_map: dict | None) -> None:
+    def __init__(
+        self,
+        plot_runs: int,
+        learned: list[str],
+        bound_map: dict | None,
+        specs: dict[str, ControllerSpec] | None = None,
+    ) -> None:
         self.plot_runs = max(int(plot_runs), 0)
         self.learned = learned[0] if learned else None
+        #: the controllers the paper's figures compare: the filters without a model and with
+        #: the GP (PTSC and PTSGPC); by name when no specs are given
+        self.compared = (
+            ["ptsc", "ptsgpc"]
+            if specs is None
+            else [n for n, sp in specs.items() if sp.filter and sp.model in ("none", "gp")]
+        )
         self.worst_run = None if bound_map is None else int(bound_map["run"])
         self.t, self.worst_x = None, None
         self.parts: dict[str, dict[str, list]] = {}
@@ -1056,7 +1069,7 @@ def _figures(
 
     rollouts, hs, traj_gp = shown.rollouts(), shown.h(), shown.traj()
     t = t.cpu().numpy()
-    names = [n for n in ("ptsc", "ptsgpc") if n in rollouts] or list(rollouts)
+    names = [n for n in shown.compared if n in rollouts] or list(rollouts)
     windows = setup.schedule.windows
     paths: list[str] = []
 
@@ -1073,7 +1086,7 @@ def _figures(
     if traj_gp is not None:
         err, eta = (traj_gp[k][:plot_runs].cpu().numpy() for k in ("err", "eta"))
         save(plots.gp_error_figure(t[:-1], err, eta, windows=windows), "gp_error_bound")
-    name = "ptsgpc" if "ptsgpc" in rollouts else names[-1]
+    name = shown.learned if shown.learned in rollouts else names[-1]
     u = rollouts[name].u[:plot_runs].cpu().numpy()
     title = f"{plots.controller_styles([name])[name].label} control inputs"
     save(plots.control_figure(t[:-1], u, title, controller=name, windows=windows), "control_inputs")
