@@ -17,6 +17,8 @@ __all__ = [
     "QP_ACTIVE_TOL",
     "QP_FEASIBILITY_TOL",
     "QP_MULTIPLIER_TOL",
+    "QP_ENUMERATE_SINGULAR_TOL",
+    "QP_ENUMERATE_MAX_SETS",
     "PHI_RATE_KAPPA",
     "PHI_ABSOLUTE_CAP",
     "GAIN_MARGIN",
@@ -73,6 +75,17 @@ QP_FEASIBILITY_TOL = 1e-7
 
 #: Lagrange multipliers above -this are accepted as non-negative in the KKT check of the polish.
 QP_MULTIPLIER_TOL = 1e-9
+
+#: The enumerated QP (safety.qp_enumerate) skips a candidate active set whose Gram matrix has a
+#: pivot ratio (sin^2 of the angle between a unit row and the span of the others) below this:
+#: angles below 1e-5 rad. Such a set solves a (near) rank-deficient KKT system whose multipliers
+#: are unbounded; by Caratheodory an independent subset carries the same optimum.
+QP_ENUMERATE_SINGULAR_TOL = 1e-10
+
+#: SafetyQP(method="auto") enumerates (exact, no solver) while the hard plus relaxed candidate
+#: count stays below this; above it the solver path is used. 4 barrier rows, 2 inputs, both
+#: bounds: 37 + 144 = 181 candidates; 1024 keeps the (B, C, m, m) candidate tensors small.
+QP_ENUMERATE_MAX_SETS = 1024
 
 #: The sampled (zero-order hold) loop diverges when a barrier rate c * phi(t) exceeds ~1/dt. The
 #: blow-up is frozen once c * phi >= kappa / dt or c * dphi >= (kappa / dt)^2; kappa = 0.5 kept the

@@ -153,7 +153,10 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict, dict]:
     # build one QP now so that a bad qp config fails before any work
     from .safety.filter import SafetyQP
 
-    SafetyQP(num_inputs=m, num_constraints=barrier.dim, **qp_kwargs, **kw)
+    try:
+        SafetyQP(num_inputs=m, num_constraints=barrier.dim, **qp_kwargs, **kw)
+    except ConfigError as err:  # SafetyQP names its own arguments: add the config path
+        raise ConfigError(f"qp.{err}") from err
     input_map = InputMap(cfg.data.input, m, robot.state_dim)
     _check_learning_config(cfg, m, input_map.dim)
     _check_memory(cfg, robot, barrier, specs, input_map.dim)

@@ -209,6 +209,7 @@ def _problems(B=6, seed=0):
 def _failing_layer(qp, bad_u_nom, mode):
     """Wrap qp.layer: any call containing the problem whose u_nom is ``bad_u_nom`` raises
     (mode "raise") or returns NaN for that problem (mode "nan")."""
+    qp.method = "active_set"  # the solver path (the default enumeration calls no solver)
     layer = qp.layer
 
     def patched(A, b, u_nom):
@@ -226,7 +227,7 @@ def _failing_layer(qp, bad_u_nom, mode):
 @pytest.mark.parametrize("mode", ["raise", "nan"])
 def test_qp_solver_failure_on_infeasible_problem_is_marked_not_raised(mode):
     A, b, u_nom = _problems()
-    ref = SafetyQP(num_inputs=2, num_constraints=3)(A, b, u_nom)
+    ref = SafetyQP(num_inputs=2, num_constraints=3, method="active_set")(A, b, u_nom)
     assert ref.infeasible[1] and not ref.failed.any()
     qp = SafetyQP(num_inputs=2, num_constraints=3)
     _failing_layer(qp, u_nom[1], mode)
@@ -241,7 +242,7 @@ def test_qp_solver_failure_on_infeasible_problem_is_marked_not_raised(mode):
 def test_qp_solver_failure_on_feasible_problem_is_recovered_exactly():
     """The active-set fallback solves a feasible problem the solver failed on exactly."""
     A, b, u_nom = _problems()
-    ref = SafetyQP(num_inputs=2, num_constraints=3)(A, b, u_nom)
+    ref = SafetyQP(num_inputs=2, num_constraints=3, method="active_set")(A, b, u_nom)
     j = int((~ref.infeasible).nonzero()[0])
     qp = SafetyQP(num_inputs=2, num_constraints=3)
     _failing_layer(qp, u_nom[j], "nan")
@@ -252,12 +253,12 @@ def test_qp_solver_failure_on_feasible_problem_is_recovered_exactly():
 
 def test_qp_non_finite_problem_is_never_passed_to_the_solver():
     A, b, u_nom = _problems()
-    ref = SafetyQP(num_inputs=2, num_constraints=3)(A, b, u_nom)
+    ref = SafetyQP(num_inputs=2, num_constraints=3, method="active_set")(A, b, u_nom)
     A = A.clone()
     A[3, 0, 0] = math.nan
     b = b.clone()
     b[4, 1] = math.inf
-    qp = SafetyQP(num_inputs=2, num_constraints=3)
+    qp = SafetyQP(num_inputs=2, num_constraints=3, method="active_set")
     seen = []
     layer = qp.layer
 
@@ -278,11 +279,19 @@ def test_solver_failure_in_rollout_isolated(study, clock, monkeypatch):
     """The layer fails (raises for any batch holding the problem) for one run from a step where
     that run's QP is infeasible (so the active-set fallback cannot rescue it)."""
     setup, specs, clean = study
+    build = MonteCarloSetup.controller  # the clock's patched builder
+
+    def solver_path(self, spec):  # the clean reference on the same (solver) path
+        wrapped = build(self, spec)
+        clock["ctrl"].qp.method = "active_set"
+        return wrapped
+
+    monkeypatch.setattr(MonteCarloSetup, "controller", solver_path)
+    clean = run_controllers(setup, {"ptsgpc": specs["ptsgpc"]})
     infeasible = clean["ptsgpc"].info["infeasible"]
     run, k = (int(v) for v in infeasible[:, K_FAULT:].nonzero()[0])
     k += K_FAULT
     t_k = float(clean["ptsgpc"].t[k])
-    build = MonteCarloSetup.controller  # the clock's patched builder
 
     def controller(self, spec):
         wrapped = build(self, spec)
@@ -295,6 +304,7 @@ def test_solver_failure_in_rollout_isolated(study, clock, monkeypatch):
             return u
 
         ctrl.nominal = spy
+        ctrl.qp.method = "active_set"  # the solver path (the default enumeration calls no solver)
         qp_layer = ctrl.qp.layer
 
         def layer(A, b, u_nom):

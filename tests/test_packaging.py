@@ -130,16 +130,18 @@ def test_missing_pybullet_names_the_extra(monkeypatch):
 
 
 def test_importing_the_package_does_not_import_cvxpy():
-    """cvxpy / cvxpylayers load with the first SafetyQP (issue 19: start-up in seconds)."""
+    """cvxpy / cvxpylayers load with the first solver-path SafetyQP layer (issue 19: start-up in
+    seconds)."""
     import subprocess
     import sys
 
     code = "import sys, ptsf_torch; print('cvxpy' in sys.modules, 'cvxpylayers' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
+    # the default (enumerated) QP needs no cvxpy; the solver path loads it on first use
     code = (
-        "import sys; from ptsf_torch.safety import SafetyQP; SafetyQP(num_inputs=2, "
-        "num_constraints=4); print('cvxpy' in sys.modules)"
+        "import sys; from ptsf_torch.safety import SafetyQP; q = SafetyQP(num_inputs=2, "
+        "num_constraints=4); print('cvxpy' in sys.modules); q.layer; print('cvxpy' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["True"]
+    assert out.stdout.split() == ["False", "True"]

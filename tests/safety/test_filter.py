@@ -148,9 +148,9 @@ def test_layer_gradient_mode_and_validation():
     res = qp(A.requires_grad_(), b, u_nom)
     res.u.sum().backward()
     assert A.grad is not None and torch.isfinite(A.grad).all()
-    with pytest.raises(ConfigError, match="qp.solver"):
+    with pytest.raises(ConfigError, match="^solver: expected"):
         SafetyQP(num_inputs=2, num_constraints=4, solver="nope")
-    with pytest.raises(ShapeError, match="qp inputs"):
+    with pytest.raises(ShapeError, match="^A, b, u_nom: expected"):
         SafetyQP(num_inputs=2, num_constraints=4)(A[:, :3], b, u_nom)
 
 

@@ -1,0 +1,249 @@
+"""The enumerated QP (safety.qp_enumerate) against the reference solver path and Clarabel."""
+
+import math
+
+import cvxpy as cp
+import numpy as np
+import pytest
+import torch
+
+from ptsf_torch.exceptions import ConfigError
+from ptsf_torch.safety import SafetyQP
+from ptsf_torch.safety.qp_enumerate import EnumeratedQP, enumeration_size, hard_sets
+
+D = torch.float64
+BOXES = {"none": (None, None), "both": (-20.0, 20.0), "lower": (-15.0, None)}
+
+
+def _problems(seed, B=1000, k=4, m=2, degenerate=True):
+    """Random problems over 4 decades of scale; with ``degenerate`` a quarter get duplicated,
+    scaled-duplicate or opposite rows (an equality), or rows exactly active at u_nom."""
+    gen = torch.Generator().manual_seed(seed)
+    A = torch.randn(B, k, m, generator=gen, dtype=D)
+    A = A * torch.logspace(-1, 2, B, dtype=D)[torch.randperm(B, generator=gen)][:, None, None]
+    b = torch.randn(B, k, generator=gen, dtype=D)
+    b = b * torch.logspace(-1, 3, B, dtype=D)[torch.randperm(B, generator=gen)][:, None]
+    u_nom = 5 * torch.randn(B, m, generator=gen, dtype=D)
+    if degenerate:
+        q = B // 8
+        A[:q, 1], b[:q, 1] = 3 * A[:q, 0], 3 * b[:q, 0]  # the same constraint twice
+        A[q : 2 * q, 1], b[q : 2 * q, 1] = -A[q : 2 * q, 0], -b[q : 2 * q, 0]  # a u = b
+        # rows exactly active at u_nom (zero multipliers: degenerate)
+        act = (A[2 * q : 3 * q] @ u_nom[2 * q : 3 * q].unsqueeze(-1)).squeeze(-1)
+        b[2 * q : 3 * q, :2] = act[:, :2]
+        A[3 * q : 4 * q, 2] = A[3 * q : 4 * q, 0] * (1 + 1e-3)  # nearly parallel
+    return A, b, u_nom
+
+
+def _relaxed_objective(A, b, u_nom, u, rho=1e6):
+    """||u - u_nom||^2 + rho ||max(0, b_n - A_n u)||^2 on the unit-norm rows ``(B,)``."""
+    scale = A.norm(dim=-1)
+    s = ((b - (A @ u.unsqueeze(-1)).squeeze(-1)) / scale).clamp_min(0)
+    return ((u - u_nom) ** 2).sum(-1) + rho * (s**2).sum(-1)
+
+
+def _qp(box, method, k=4, m=2):
+    lo, hi = BOXES[box]
+    return SafetyQP(num_inputs=m, num_constraints=k, u_min=lo, u_max=hi, method=method)
+
+
+def _clarabel(A, b, u_nom, lo, hi, relaxed, rho=1e6):
+    """Independent Clarabel solves (one parametrised cvxpy problem) on the unit-norm rows: the
+    hard problem or the quadratic-slack relaxation: ``u (B, m)`` (NaN unless optimal) and the
+    status ``(B,)``: 1 optimal, 0 infeasible, -1 not solved (Clarabel's own failure, e.g.
+    "inaccurate" on a nearly degenerate problem)."""
+    k, m = A.shape[-2:]
+    u, s = cp.Variable(m), cp.Variable(k)
+    An_p, bn_p, u0_p = cp.Parameter((k, m)), cp.Parameter(k), cp.Parameter(m)
+    cons = [An_p @ u + s >= bn_p] if relaxed else [An_p @ u >= bn_p]
+    if lo is not None:
+        cons.append(u >= lo)
+    if hi is not None:
+        cons.append(u <= hi)
+    obj = cp.sum_squares(u - u0_p) + (rho * cp.sum_squares(s) if relaxed else 0)
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    out, status = [], []
+    for i in range(A.shape[0]):
+        scale = np.linalg.norm(A[i].numpy(), axis=1)
+        An_p.value, bn_p.value = A[i].numpy() / scale[:, None], b[i].numpy() / scale
+        u0_p.value = u_nom[i].numpy()
+        try:
+            prob.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+        except cp.error.SolverError:
+            prob.solve(solver="CLARABEL")
+        if prob.status not in ("optimal", "infeasible"):  # inaccurate at tight tolerances
+            prob.solve(solver="CLARABEL")
+        out.append(u.value if prob.status == "optimal" else np.full(m, np.nan))
+        status.append({"optimal": 1, "infeasible": 0}.get(prob.status, -1))
+    return torch.tensor(np.stack(out)), torch.tensor(status)
+
+
+@pytest.mark.parametrize("box", list(BOXES))
+@pytest.mark.parametrize("seed", [0, 1])
+def test_equals_the_reference_path_on_feasible_and_infeasible_problems(box, seed):
+    A, b, u_nom = _problems(seed)
+    fast, ref = _qp(box, "enumerate")(A, b, u_nom), _qp(box, "active_set")(A, b, u_nom)
+    feasible = ~ref.infeasible
+    assert feasible.sum() > 300 and (~feasible).sum() > 100  # both cases exercised
+    assert torch.equal(fast.infeasible, ref.infeasible)
+    assert not fast.failed.any() and not ref.failed.any()
+    err = (fast.u - ref.u).abs() / (1 + ref.u.abs())
+    assert err[feasible].max() < 1e-9
+    assert (fast.slack[feasible] == 0).all()
+    # non-degenerate feasible problems: the same active set
+    plain = feasible.clone()
+    plain[: A.shape[0] // 2] = False
+    assert torch.equal(fast.active[plain], ref.active[plain])
+    # infeasible: the exact relaxed optimum. The reference's interior point agrees to ~1e-6 on
+    # most; where it does not, it is the worse point of the relaxation (checked against Clarabel
+    # in the next test): the enumerated objective is never larger
+    lo, hi = BOXES[box]
+    assert err[~feasible].median() < 1e-6
+    f_fast, f_ref = _relaxed_objective(A, b, u_nom, fast.u), _relaxed_objective(A, b, u_nom, ref.u)
+    assert (f_fast[~feasible] <= f_ref[~feasible] * (1 + 1e-12) + 1e-12).all()
+    viol = (b - (A @ fast.u.unsqueeze(-1)).squeeze(-1)).clamp_min(0)
+    torch.testing.assert_close(fast.slack[~feasible], viol[~feasible], rtol=1e-12, atol=1e-12)
+    assert (fast.slack[~feasible].amax(-1) > 0).all()
+
+
+@pytest.mark.parametrize("box", list(BOXES))
+def test_equals_clarabel_on_hard_and_relaxed_problems(box):
+    lo, hi = BOXES[box]
+    A, b, u_nom = _problems(2, B=240)
+    fast = _qp(box, "enumerate")(A, b, u_nom)
+    hard, status = _clarabel(A, b, u_nom, lo, hi, relaxed=False)
+    feasible = ~fast.infeasible
+    # Clarabel fails or wrongly reports infeasibility on at most 2 of 240 (badly scaled,
+    # e.g. an optimum near 4e4); there the enumerated u is checked feasible directly
+    solved = (status >= 0) & ((status == 1) == feasible)
+    assert (~solved).sum() <= 2
+    resid = (A @ fast.u.unsqueeze(-1)).squeeze(-1) - b
+    assert (resid[feasible & ~solved] >= -1e-9 * (1 + b[feasible & ~solved].abs())).all()
+    feasible &= solved
+    err = ((fast.u - hard).abs() / (1 + hard.abs())).amax(-1)
+    plain = torch.arange(A.shape[0]) >= A.shape[0] // 2  # the non-degenerate half
+    assert err[feasible & plain].max() < 1e-9
+    assert err[feasible].max() < 1e-6  # Clarabel's own accuracy on degenerate problems
+    infeasible = fast.infeasible & solved
+    relaxed, status = _clarabel(
+        A[infeasible], b[infeasible], u_nom[infeasible], lo, hi, relaxed=True
+    )
+    assert (status == 1).sum() >= infeasible.sum() - 2
+    err = ((fast.u[infeasible] - relaxed).abs() / (1 + relaxed.abs())).amax(-1)[status == 1]
+    assert err[plain[infeasible][status == 1]].max() < 1e-9
+    assert err.max() < 1e-6
+
+
+def test_closed_form_cases():
+    """u1 >= 2 from u_nom = (0, 3): (2, 3); two rows meeting at a corner; u1 >= 1, u1 <= -1
+    (infeasible, rho = 1): u = u_nom / (1 + 2 rho) per the relaxation."""
+    qp = SafetyQP(num_inputs=2, num_constraints=2, method="enumerate")
+    A = torch.tensor([[[1.0, 0.0], [0.0, -1.0]], [[1.0, 0.0], [0.0, 1.0]]], dtype=D)
+    b = torch.tensor([[2.0, -10.0], [2.0, 5.0]], dtype=D)
+    res = qp(A, b, torch.tensor([[0.0, 3.0], [0.0, 3.0]], dtype=D))
+    assert torch.equal(res.u, torch.tensor([[2.0, 3.0], [2.0, 5.0]], dtype=D))
+    assert res.active.tolist() == [[True, False], [True, True]]
+    qp1 = SafetyQP(num_inputs=1, num_constraints=2, slack_weight=1.0, method="enumerate")
+    res = qp1(
+        torch.tensor([[[2.0], [-3.0]]], dtype=D),
+        torch.tensor([[2.0, 3.0]], dtype=D),
+        torch.tensor([[1.5]], dtype=D),
+    )
+    assert res.infeasible.tolist() == [True]
+    torch.testing.assert_close(res.u, torch.tensor([[0.5]], dtype=D), rtol=0, atol=1e-15)
+    torch.testing.assert_close(res.slack, torch.tensor([[1.0, 4.5]], dtype=D), rtol=0, atol=1e-14)
+    # u >= 2 with u <= 0.8 (rho = 1): min u^2 + (2 - u)^2 has its free optimum u = 1 outside
+    # the box, so u = 0.8 (bound multiplier -(2 u - 2 (2 - u)) = 0.8 > 0), slack 1.2
+    qpb = SafetyQP(num_inputs=1, num_constraints=1, u_max=0.8, slack_weight=1.0, method="enumerate")
+    res = qpb(
+        torch.ones(1, 1, 1, dtype=D), torch.full((1, 1), 2.0, dtype=D), torch.zeros(1, 1, dtype=D)
+    )
+    assert res.infeasible.tolist() == [True] and not res.failed.any()
+    torch.testing.assert_close(res.u, torch.tensor([[0.8]], dtype=D), rtol=0, atol=1e-15)
+    torch.testing.assert_close(res.slack, torch.tensor([[1.2]], dtype=D), rtol=0, atol=1e-15)
+
+
+def test_batched_equals_looped_and_batch_shapes():
+    A, b, u_nom = _problems(3, B=40)
+    qp = _qp("both", "enumerate")
+    full = qp(A, b, u_nom)
+    for i in range(A.shape[0]):
+        one = qp(A[i], b[i], u_nom[i])
+        torch.testing.assert_close(one.u, full.u[i], rtol=1e-13, atol=1e-13)
+        assert one.infeasible == full.infeasible[i] and torch.equal(one.active, full.active[i])
+    nested = qp(A.reshape(4, 10, 4, 2), b.reshape(4, 10, 4), u_nom.reshape(4, 10, 2))
+    assert nested.u.shape == (4, 10, 2) and torch.equal(nested.u.reshape(40, 2), full.u)
+
+
+@pytest.mark.parametrize("box", ["none", "both"])
+def test_script_and_branch_free_variants_are_identical(box):
+    lo, hi = BOXES[box]
+    A, b, u_nom = _problems(4, B=300)
+    kw = dict(
+        num_inputs=2,
+        num_constraints=4,
+        u_min=None if lo is None else torch.tensor(lo, dtype=D),
+        u_max=None if hi is None else torch.tensor(hi, dtype=D),
+    )
+    eager = EnumeratedQP(**kw)
+    out = eager(A, b, u_nom)
+    assert out[2].any() and (~out[2]).any()
+    for other in (torch.jit.script(eager), EnumeratedQP(branch_free=True, **kw)):
+        for x, y in zip(other(A, b, u_nom), out, strict=True):
+            assert torch.equal(x, y)
+
+
+def test_gradients_through_the_enumeration_match_finite_differences():
+    """The chosen candidate's closed form is the polish formula: gradcheck with one barrier row
+    active, a bound active (u2 <= 1), nothing active, and an infeasible (relaxed) problem."""
+    A = torch.tensor(
+        [
+            [[1.0, 0.5], [0.2, -1.0]],
+            [[0.3, 1.0], [1.0, -0.2]],
+            [[1.0, 0.0], [0.0, 1.0]],
+            [[1.0, 0.0], [-1.0, 0.0]],
+        ],
+        dtype=D,
+    )
+    b = torch.tensor([[1.2, -5.0], [0.5, -9.0], [-9.0, -9.0], [1.0, 1.0]], dtype=D)
+    u_nom = torch.tensor([[0.0, 0.0], [0.0, 3.0], [0.1, 0.2], [0.3, 0.0]], dtype=D)
+    qp = SafetyQP(num_inputs=2, num_constraints=2, u_max=1.0, slack_weight=10.0)
+    assert qp.method == "enumerate"
+    res = qp(A, b, u_nom)
+    assert res.active[0].tolist() == [True, False] and res.u[1, 1] == 1.0
+    assert not res.active[2].any() and res.infeasible.tolist() == [False, False, False, True]
+    inputs = tuple(t.clone().requires_grad_() for t in (A, b, u_nom))
+    assert torch.autograd.gradcheck(lambda *a: qp(*a).u, inputs, eps=1e-6, atol=1e-7)
+
+
+def test_non_finite_problem_fails_alone():
+    A, b, u_nom = _problems(5, B=6, degenerate=False)
+    ref = _qp("none", "enumerate")(A, b, u_nom)
+    A, b = A.clone(), b.clone()
+    A[3, 0, 0], b[4, 1] = math.nan, math.inf
+    res = _qp("none", "enumerate")(A, b, u_nom)
+    assert res.failed.tolist() == [False, False, False, True, True, False]
+    assert res.infeasible[[3, 4]].all() and torch.isnan(res.u[[3, 4]]).all()
+    assert torch.isnan(res.slack[[3, 4]]).all() and not res.active[[3, 4]].any()
+    keep = ~res.failed
+    assert torch.equal(res.u[keep], ref.u[keep])
+
+
+def test_method_selection_and_validation():
+    assert _qp("both", "auto").method == "enumerate"
+    assert len(hard_sets(8, 2)[0]) == 37 and enumeration_size(4, 2, True, True) == 37 + 144
+    big = SafetyQP(num_inputs=7, num_constraints=14, u_min=-1.0, u_max=1.0)
+    assert big.method == "active_set"  # too many candidate sets
+    assert SafetyQP(num_inputs=2, num_constraints=4, gradient="layer", polish=False).method == (
+        "layer"
+    )
+    with pytest.raises(ConfigError, match="^method: expected one of"):
+        SafetyQP(num_inputs=2, num_constraints=4, method="nope")
+    with pytest.raises(ConfigError, match="^method: expected not 'enumerate' for"):
+        SafetyQP(num_inputs=7, num_constraints=14, u_min=-1.0, u_max=1.0, method="enumerate")
+    with pytest.raises(ConfigError, match="^method: expected not 'enumerate' with polish"):
+        SafetyQP(
+            num_inputs=2, num_constraints=4, gradient="layer", polish=False, method="enumerate"
+        )
+    with pytest.raises(ConfigError, match="^u_min, u_max: expected u_min < u_max"):
+        SafetyQP(num_inputs=2, num_constraints=4, u_min=1.0, u_max=0.0)
