@@ -1,0 +1,409 @@
+"""A deployable PTSGPC / PTSC filter: one self-contained TorchScript program (issue 19, item 3).
+
+:func:`export_controller` turns a trained :class:`~ptsf_torch.controllers.SafetyFilterController`
+into an :class:`ExportedController` (a ``torch.nn.Module``), compiles it with
+``torch.jit.script`` and saves it with ``torch.jit.save``. The artefact holds, as tensors and
+TorchScript code only (no Python pickles of library objects, no Hydra, cvxpy or gpytorch):
+
+- the nominal controller u_nom = K_p (q_d - q) + K_d (dq_d - dq) and the sinusoidal reference;
+- the analytic two-link arm f(x), g(x) (robots.TwoLinkArm, 2 x 2 adjugate);
+- the GP posterior in its cached Kronecker form (eigenvectors Q_i of the axis kernels,
+  D = (Lambda + sigma_n^2 + jitter)^-1, alpha; mean = s^2 sum k_1 k_2 alpha,
+  var = s^2 - s^4 sum (k_1 Q_1)^2 (k_2 Q_2)^2 D), the constant prior mean, and the bound
+  eta = sqrt(beta) sigma + gamma (or the per-run scale of the rkhs bound);
+- the barrier chain for n = 2 in closed form (a linear barrier h = N q + o): the window
+  schedule, the blow-up phi with its cap (relative: kappa / dt, or absolute), the gains;
+- the sampled-data margin (constant + drift factor) and the QP solved exactly by enumeration
+  (safety.qp_enumerate).
+
+**Window starts.** At the first step of a window the artefact chooses the gains itself with
+Theorem 1's closed-form rule (safety.gains, ``kind="theorem1"``): c_1 = clamp((1 + margin)
+max(0, -dh/h) + margin, floor, ceiling), c_2 = c_last, then the phi cap by the same 80-step
+bisection as the library. The library's default ``kind="feasible"`` policy raises c_1 further
+where the window-start QP would be infeasible; it solves an LP (SciPy HiGHS) that is not in the
+artefact. A host that wants those gains computes them itself (e.g. with
+``ptsf_torch.safety.feasibility.feasible_gains``, or offline) and passes them at the window
+start: ``start_window(k, t, x, c1)`` (c1 ``(R, d_h)``), then keeps calling ``forward``; without
+it the exported controller uses the theorem1 gains, which equal the feasible policy's wherever
+that policy did not need to raise them (see ``window_gains``).
+
+Use from Python (``torch.jit.load`` reads TorchScript code and tensors, it does not unpickle
+arbitrary Python objects)::
+
+    ctrl = torch.jit.load("ptsgpc.pt")
+    ctrl.reset()
+    u, slack, infeasible, failed = ctrl(t, x)      # t float, x (R, 4) float64 -> u (R, 2)
+
+and from C++ (libtorch) the same calls: ``torch::jit::load``, ``module.run_method("reset")``,
+``module.forward({t, x})`` (README snippet).
+
+Shapes: ``x (R, 4)`` (q, dq), R the number of runs the controller was built for.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+
+import torch
+
+from .exceptions import ConfigError, expected
+from .safety.qp_enumerate import EnumeratedQP
+
+__all__ = ["ExportedController", "export_controller", "load_controller"]
+
+
+def _phi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
+    """safety.blowup.phi for a tensor ``s`` (same operations: tensor / tensor division)."""
+    rest = T - s
+    ratio = torch.full_like(rest, T) / rest
+    return ratio**2 + alpha * s**2
+
+
+def _dphi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
+    """safety.blowup.dphi (``float / tensor`` is ``reciprocal(tensor) * float`` in Python)."""
+    return torch.reciprocal((T - s) ** 3) * (2 * T**2) + 2 * alpha * s
+
+
+class ExportedController(torch.nn.Module):
+    """The filter step of a SafetyFilterController as one scriptable module (module docstring).
+    Build it with :func:`export_controller`; its state (window, gains, phi cap, margin history)
+    is reset by :meth:`reset`."""
+
+    def __init__(self, controller) -> None:
+        super().__init__()
+        _check_supported(controller)
+        dt = torch.float64
+        nominal, chain = controller.nominal, controller.chain
+        ref = nominal.reference
+        for name in ("amplitude", "frequency", "phase", "offset"):
+            self.register_buffer(f"ref_{name}", getattr(ref, name).detach().clone())
+        self.register_buffer("kgains", nominal.gains.detach().clone())  # (2, m)
+        a1, a2, a3, g1, g2 = controller.system._constants()
+        self.a1, self.a2, self.a3, self.g1, self.g2 = a1, a2, a3, g1, g2
+        self.register_buffer("normals", chain.barrier.normals.detach().clone())
+        self.register_buffer("offsets", chain.barrier.offsets.detach().clone())
+        self._gp_buffers(controller.model, controller.qp.m, chain.barrier.dim)
+        sched = chain.schedule
+        self.t0s = [float(t0) for t0, _ in sched.windows]
+        self.Ts = [float(T) for _, T in sched.windows]
+        self.alpha = float(sched.alpha)
+        pol = chain.policy
+        self.floor, self.gain_margin = float(pol.floor), float(pol.margin)
+        self.ceiling = float(chain.ceiling())
+        self.default_ceiling = float(chain.kappa / chain.dt)
+        fixed = [] if pol.fixed is None else torch.as_tensor(pol.fixed, dtype=dt).reshape(-1)
+        self.has_fixed = pol.fixed is not None
+        self.register_buffer("fixed", torch.as_tensor(fixed, dtype=dt).reshape(-1))
+        self.register_buffer("c_last", torch.as_tensor(pol.c_last, dtype=dt))
+        cap = chain.cap
+        self.cap_relative = cap.kind == "relative"
+        self.kappa, self.cap_dt = float(cap.kappa), float(cap.effective_dt(chain.dt))
+        self.phi_max, self.dphi_max = float(cap.phi_max), float(cap.dphi_max)
+        margin = controller.margin
+        self.margin_on = margin is not None
+        self.nu0 = 0.0 if margin is None else float(margin.constant)
+        self.drift = 0.0 if margin is None else float(margin.drift_factor)
+        qp = controller.qp
+        self.qp = EnumeratedQP(
+            num_inputs=qp.m,
+            num_constraints=qp.k,
+            u_min=qp.u_min,
+            u_max=qp.u_max,
+            slack_weight=qp.slack_weight,
+        )
+        self.m, self.dh = int(qp.m), int(qp.k)
+        R = int(self.alpha_gp.shape[0])
+        self.runs = R
+        zeros = torch.zeros(R, self.dh, dtype=dt)
+        self.window = -1
+        self.margin_window = -1
+        self.has_last = False
+        self.register_buffer("c1", zeros.clone())
+        self.register_buffer("c2", zeros.clone())
+        self.register_buffer("s_cap", zeros.clone())
+        self.register_buffer("A_last", torch.zeros(R, self.dh, self.m, dtype=dt))
+        self.register_buffer("b_last", zeros.clone())
+        self.register_buffer("u_last", torch.zeros(R, self.m, dtype=dt))
+
+    def _gp_buffers(self, model, m: int, dh: int) -> None:
+        """GP factors and bound (GPModel) or none (ZeroModel: mu = 0, eta = 0)."""
+        dt = torch.float64
+        self.has_gp = model is not None and hasattr(model, "gp")
+        self.use_bound = self.has_gp and bool(model.use_bound)
+        self.x1_input = True
+        if not self.has_gp:
+            self.ls = [1.0, 1.0]
+            for name in ("axis0", "axis1", "Q0", "Q1", "D", "prior", "scale", "gamma"):
+                self.register_buffer(name, torch.zeros(1, dtype=dt))
+            self.register_buffer("alpha_gp", torch.zeros(1, dtype=dt))
+            self.s2 = 0.0
+            self.sqrt_beta, self.has_scale = 0.0, False
+            return
+        gp, bound = model.gp, model.bound
+        self.x1_input = model.input_map.kind == "x1"
+        with torch.no_grad():
+            kron = gp.posterior_cache()["kron"]
+        self.register_buffer("axis0", kron.axes[0].detach().clone())
+        self.register_buffer("axis1", kron.axes[1].detach().clone())
+        self.ls = [float(v) for v in kron.ls]
+        self.s2 = float(kron.s2)
+        self.register_buffer("Q0", kron.Q[0].detach().clone())
+        self.register_buffer("Q1", kron.Q[1].detach().clone())
+        self.register_buffer("D", kron.D.detach().clone())
+        self.register_buffer("alpha_gp", kron.alpha.detach().clone())  # (R, m, n0, n1)
+        prior = torch.zeros(gp.runs, m, dtype=dt)
+        if not gp.prior_mean.is_zero:
+            prior = gp.prior_mean.constant.detach().to(dt).reshape(gp.runs, m).clone()
+        self.register_buffer("prior", prior)
+        self.has_scale = bound.scale is not None
+        self.sqrt_beta = 0.0 if self.has_scale else math.sqrt(bound.beta)
+        scale = bound.scale if self.has_scale else torch.zeros(1, dtype=dt)
+        self.register_buffer("scale", scale.detach().to(dt).clone())
+        self.register_buffer("gamma", bound.gamma.detach().to(dt).clone())
+
+    @torch.jit.export
+    def reset(self) -> None:
+        """Forget the window, its gains and the margin history (call at a rollout start)."""
+        self.window = -1
+        self.margin_window = -1
+        self.has_last = False
+
+    @torch.jit.export
+    def index(self, t: float) -> int:
+        """Active window at time ``t`` (-1 before the first), as WindowSchedule.index."""
+        k = -1
+        for i in range(len(self.t0s)):
+            if t >= self.t0s[i] - 1e-12:
+                k = i
+        return k
+
+    @torch.jit.export
+    def nominal(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        """u_nom ``(R, m)`` = sum_i K_i (q_d^(i-1)(t) - x_i) (reference.LinearFeedbackController)."""
+        tt = torch.full(
+            [], t, dtype=x.dtype
+        )  # (torch.tensor(float) in TorchScript rounds to float32)
+        parts = []
+        for order in range(2):
+            arg = tt.unsqueeze(-1) * self.ref_frequency + self.ref_phase + order * math.pi / 2
+            out = self.ref_amplitude * self.ref_frequency**order * torch.sin(arg)
+            parts.append(out + self.ref_offset if order == 0 else out)
+        target = torch.cat(parts, dim=-1)
+        err = (target - x).reshape(x.shape[0], 2, self.m)
+        return (err * self.kgains).sum(-2)
+
+    @torch.jit.export
+    def f_and_g(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """f ``(R, 2)``, g ``(R, 2, 2)`` of the two-link arm (robots.TwoLinkArm.f_and_g)."""
+        q1, q2, dq1, dq2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+        c2 = torch.cos(q2)
+        m12 = self.a3 + self.a2 * c2
+        m11 = self.a1 + 2 * self.a2 * c2
+        m22 = torch.full_like(c2, self.a3)
+        h = self.a2 * torch.sin(q2)
+        C0, C1 = -h * dq2 * (2 * dq1 + dq2), h * dq1 * dq1
+        c12 = torch.cos(q1 + q2)
+        G0, G1 = self.g1 * torch.cos(q1) + self.g2 * c12, self.g2 * c12
+        inv_det = 1.0 / (m11 * m22 - m12 * m12)
+        g = torch.stack([m22, -m12, -m12, m11], -1).mul(inv_det.unsqueeze(-1)).unflatten(-1, (2, 2))
+        w0, w1 = C0 + G0, C1 + G1
+        f = -torch.stack(
+            [g[..., 0, 0] * w0 + g[..., 0, 1] * w1, g[..., 1, 0] * w0 + g[..., 1, 1] * w1], -1
+        )
+        return f, g
+
+    @torch.jit.export
+    def model(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """mu, eta ``(R, m)``: the Kronecker GP posterior mean and the bound (zeros without GP)."""
+        R = x.shape[0]
+        if not self.has_gp:
+            z = torch.zeros(R, self.m, dtype=x.dtype)
+            return z, z
+        xq = (x[..., : self.m] if self.x1_input else x).reshape(R, 1, -1)
+        k0 = torch.exp(-0.5 * ((xq[..., 0:1] - self.axis0) / self.ls[0]) ** 2)
+        k1 = torch.exp(-0.5 * ((xq[..., 1:2] - self.axis1) / self.ls[1]) ** 2)
+        n0, n1 = self.axis0.shape[0], self.axis1.shape[0]
+        t = torch.bmm(self.alpha_gp.reshape(R, -1, n1), k1.mT)
+        t = (t.reshape(R, -1, n0, 1) * k0.mT.unsqueeze(1)).sum(-2)
+        mean = self.s2 * t.reshape(R, self.m, 1).transpose(1, 2)
+        mean = mean.reshape(R, self.m) + self.prior
+        v0 = torch.bmm(k0, self.Q0.expand(R, n0, n0)).pow(2)
+        v1 = torch.bmm(k1, self.Q1.expand(R, n1, n1)).pow(2)
+        D1 = self.D.reshape(n0, -1)
+        quad = torch.bmm(v0, D1.expand(R, n0, n1))
+        quad = (quad.reshape(R, 1, n1, -1) * v1.unsqueeze(-1)).sum(-2).reshape(R, 1)
+        var = (self.s2 - self.s2**2 * quad).clamp_min(0.0)
+        var = var.unsqueeze(-1).expand(R, 1, self.m).reshape(R, self.m)
+        if not self.use_bound:
+            return mean, torch.zeros_like(mean)
+        if self.has_scale:
+            return mean, self.scale * var.sqrt() + self.gamma
+        return mean, self.sqrt_beta * var.sqrt() + self.gamma
+
+    def _cap_over(self, s: torch.Tensor, T: float, c_max: torch.Tensor) -> torch.Tensor:
+        """The bisection predicate of safety.blowup.PhiCap.time."""
+        if self.cap_relative:
+            rate = self.kappa / self.cap_dt
+            return (c_max * _phi(s, T, self.alpha) >= rate) | (
+                c_max * _dphi(s, T, self.alpha) >= rate**2
+            )
+        return (_phi(s, T, self.alpha) >= self.phi_max) | (_dphi(s, T, self.alpha) >= self.dphi_max)
+
+    @torch.jit.export
+    def window_gains(self, x: torch.Tensor) -> torch.Tensor:
+        """Theorem 1's c_1 ``(R, d_h)`` at state ``x`` (safety.gains.GainPolicy.choose)."""
+        q, dq = x[..., : self.m], x[..., self.m :]
+        h = q @ self.normals.T + self.offsets
+        dh = dq @ self.normals.T
+        safe_h = torch.where(h != 0, h, torch.ones_like(h))
+        blow = torch.where(dh < 0, torch.full_like(h, math.inf), torch.zeros_like(h))
+        bound = torch.where(h != 0, -dh / safe_h, blow).clamp_min(0.0)
+        if self.has_fixed:
+            return self.fixed[0].expand_as(h).clone()
+        return torch.clamp(
+            (1 + self.gain_margin) * bound + self.gain_margin,
+            min=self.floor,
+            max=max(self.ceiling, self.floor),
+        )
+
+    @torch.jit.export
+    def start_window(self, k: int, t: float, x: torch.Tensor, c1: torch.Tensor | None = None):
+        """Enter window ``k`` at time ``t``: c_1 from Theorem 1's rule or the host's ``c1
+        (R, d_h)``, c_2 = c_last, and the phi cap s_cap by bisection (safety.chain)."""
+        self.window = k
+        gain = self.window_gains(x) if c1 is None else c1.to(x.dtype)
+        self.c1 = gain
+        self.c2 = self.c_last.expand_as(gain).clone()
+        c_max = torch.stack([self.c1, self.c2]).amax(0)
+        T = self.Ts[k]
+        lo = torch.zeros_like(c_max)
+        hi = torch.full_like(c_max, T)
+        for _ in range(80):
+            mid = 0.5 * (lo + hi)
+            hit = self._cap_over(mid, T, c_max)
+            hi = torch.where(hit, mid, hi)
+            lo = torch.where(hit, lo, mid)
+        self.s_cap = lo
+
+    @torch.jit.export
+    def constraint(
+        self, t: float, x: torch.Tensor, f: torch.Tensor, g: torch.Tensor, mu, eta
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A ``(R, d_h, m)``, b ``(R, d_h)`` of eq. (14), n = 2 closed form (safety.chain)."""
+        q, dq = x[..., : self.m], x[..., self.m :]
+        R = x.shape[0]
+        h1 = q @ self.normals.T + self.offsets
+        J = self.normals.expand(R, self.dh, self.m)
+        Jdq = (J @ dq.unsqueeze(-1)).squeeze(-1)
+        t0, T = self.t0s[self.window], self.Ts[self.window]
+        s = torch.full([], t - t0, dtype=x.dtype)
+        s_eff = torch.minimum(s, self.s_cap)
+        frozen = s >= self.s_cap
+        dp = torch.where(frozen, torch.zeros_like(s_eff), _dphi(s_eff, T, self.alpha))
+        p = _phi(s_eff, T, self.alpha)
+        c1, c2 = self.c1, self.c2
+        h_n = Jdq + c1 * p * h1
+        Lh = torch.zeros(R, self.dh, dtype=x.dtype) + c1 * dp * h1 + c1 * p * Jdq
+        cp = c2 * p
+        drift = f + mu if self.has_gp else f
+        known = Lh + cp * h_n + (J @ drift.unsqueeze(-1)).squeeze(-1)
+        if self.use_bound:
+            known = known - (J.abs() @ eta.unsqueeze(-1)).squeeze(-1)
+        return J @ g, -known
+
+    def _margin(self, A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """nu ``(R, d_h)`` of safety.sampled_data.SampledDataMargin.margin."""
+        nu = torch.full_like(b, self.nu0)
+        if self.drift > 0 and self.has_last and self.window == self.margin_window:
+            u = self.u_last.unsqueeze(-1)
+            psi_then = (self.A_last @ u).squeeze(-1) - self.b_last
+            psi_now = (A @ u).squeeze(-1) - b
+            nu = nu + self.drift * (psi_then - psi_now).clamp_min(0.0)
+        self.margin_window = self.window
+        return nu
+
+    def forward(
+        self, t: float, x: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One control step: ``u (R, m)``, ``slack (R, d_h)``, ``infeasible (R,)``,
+        ``failed (R,)`` for the state ``x (R, 2 m)`` at time ``t`` (seconds)."""
+        u_nom = self.nominal(t, x)
+        R = x.shape[0]
+        k = self.index(t)
+        if k < 0:
+            no = torch.zeros(R, dtype=torch.bool)
+            return u_nom, torch.zeros(R, self.dh, dtype=x.dtype), no, no
+        f, g = self.f_and_g(x)
+        mu, eta = self.model(x)
+        if k != self.window:
+            self.start_window(k, t, x, None)
+        A, b = self.constraint(t, x, f, g, mu, eta)
+        if self.margin_on:
+            u, slack, infeasible, active, failed = self.qp(A, b + self._margin(A, b), u_nom)
+            if self.drift > 0:
+                finite = torch.isfinite(u).all(-1, keepdim=True)
+                self.A_last, self.b_last = A, b
+                self.u_last = torch.where(finite, u, torch.zeros_like(u))
+                self.has_last = True
+        else:
+            u, slack, infeasible, active, failed = self.qp(A, b, u_nom)
+        return u, slack, infeasible, failed
+
+
+def _check_supported(controller) -> None:
+    """What the artefact can hold (module docstring); a clear error for anything else."""
+    from .controllers import GPModel, SafetyFilterController, ZeroModel
+    from .reference import LinearFeedbackController, SinusoidalReference
+    from .robots.two_link import TwoLinkArm
+    from .safety.barriers import LinearBarrier
+
+    if not isinstance(controller, SafetyFilterController):
+        raise ConfigError(
+            expected("controller", "a SafetyFilterController (export_controller)", controller)
+        )
+    checks = [
+        ("system", isinstance(controller.system, TwoLinkArm), "robots.TwoLinkArm"),
+        (
+            "nominal",
+            isinstance(controller.nominal, LinearFeedbackController)
+            and isinstance(controller.nominal.reference, SinusoidalReference)
+            and controller.nominal.order == 2,
+            "a PD LinearFeedbackController on a SinusoidalReference",
+        ),
+        ("barrier", isinstance(controller.chain.barrier, LinearBarrier), "a LinearBarrier"),
+        ("chain", controller.chain.n == 2 and controller.chain.fast, "order 2 (fast path)"),
+        ("model", isinstance(controller.model, GPModel | ZeroModel), "a GPModel or ZeroModel"),
+        ("safety.cap.substeps", controller.chain.cap.substeps == 1, "1"),
+    ]
+    if isinstance(controller.model, GPModel):
+        gp = controller.model.gp
+        with torch.no_grad():
+            cache = gp.posterior_cache()
+        checks.append(("gp", "kron" in cache and gp.input_dim == 2, "a Kronecker (2-D grid) GP"))
+        checks.append(("gp.prior_mean", gp.prior_mean.function is None, "a constant prior mean"))
+    for name, ok, what in checks:
+        if not ok:
+            raise ConfigError(expected(name, f"{what} (export_controller)", "something else"))
+
+
+def export_controller(controller, path: str | Path) -> Path:
+    """Script ``controller`` (an :class:`ExportedController` of it) and save it to ``path`` with
+    ``torch.jit.save``; returns the path. Raises ConfigError for a controller the artefact
+    cannot hold (module docstring)."""
+    with warnings.catch_warnings():  # TorchScript is deprecated in torch 2.13 (README)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        module = torch.jit.script(ExportedController(controller))
+        path = Path(path)
+        torch.jit.save(module, str(path))
+    return path
+
+
+def load_controller(path: str | Path) -> torch.jit.ScriptModule:
+    """``torch.jit.load(path)`` (TorchScript code and tensors; no arbitrary unpickling), reset."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        module = torch.jit.load(str(path))
+    module.reset()
+    return module
