@@ -64,6 +64,7 @@ from ..settings import (
 __all__ = [
     "EnumeratedQP",
     "hard_sets",
+    "hard_tables",
     "relaxed_sets",
     "solve_hard",
     "solve_relaxed",
@@ -139,6 +140,16 @@ def _spd_solve(
     return torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1), valid
 
 
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """sum_j a[..., j] b[..., j] (broadcast), unrolled over the tiny last axis (m = 2 inputs):
+    a matmul over it costs ~10x an elementwise op in dispatch at one problem, a ``.sum(-1)``
+    over a size-2 axis is slow for large batches."""
+    out = a[..., 0] * b[..., 0]
+    for j in range(1, a.shape[-1]):
+        out = out + a[..., j] * b[..., j]
+    return out
+
+
 def _select(score: torch.Tensor, cand: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Index ``(B,)`` of the lowest score per problem (ties: first) and ``cand (B, C, d)`` at it
     ``(B, d)``."""
@@ -147,49 +158,57 @@ def _select(score: torch.Tensor, cand: torch.Tensor) -> tuple[torch.Tensor, torc
     return best, cand.gather(1, pick).squeeze(1)
 
 
+def hard_tables(
+    rows: int, m: int, dtype: torch.dtype = torch.float64
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Constant tables of :func:`solve_hard` for the candidates of :func:`hard_sets`:
+    ``index (C, m)``, ``usedf (C, m)`` (1.0 for a used slot), ``pad (C, m, m)`` (identity on the
+    unused slots, so that a padded Gram matrix stays invertible) and ``members (C, rows)`` bool."""
+    index, used = hard_sets(rows, m)
+    usedf = used.to(dtype)
+    pad = torch.diag_embed(1.0 - usedf)
+    members = torch.zeros(index.shape[0], rows, dtype=torch.bool)
+    for c in range(index.shape[0]):
+        for j in range(m):
+            if bool(used[c, j]):
+                members[c, int(index[c, j])] = True
+    return index, usedf, pad, members
+
+
 def solve_hard(
     G: torch.Tensor,
     h: torch.Tensor,
     u0: torch.Tensor,
     index: torch.Tensor,
-    used: torch.Tensor,
+    usedf: torch.Tensor,
+    pad: torch.Tensor,
+    members: torch.Tensor,
     feas_tol: float = QP_FEASIBILITY_TOL,
     mult_tol: float = QP_MULTIPLIER_TOL,
     singular_tol: float = QP_ENUMERATE_SINGULAR_TOL,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The hard QP min ||u - u0||^2 s.t. ``G (B, r, m) u >= h (B, r)`` by enumeration of the
-    candidate sets ``index, used (C, m)`` (:func:`hard_sets`). Returns ``u (B, m)``,
-    ``certified (B,)`` (u is the exact optimum; False: no candidate passed, the problem is
-    infeasible) and ``active (B, r)`` (the chosen set)."""
-    B, r, m = G.shape
-    usedf = used.to(G.dtype)  # (C, m)
-    Gu0 = (G @ u0.unsqueeze(-1)).squeeze(-1)  # (B, r)
-    d = h - Gu0
-    K = G @ G.transpose(-1, -2)  # (B, r, r)
-    KS = K[:, index.unsqueeze(-1), index.unsqueeze(-2)]  # (B, C, m, m)
-    mask2 = usedf.unsqueeze(-1) * usedf.unsqueeze(-2)
-    eye = torch.eye(m, dtype=G.dtype, device=G.device)
-    KS = KS * mask2 + eye * (1.0 - usedf).unsqueeze(-1)
-    dS = d[:, index] * usedf  # (B, C, m)
-    lam, valid = _spd_solve(KS, dS, singular_tol)
-    lam = lam * usedf
-    GS = G[:, index]  # (B, C, m, m): rows of the set
-    u = u0.unsqueeze(1) + (lam.unsqueeze(-2) @ GS).squeeze(-2)  # (B, C, m)
-    resid = (u @ G.transpose(-1, -2)) - h.unsqueeze(1)  # (B, C, r)
+    candidate sets (:func:`hard_tables`). Returns ``u (B, m)``, ``certified (B,)`` (u is the
+    exact optimum; False: no candidate passed, the problem is infeasible) and ``active (B, r)``
+    (the chosen set)."""
+    d = h - _dot(G, u0.unsqueeze(1))  # (B, r): h - G u0
+    GS = G[:, index] * usedf.unsqueeze(-1)  # (B, C, m, m): the set's rows (0 on unused slots)
+    KS = _dot(GS.unsqueeze(-2), GS.unsqueeze(-3)) + pad  # Gram matrices G_S G_S^T
+    lam, valid = _spd_solve(KS, d[:, index] * usedf, singular_tol)
+    u = u0.unsqueeze(1)  # (B, C, m): u0 + G_S^T lambda
+    for j in range(GS.shape[-2]):
+        u = u + lam[..., j : j + 1] * GS[..., j, :]
     with torch.no_grad():
-        tol_f = feas_tol * (1.0 + h.abs()).unsqueeze(1)
-        primal = ((-resid).clamp_min(0.0) / tol_f).amax(-1)
-        lam_tol = mult_tol * (1.0 + lam.abs().amax(-1))
-        dual = ((-lam).clamp_min(0.0) * usedf).amax(-1) / lam_tol
-        score = torch.maximum(primal, dual)
-        score = torch.where(valid & torch.isfinite(score), score, torch.full_like(score, math.inf))
-    best, u_best = _select(score, u)
-    certified = score.gather(1, best.unsqueeze(-1)).squeeze(-1) <= 1.0
-    chosen_index, chosen_used = index[best], used[best]  # (B, m)
-    active = (
-        torch.nn.functional.one_hot(chosen_index, r).to(torch.bool) & chosen_used.unsqueeze(-1)
-    ).any(1)
-    return u_best, certified, active
+        # KKT violation in units of the tolerances: primal G u >= h, dual lambda >= 0
+        resid = _dot(u.unsqueeze(-2), G.unsqueeze(1)) - h.unsqueeze(1)  # (B, C, r)
+        primal = (resid / (-feas_tol * (1.0 + h.abs())).unsqueeze(1)).amax(-1)
+        dual = (lam / (-mult_tol * (1.0 + lam.abs().amax(-1, keepdim=True)))).amax(-1)
+        score = torch.maximum(primal, dual).clamp_min(0.0)
+        score = torch.where(valid & (score == score), score, torch.full_like(score, math.inf))
+        best = score.argmin(-1)  # ties: the first (smallest set)
+        certified = score.gather(1, best.unsqueeze(-1)).squeeze(-1) <= 1.0
+    u_best = u.gather(1, best.view(-1, 1, 1).expand(-1, 1, u.shape[-1])).squeeze(1)
+    return u_best, certified, members[best]
 
 
 def solve_relaxed(
@@ -252,22 +271,14 @@ def solve_relaxed(
 
 def normalise(
     A: torch.Tensor, b: torch.Tensor, u_nom: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Sanitise and row-normalise: a problem with non-finite ``A (B, k, m)``, ``b (B, k)`` or
-    ``u_nom (B, m)`` (``bad (B,)``) becomes the trivial u_1 >= -1 from 0; rows are scaled to unit
-    norm. Returns ``(A_n, b_n, u_nom, scale (B, k), bad)``."""
-    bad = ~(
-        torch.isfinite(A).all(-1).all(-1)
-        & torch.isfinite(b).all(-1)
-        & torch.isfinite(u_nom).all(-1)
-    )
-    dummy = torch.zeros_like(A)
-    dummy[..., 0] = 1.0
-    A = torch.where(bad[:, None, None], dummy, A)
-    b = torch.where(bad[:, None], -torch.ones_like(b), b)
-    u_nom = torch.where(bad[:, None], torch.zeros_like(u_nom), u_nom)
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Row-normalise ``A (B, k, m)``, ``b (B, k)`` (unit-norm rows, same feasible set) and flag
+    problems with a non-finite ``A``, ``b`` or ``u_nom (B, m)``: ``(A_n, b_n, scale (B, k),
+    bad (B,))``. Every operation of the enumeration is per problem, so a non-finite problem
+    (marked failed) cannot affect the others and needs no substitute."""
+    finite = torch.isfinite(torch.cat([A.flatten(1), b, u_nom], dim=1)).all(-1)
     scale = torch.linalg.vector_norm(A, dim=-1).clamp_min(1e-12)
-    return A / scale.unsqueeze(-1), b / scale, u_nom, scale, bad
+    return A / scale.unsqueeze(-1), b / scale, scale, ~finite
 
 
 class EnumeratedQP(torch.nn.Module):
@@ -327,13 +338,33 @@ class EnumeratedQP(torch.nn.Module):
         self.register_buffer("hi", hi)
         self.register_buffer("G_box", torch.cat(G_box) if G_box else torch.zeros(0, m, dtype=dtype))
         self.register_buffer("h_box", torch.cat(h_box) if h_box else torch.zeros(0, dtype=dtype))
-        index, used = hard_sets(k + self.G_box.shape[0], m)
+        index, usedf, pad, members = hard_tables(k + self.G_box.shape[0], m, dtype)
         self.register_buffer("index", index)
-        self.register_buffer("used", used)
+        self.register_buffer("usedf", usedf)
+        self.register_buffer("pad", pad)
+        self.register_buffer("members", members)
         pen, at_min, at_max = relaxed_sets(k, m, u_min is not None, u_max is not None)
         self.register_buffer("penalised", pen)
         self.register_buffer("at_min", at_min)
         self.register_buffer("at_max", at_max)
+
+    def _relaxed(
+        self, An: torch.Tensor, bn: torch.Tensor, u_nom: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`solve_relaxed` with this QP's bounds, candidates and weight."""
+        return solve_relaxed(
+            An,
+            bn,
+            u_nom,
+            self.lo,
+            self.hi,
+            self.penalised,
+            self.at_min,
+            self.at_max,
+            self.rho,
+            self.feas_tol,
+            self.mult_tol,
+        )
 
     def forward(
         self, A: torch.Tensor, b: torch.Tensor, u_nom: torch.Tensor
@@ -341,52 +372,39 @@ class EnumeratedQP(torch.nn.Module):
         """``(u, slack, infeasible, active, failed)`` for ``A (B, k, m)``, ``b (B, k)``,
         ``u_nom (B, m)`` (see the class docstring). For an infeasible problem ``active`` marks
         the barrier rows that are violated or tight at the relaxed solution."""
-        An, bn, u_nom, scale, bad = normalise(A, b, u_nom)
+        An, bn, scale, bad = normalise(A, b, u_nom)
         B = A.shape[0]
-        G = torch.cat([An, self.G_box.unsqueeze(0).expand(B, -1, -1)], dim=1)
-        h = torch.cat([bn, self.h_box.unsqueeze(0).expand(B, -1)], dim=1)
+        G, h = An, bn
+        if self.G_box.shape[0] > 0:
+            G = torch.cat([An, self.G_box.unsqueeze(0).expand(B, -1, -1)], dim=1)
+            h = torch.cat([bn, self.h_box.unsqueeze(0).expand(B, -1)], dim=1)
         u, ok, active_all = solve_hard(
-            G, h, u_nom, self.index, self.used, self.feas_tol, self.mult_tol, self.singular_tol
+            G,
+            h,
+            u_nom,
+            self.index,
+            self.usedf,
+            self.pad,
+            self.members,
+            self.feas_tol,
+            self.mult_tol,
+            self.singular_tol,
         )
-        active = active_all[:, : self.k]
-        relaxed_ok = torch.ones_like(ok)
+        failed = bad
         if self.branch_free:
-            u_r, relaxed_ok = solve_relaxed(
-                An,
-                bn,
-                u_nom,
-                self.lo,
-                self.hi,
-                self.penalised,
-                self.at_min,
-                self.at_max,
-                self.rho,
-                self.feas_tol,
-                self.mult_tol,
-            )
+            u_r, ok_r = self._relaxed(An, bn, u_nom)
             u = torch.where(ok.unsqueeze(-1), u, u_r)
-        elif bool((~ok).any()):
+            failed = failed | (~ok & ~ok_r)
+        elif not bool(ok.all()):  # infeasible (or non-finite) problems only
             todo = (~ok).nonzero().squeeze(-1)
-            u_r, ok_r = solve_relaxed(
-                An[todo],
-                bn[todo],
-                u_nom[todo],
-                self.lo,
-                self.hi,
-                self.penalised,
-                self.at_min,
-                self.at_max,
-                self.rho,
-                self.feas_tol,
-                self.mult_tol,
-            )
+            u_r, ok_r = self._relaxed(An[todo], bn[todo], u_nom[todo])
             u = u.index_copy(0, todo, u_r)
-            relaxed_ok = relaxed_ok.index_copy(0, todo, ok_r)
+            failed = failed.index_copy(0, todo, failed[todo] | ~ok_r)
         ok = ok & ~bad
-        failed = bad | (~ok & ~relaxed_ok)
         u = torch.where(failed.unsqueeze(-1), torch.full_like(u, math.nan), u)
-        violation = (bn - (An @ u.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
-        slack = torch.where(ok.unsqueeze(-1), torch.zeros_like(violation), violation * scale)
-        tight = (bn - (An @ u.unsqueeze(-1)).squeeze(-1)) > -self.active_tol
-        active = torch.where(ok.unsqueeze(-1), active, tight) & ~failed.unsqueeze(-1)
+        residual = bn - _dot(An, u.unsqueeze(1))  # b_n - A_n u
+        okc = ok.unsqueeze(-1)
+        slack = torch.where(okc, torch.zeros_like(residual), residual.clamp_min(0.0) * scale)
+        active = torch.where(okc, active_all[:, : self.k], residual > -self.active_tol)
+        active = active & ~failed.unsqueeze(-1)
         return u, slack, ~ok, active, failed
