@@ -12,6 +12,7 @@ bench:
   latency_steps: 1500      # item 1: control steps of one robot, timed one by one
   batch_sizes: [1, 10, 100, 1000]
   throughput_steps: 200    # item 2: steps per batch size
+  exported_step: true      # item 3 (issue 19): the TorchScript artefact's single-robot step
   full_experiment: true    # item 3: the two-link experiment in a child process
   experiment_overrides: ["+experiment=two_link", "progress=false"]
   gp_sizes: [900, 2500, 10000]

@@ -5,6 +5,9 @@ Measures on the current machine, in one run:
 1. control-step latency of one robot (GP mean + variance with the configured data set, error
    bound, barrier chain, QP filter): median and p99 over ``latency_steps`` steps of a rollout;
 2. batched throughput of the same step (robot-steps per second) for each of ``batch_sizes``;
+   then the exported controller's step (issue 19, ``bench.exported_step``; bench_export):
+   the TorchScript artefact of the single-robot filter in the closed loop, with the library's
+   step in the same run;
 3. wall time, phases and peak memory of the full two-link experiment (a child process);
 4. GP training time and peak memory for each of ``gp_sizes`` (fixed and optimised
    hyperparameters; child processes);
@@ -52,6 +55,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from .bench_export import exported_step_item, exported_step_markdown
 from .bench_finetune import finetune_item
 from .bench_robots import robot_dynamics_item, robot_dynamics_markdown
 from .config import config_dir
@@ -552,6 +556,13 @@ def _items(cfg: DictConfig, quick: bool, streaming: dict) -> list:
             put("throughput", lambda: batched_throughput(cfg, sizes, steps_thr)),
         ),
     ]
+    if b.get("exported_step", True):
+        items.append(
+            (
+                "exported controller step",
+                put("exported_step", lambda: exported_step_item(cfg, steps_lat, _ptsgpc)),
+            )
+        )
     if b.full_experiment:
         overrides = list(b.experiment_overrides)
         if quick:
@@ -622,7 +633,7 @@ def _speedups(cfg: DictConfig, res: dict) -> None:
 
 def _write_and_print(res: dict, out_dir: Path, quick: bool) -> None:
     atomic_write_json(out_dir / "bench.json", res)
-    table = _table(res) + robot_dynamics_markdown(res)
+    table = _table(res) + exported_step_markdown(res) + robot_dynamics_markdown(res)
     atomic_write_bytes(out_dir / "bench.md", (table + "\n").encode())
     print(table)
     base = res["baseline"]

@@ -51,7 +51,7 @@ import torch
 from .exceptions import ConfigError, expected
 from .safety.qp_enumerate import EnumeratedQP
 
-__all__ = ["ExportedController", "export_controller", "load_controller"]
+__all__ = ["ExportedController", "export_controller", "load_controller", "warm_up"]
 
 
 def _phi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
@@ -335,10 +335,18 @@ class ExportedController(torch.nn.Module):
         if k < 0:
             no = torch.zeros(R, dtype=torch.bool)
             return u_nom, torch.zeros(R, self.dh, dtype=x.dtype), no, no
-        f, g = self.f_and_g(x)
-        mu, eta = self.model(x)
         if k != self.window:
             self.start_window(k, t, x, None)
+        return self.window_step(t, x, u_nom)
+
+    @torch.jit.export
+    def window_step(
+        self, t: float, x: torch.Tensor, u_nom: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The step inside the current window (after :meth:`start_window`): dynamics, GP,
+        chain, margin and QP; no branch on tensor values but the QP's relaxed-solve gate."""
+        f, g = self.f_and_g(x)
+        mu, eta = self.model(x)
         A, b = self.constraint(t, x, f, g, mu, eta)
         if self.margin_on:
             u, slack, infeasible, active, failed = self.qp(A, b + self._margin(A, b), u_nom)
@@ -400,10 +408,29 @@ def export_controller(controller, path: str | Path) -> Path:
     return path
 
 
-def load_controller(path: str | Path) -> torch.jit.ScriptModule:
-    """``torch.jit.load(path)`` (TorchScript code and tensors; no arbitrary unpickling), reset."""
+def load_controller(path: str | Path, *, warmup: bool = True) -> torch.jit.ScriptModule:
+    """``torch.jit.load(path)`` (TorchScript code and tensors; no arbitrary unpickling), reset.
+
+    ``warmup``: run a few steps on a dummy state first (both window starts and steps inside a
+    window, the QP's relaxed branch included), then reset: TorchScript's profiling executor
+    optimises a method on its first calls (~0.1-0.2 s measured), which would otherwise land on
+    the first control steps. A C++ host does the same before its loop (README)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         module = torch.jit.load(str(path))
+    if warmup:
+        warm_up(module)
     module.reset()
     return module
+
+
+def warm_up(module) -> None:
+    """Three steps at the first and at the last window's start on a zero and a unit state of
+    the module's shape (``R = module.runs``), then :meth:`reset`."""
+    x = torch.zeros(module.runs, 2 * module.m, dtype=torch.float64)
+    for t0 in (module.t0s[0], module.t0s[-1]):
+        for state in (x, x + 1.0):
+            module.reset()
+            for i in range(3):
+                module(t0 + i * 1e-3, state)
+    module.reset()

@@ -1,0 +1,98 @@
+"""Benchmark item "exported controller step" (issue 19, item 3): the TorchScript artefact of the
+single-robot PTSGPC filter (ptsf_torch.export), loaded from disk and run in the closed loop of the
+default experiment, one step timed at a time; the library's step in the same run for comparison.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .simulate import rollout
+from .systems import Plant
+
+__all__ = ["exported_step_item", "exported_step_markdown"]
+
+
+class _TimedModule:
+    """The loaded artefact as a rollout controller, recording each step's wall time."""
+
+    def __init__(self, module) -> None:
+        self.module, self.times = module, []
+
+    def reset(self, t0, x0) -> None:
+        self.module.reset()
+
+    def __call__(self, t, x):
+        start = time.perf_counter()
+        u, slack, infeasible, failed = self.module(float(t), x)
+        self.times.append(time.perf_counter() - start)
+        return u, {"slack": slack, "infeasible": infeasible, "qp_failed": failed}
+
+
+def _stats(seconds: list[float], setup) -> dict:
+    ms = np.asarray(seconds) * 1e3
+    starts = [int(round(t0 / setup.dt)) for t0, _ in setup.schedule.windows]
+    return {
+        "steps": int(ms.size),
+        "median_ms": float(np.median(ms)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+        "window_start_ms": [float(ms[k]) for k in starts if k < ms.size],
+    }
+
+
+def exported_step_item(cfg, steps: int, build) -> dict:
+    """Median / p99 of the exported controller's step (1 robot) over ``steps`` closed-loop steps,
+    and of the library controller on the same setup. ``build(cfg, runs)`` returns ``(setup,
+    controller)`` (bench._ptsgpc)."""
+    from .bench import _Timed
+    from .export import export_controller, load_controller
+
+    setup, ctrl = build(cfg, 1)
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        path = export_controller(ctrl, Path(tmp) / "ptsgpc.pt")
+        export_s = time.perf_counter() - start
+        size = path.stat().st_size
+        module = load_controller(path)
+    plant, horizon = Plant(setup.system, setup.d_true), steps * setup.dt
+    timed = _TimedModule(module)
+    with torch.no_grad():
+        rollout(plant, timed, setup.x0, horizon, setup.dt, setup.method)
+    library = _Timed(ctrl)
+    with torch.no_grad():
+        rollout(plant, library, setup.x0, horizon, setup.dt, setup.method)
+    return {
+        "exported": _stats(timed.times, setup),
+        "library": _stats(library.times, setup),
+        "export_s": export_s,
+        "artefact_bytes": size,
+        "note": "the artefact chooses window-start gains by the theorem1 rule (ptsf_torch.export)",
+    }
+
+
+def exported_step_markdown(res: dict) -> str:
+    """The item's table (empty without the item)."""
+    item = res.get("exported_step")
+    if not item:
+        return ""
+    lines = [
+        "",
+        "| controller (1 robot) | step median [ms] | p99 [ms] | max [ms] | window starts [ms] |",
+        "|---|---|---|---|---|",
+    ]
+    for name in ("exported", "library"):
+        row = item[name]
+        starts = ", ".join(f"{v:.2f}" for v in row["window_start_ms"])
+        lines.append(
+            f"| {name} | {row['median_ms']:.3f} | {row['p99_ms']:.3f} | {row['max_ms']:.2f} | {starts} |"
+        )
+    lines.append(
+        f"\nexport (script + save): {item['export_s']:.2f} s, artefact {item['artefact_bytes'] / 1e6:.2f} MB"
+    )
+    return "\n".join(lines)
