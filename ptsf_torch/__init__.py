@@ -33,13 +33,20 @@ __all__ = [
     "Plant",
     "__version__",
     "load_run",
+    "export_controller",
+    "load_controller",
 ]
 
 
 def __getattr__(name: str):
-    """``load_run`` (ptsf_torch.runs) on first use: importing the package stays light."""
+    """``load_run`` (ptsf_torch.runs), ``export_controller`` / ``load_controller``
+    (ptsf_torch.export) on first use: importing the package stays light."""
     if name == "load_run":
         from .runs import load_run
 
         return load_run
+    if name in ("export_controller", "load_controller"):
+        from . import export
+
+        return getattr(export, name)
     raise AttributeError(f"module 'ptsf_torch' has no attribute {name!r}")

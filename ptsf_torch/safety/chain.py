@@ -85,6 +85,11 @@ class BarrierChain:
         # for a 2-row linear barrier at n = 3 versus ~8 ms with nested reverse-mode products
         # (same values); forward mode is kept where it nests at most once.
         self._jvp = jvp if barrier.functorch and order <= 2 else _autograd_jvp
+        if self._jvp is jvp:
+            # torch.func.jvp's first use loads its decompositions and torch._dynamo (~1-2 s,
+            # measured): at construction, not in the first control step
+            import torch._decomp.decompositions_for_jvp  # noqa: F401
+            import torch._dynamo  # noqa: F401
         self.fast = bool(fast)
         self.window = -1
         self.gains: list[torch.Tensor] = []  # c_1 .. c_n, each (R, d_h)
