@@ -247,3 +247,54 @@ def test_method_selection_and_validation():
         )
     with pytest.raises(ConfigError, match="^u_min, u_max: expected u_min < u_max"):
         SafetyQP(num_inputs=2, num_constraints=4, u_min=1.0, u_max=0.0)
+
+
+def _rollout_u(setup, spec, method, horizon):
+    from ptsf_torch.simulate import rollout
+    from ptsf_torch.systems import Plant
+
+    ctrl = setup.controller(spec)
+    ctrl.qp.method = method
+    with torch.no_grad():
+        ro = rollout(Plant(setup.system, setup.d_true), ctrl, setup.x0, horizon, setup.dt)
+    return ro.u, ro.info["infeasible"]
+
+
+EXPERIMENTS = {
+    "two_link": [],
+    "two_link_paper_literal": ["data.num_points=100"],
+    "planar3": [],
+    "integrator3": [],
+}
+
+
+@pytest.mark.parametrize(
+    "experiment",
+    [e if e == "two_link" else pytest.param(e, marks=pytest.mark.slow) for e in EXPERIMENTS],
+)
+def test_rollouts_with_enumeration_equal_the_solver_path(experiment):
+    """Every filtered controller of an experiment config, 2 runs over both windows: the input
+    of the enumerated QP equals the solver path's to 1e-9 up to the first infeasible step (the
+    relaxed optimum is exact on one side and the interior point's on the other, ~1e-6 apart),
+    and that step is the same."""
+    from hydra import compose, initialize_config_dir
+
+    from ptsf_torch.config import config_dir
+    from ptsf_torch.train import _train_gp, build_setup
+
+    overrides = [f"+experiment={experiment}", "runs=2", "output.figures=false", "progress=false"]
+    overrides += ["bound.test_points=50", "sim.horizon=1.03"] + EXPERIMENTS[experiment]
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=overrides)
+    setup, specs, extra = build_setup(cfg)
+    setup.gp, setup.bound, _ = _train_gp(cfg, setup, extra["dtype"], extra["device"])
+    for name, spec in specs.items():
+        if not spec.filter:
+            continue
+        u_e, inf_e = _rollout_u(setup, spec, "enumerate", float(cfg.sim.horizon))
+        u_a, inf_a = _rollout_u(setup, spec, "active_set", float(cfg.sim.horizon))
+        any_e, any_a = inf_e.any(0), inf_a.any(0)
+        first = int(any_a.nonzero()[0]) if any_a.any() else u_a.shape[1]
+        assert torch.equal(any_e[: first + 1], any_a[: first + 1]), name
+        err = (u_e[:, :first] - u_a[:, :first]).abs() / (1 + u_a[:, :first].abs())
+        assert err.max() <= 1e-9, (name, float(err.max()))
