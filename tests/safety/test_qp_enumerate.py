@@ -249,15 +249,28 @@ def test_method_selection_and_validation():
         SafetyQP(num_inputs=2, num_constraints=4, u_min=1.0, u_max=0.0)
 
 
-def _rollout_u(setup, spec, method, horizon):
-    from ptsf_torch.simulate import rollout
-    from ptsf_torch.systems import Plant
+class _Both:
+    """The controller's QP on the solver path, with the enumeration run on the same problem at
+    every step: the worst relative input difference of feasible problems, the flags."""
 
-    ctrl = setup.controller(spec)
-    ctrl.qp.method = method
-    with torch.no_grad():
-        ro = rollout(Plant(setup.system, setup.d_true), ctrl, setup.x0, horizon, setup.dt)
-    return ro.u, ro.info["infeasible"]
+    def __init__(self, qp):
+        self.qp, self.worst, self.flags_equal, self.infeasible = qp, 0.0, True, 0
+        self.enumerated = SafetyQP(
+            num_inputs=qp.m, num_constraints=qp.k, u_min=qp.u_min, u_max=qp.u_max
+        )
+        qp.method = "active_set"
+
+    def __getattr__(self, name):
+        return getattr(self.qp, name)
+
+    def __call__(self, A, b, u_nom):
+        ref, fast = self.qp(A, b, u_nom), self.enumerated(A, b, u_nom)
+        ok = ~ref.infeasible
+        err = (fast.u - ref.u).abs() / (1 + ref.u.abs())
+        self.worst = max(self.worst, float(err[ok].max()) if ok.any() else 0.0)
+        self.flags_equal &= bool(torch.equal(fast.infeasible, ref.infeasible))
+        self.infeasible += int(ref.infeasible.sum())
+        return ref
 
 
 EXPERIMENTS = {
@@ -273,13 +286,16 @@ EXPERIMENTS = {
     [e if e == "two_link" else pytest.param(e, marks=pytest.mark.slow) for e in EXPERIMENTS],
 )
 def test_rollouts_with_enumeration_equal_the_solver_path(experiment):
-    """Every filtered controller of an experiment config, 2 runs over both windows: the input
-    of the enumerated QP equals the solver path's to 1e-9 up to the first infeasible step (the
-    relaxed optimum is exact on one side and the interior point's on the other, ~1e-6 apart),
-    and that step is the same."""
+    """Every filtered controller of an experiment config, 2 runs over both windows: at every step
+    of the solver path's rollout the enumerated QP gives the same input (1e-9) and flags on the
+    same problem. (Free rollouts of PTSC drift apart from round-off at the phi cap, e.g. planar3
+    to 1e-4 in 1000 steps from per-step differences below 1e-13; the default experiment's
+    metrics are compared in the README.) For two_link, the free PTSGPC rollouts agree too."""
     from hydra import compose, initialize_config_dir
 
     from ptsf_torch.config import config_dir
+    from ptsf_torch.simulate import rollout
+    from ptsf_torch.systems import Plant
     from ptsf_torch.train import _train_gp, build_setup
 
     overrides = [f"+experiment={experiment}", "runs=2", "output.figures=false", "progress=false"]
@@ -288,13 +304,20 @@ def test_rollouts_with_enumeration_equal_the_solver_path(experiment):
         cfg = compose(config_name="config", overrides=overrides)
     setup, specs, extra = build_setup(cfg)
     setup.gp, setup.bound, _ = _train_gp(cfg, setup, extra["dtype"], extra["device"])
+    plant, horizon = Plant(setup.system, setup.d_true), float(cfg.sim.horizon)
     for name, spec in specs.items():
         if not spec.filter:
             continue
-        u_e, inf_e = _rollout_u(setup, spec, "enumerate", float(cfg.sim.horizon))
-        u_a, inf_a = _rollout_u(setup, spec, "active_set", float(cfg.sim.horizon))
-        any_e, any_a = inf_e.any(0), inf_a.any(0)
-        first = int(any_a.nonzero()[0]) if any_a.any() else u_a.shape[1]
-        assert torch.equal(any_e[: first + 1], any_a[: first + 1]), name
-        err = (u_e[:, :first] - u_a[:, :first]).abs() / (1 + u_a[:, :first].abs())
-        assert err.max() <= 1e-9, (name, float(err.max()))
+        ctrl = setup.controller(spec)
+        ctrl.qp = both = _Both(ctrl.qp)
+        with torch.no_grad():
+            rollout(plant, ctrl, setup.x0, horizon, setup.dt)
+        assert both.flags_equal and both.worst <= 1e-9, (name, both.worst)
+    if experiment == "two_link":
+        us = []
+        for method in ("enumerate", "active_set"):
+            ctrl = setup.controller(specs["ptsgpc"])
+            ctrl.qp.method = method
+            with torch.no_grad():
+                us.append(rollout(plant, ctrl, setup.x0, horizon, setup.dt).u)
+        assert ((us[0] - us[1]).abs() / (1 + us[1].abs())).max() <= 1e-9
