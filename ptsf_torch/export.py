@@ -290,8 +290,9 @@ class ExportedController(torch.nn.Module):
     @torch.jit.export
     def constraint(
         self, t: float, x: torch.Tensor, f: torch.Tensor, g: torch.Tensor, mu, eta
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """A ``(R, d_h, m)``, b ``(R, d_h)`` of eq. (14), n = 2 closed form (safety.chain)."""
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A ``(R, d_h, m)``, b ``(R, d_h)`` of eq. (14), n = 2 closed form (safety.chain), and
+        h_1 ``(R, d_h)``."""
         q, dq = x[..., : self.m], x[..., self.m :]
         R = x.shape[0]
         h1 = q @ self.normals.T + self.offsets
@@ -311,7 +312,7 @@ class ExportedController(torch.nn.Module):
         known = Lh + cp * h_n + (J @ drift.unsqueeze(-1)).squeeze(-1)
         if self.use_bound:
             known = known - (J.abs() @ eta.unsqueeze(-1)).squeeze(-1)
-        return J @ g, -known
+        return J @ g, -known, h1
 
     def _margin(self, A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         """nu ``(R, d_h)`` of safety.sampled_data.SampledDataMargin.margin."""
@@ -337,17 +338,19 @@ class ExportedController(torch.nn.Module):
             return u_nom, torch.zeros(R, self.dh, dtype=x.dtype), no, no
         if k != self.window:
             self.start_window(k, t, x, None)
-        return self.window_step(t, x, u_nom)
+        u, slack, infeasible, failed, _, _ = self.window_step(t, x, u_nom)
+        return u, slack, infeasible, failed
 
     @torch.jit.export
     def window_step(
         self, t: float, x: torch.Tensor, u_nom: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The step inside the current window (after :meth:`start_window`): dynamics, GP,
-        chain, margin and QP; no branch on tensor values but the QP's relaxed-solve gate."""
+        chain, margin and QP; no branch on tensor values but the QP's relaxed-solve gate.
+        ``(u, slack, infeasible, failed, h_1 (R, d_h), eta (R, m))``."""
         f, g = self.f_and_g(x)
         mu, eta = self.model(x)
-        A, b = self.constraint(t, x, f, g, mu, eta)
+        A, b, h1 = self.constraint(t, x, f, g, mu, eta)
         if self.margin_on:
             u, slack, infeasible, active, failed = self.qp(A, b + self._margin(A, b), u_nom)
             if self.drift > 0:
@@ -357,7 +360,7 @@ class ExportedController(torch.nn.Module):
                 self.has_last = True
         else:
             u, slack, infeasible, active, failed = self.qp(A, b, u_nom)
-        return u, slack, infeasible, failed
+        return u, slack, infeasible, failed, h1, eta
 
 
 def _check_supported(controller) -> None:
