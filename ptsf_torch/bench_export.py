@@ -1,6 +1,8 @@
-"""Benchmark item "exported controller step" (issue 19, item 3): the TorchScript artefact of the
-single-robot PTSGPC filter (ptsf_torch.export), loaded from disk and run in the closed loop of the
-default experiment, one step timed at a time; the library's step in the same run for comparison.
+"""Benchmark item "exported controller step" (issue 19, items 1 and 3): the TorchScript artefact
+of the single-robot PTSGPC filter (ptsf_torch.export), loaded from disk and run in the closed loop
+of the default experiment, one step timed at a time; in the same run the fused library controller
+(ptsf_torch.fused: window starts on the library path, the rest one scripted call) and the library
+controller for comparison.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ def exported_step_item(cfg, steps: int, build) -> dict:
     controller)`` (bench._ptsgpc)."""
     from .bench import _Timed
     from .export import export_controller, load_controller
+    from .fused import fuse
 
     setup, ctrl = build(cfg, 1)
     with tempfile.TemporaryDirectory() as tmp:
@@ -67,9 +70,12 @@ def exported_step_item(cfg, steps: int, build) -> dict:
     library = _Timed(ctrl)
     with torch.no_grad():
         rollout(plant, library, setup.x0, horizon, setup.dt, setup.method)
+        fused = _Timed(fuse(build(cfg, 1)[1]))
+        rollout(plant, fused, setup.x0, horizon, setup.dt, setup.method)
     return {
         "exported": _stats(timed.times, setup),
         "library": _stats(library.times, setup),
+        "fused": _stats(fused.times, setup),
         "export_s": export_s,
         "artefact_bytes": size,
         "note": "the artefact chooses window-start gains by the theorem1 rule (ptsf_torch.export)",
@@ -86,7 +92,7 @@ def exported_step_markdown(res: dict) -> str:
         "| controller (1 robot) | step median [ms] | p99 [ms] | max [ms] | window starts [ms] |",
         "|---|---|---|---|---|",
     ]
-    for name in ("exported", "library"):
+    for name in ("exported", "fused", "library"):
         row = item[name]
         starts = ", ".join(f"{v:.2f}" for v in row["window_start_ms"])
         lines.append(

@@ -429,11 +429,18 @@ def load_controller(path: str | Path, *, warmup: bool = True) -> torch.jit.Scrip
 
 def warm_up(module) -> None:
     """Three steps at the first and at the last window's start on a zero and a unit state of
-    the module's shape (``R = module.runs``), then :meth:`reset`."""
+    the module's shape (``R = module.runs``), through ``forward`` and through the methods a host
+    calls directly (``start_window`` with given gains, ``nominal``, ``window_step``; the
+    profiling executor optimises each entry point separately), then :meth:`reset`."""
     x = torch.zeros(module.runs, 2 * module.m, dtype=torch.float64)
-    for t0 in (module.t0s[0], module.t0s[-1]):
+    gains = torch.ones(module.runs, module.dh, dtype=torch.float64)
+    for k, t0 in enumerate(module.t0s):
         for state in (x, x + 1.0):
             module.reset()
             for i in range(3):
                 module(t0 + i * 1e-3, state)
+            module.reset()
+            for i in range(3):
+                module.start_window(k, t0, state, gains)
+                module.window_step(t0 + i * 1e-3, state, module.nominal(t0, state))
     module.reset()
