@@ -395,7 +395,10 @@ class EnumeratedQP(torch.nn.Module):
             u_r, ok_r = self._relaxed(An, bn, u_nom)
             u = torch.where(ok.unsqueeze(-1), u, u_r)
             failed = failed | (~ok & ~ok_r)
-        elif not bool(ok.all()):  # infeasible (or non-finite) problems only
+        elif bool((ok & ~bad).all()):  # the usual step: every problem certified, finite
+            zero = torch.zeros_like(ok)
+            return u, torch.zeros_like(bn), zero, active_all[:, : self.k], zero
+        else:  # infeasible (or non-finite) problems only
             todo = (~ok).nonzero().squeeze(-1)
             u_r, ok_r = self._relaxed(An[todo], bn[todo], u_nom[todo])
             u = u.index_copy(0, todo, u_r)
