@@ -1,4 +1,5 @@
-"""Exact small QPs by active-set enumeration, in pure tensor ops (no solver, no host branching).
+"""Exact small QPs by active-set enumeration, in pure tensor ops (no solver; one host check per
+call decides whether any problem needs the relaxation, none with ``branch_free=True``).
 
 The hard filter QP (paper eq. 13) on row-normalised barrier rows plus the input-bound rows,
 
