@@ -43,6 +43,8 @@ __all__ = [
     "compose_config",
     "Study",
     "Results",
+    "export_controller",
+    "load_controller",
 ]
 
 
@@ -53,11 +55,14 @@ _LAZY = {
     "compose_config": "ptsf_torch.app.config",
     "Study": "ptsf_torch.study.study",
     "Results": "ptsf_torch.study.study",
+    "export_controller": "ptsf_torch.control.export",
+    "load_controller": "ptsf_torch.control.export",
 }
 
 
 def __getattr__(name: str):
-    """``build``, ``compose_config``, ``load_run``, ``Study``, ``Results`` on first use."""
+    """``build``, ``compose_config``, ``load_run``, ``Study``, ``Results``,
+    ``export_controller``, ``load_controller`` on first use."""
     if name in _LAZY:
         import importlib
 
