@@ -47,9 +47,9 @@ CASES: dict[str, tuple[list[str], bool]] = {
         ["+experiment=integrator3", "sim.horizon=0.3", "data.num_points=100", *_SMALL],
         False,
     ),
-    "planar3": (["+experiment=planar3", "sim.horizon=0.02", "data.num_points=27", *_SMALL], True),
-    "iiwa7": (["+experiment=iiwa7", "sim.horizon=0.02", *_SMALL], True),
-    "panda": (["+experiment=panda", "sim.horizon=0.02", *_SMALL], True),
+    "planar3": (["+experiment=planar3", "sim.horizon=0.02", "data.num_points=27", *_SMALL], False),
+    "iiwa7": (["+experiment=iiwa7", "sim.horizon=0.02", *_SMALL], False),
+    "panda": (["+experiment=panda", "sim.horizon=0.02", *_SMALL], False),
 }
 
 #: the result sections compared (config echo, provenance, timings and memory are not results)
