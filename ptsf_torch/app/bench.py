@@ -57,7 +57,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from ptsf_torch.app.bench_export import Timed as _Timed
-from ptsf_torch.app.bench_export import exported_step_item, exported_step_markdown
+from ptsf_torch.app.bench_export import exported_step_item, exported_step_markdown, step_stats
 from ptsf_torch.app.bench_finetune import finetune_item, train_child
 from ptsf_torch.app.bench_robots import robot_dynamics_item, robot_dynamics_markdown
 from ptsf_torch.app.config import config_dir
@@ -106,14 +106,8 @@ def control_step_latency(cfg: DictConfig, steps: int) -> dict:
     rollout(
         Plant(setup.system, setup.d_true), timed, setup.x0, steps * setup.dt, setup.dt, setup.method
     )
-    ms = np.asarray(timed.times) * 1e3
-    starts = [int(round(t0 / setup.dt)) for t0, _ in setup.schedule.windows]
     return {
-        "steps": int(ms.size),
-        "median_ms": float(np.median(ms)),
-        "p99_ms": float(np.percentile(ms, 99)),
-        "max_ms": float(ms.max()),
-        "window_start_ms": [float(ms[k]) for k in starts if k < ms.size],
+        **step_stats(timed.times, setup),
         "note": "includes the gain/cap computation at each window start (t = 0 and t = 1 s)",
     }
 

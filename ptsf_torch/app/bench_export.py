@@ -17,7 +17,7 @@ import torch
 from ptsf_torch.dynamics.systems import Plant
 from ptsf_torch.sim.rollout import rollout
 
-__all__ = ["Timed", "exported_step_item", "exported_step_markdown"]
+__all__ = ["Timed", "exported_step_item", "exported_step_markdown", "step_stats"]
 
 
 class Timed:
@@ -52,7 +52,8 @@ class _TimedModule:
         return u, {"slack": slack, "infeasible": infeasible, "qp_failed": failed}
 
 
-def _stats(seconds: list[float], setup) -> dict:
+def step_stats(seconds: list[float], setup) -> dict:
+    """Steps, median, p99 and max [ms] of per-step wall times, and the window-start steps."""
     ms = np.asarray(seconds) * 1e3
     starts = [int(round(t0 / setup.dt)) for t0, _ in setup.schedule.windows]
     return {
@@ -88,9 +89,9 @@ def exported_step_item(cfg, steps: int, build) -> dict:
         fused = Timed(fuse(build(cfg, 1)[1]))
         rollout(plant, fused, setup.x0, horizon, setup.dt, setup.method)
     return {
-        "exported": _stats(timed.times, setup),
-        "library": _stats(library.times, setup),
-        "fused": _stats(fused.times, setup),
+        "exported": step_stats(timed.times, setup),
+        "library": step_stats(library.times, setup),
+        "fused": step_stats(fused.times, setup),
         "export_s": export_s,
         "artefact_bytes": size,
         "note": "the artefact chooses window-start gains by the theorem1 rule (ptsf_torch.control.export)",
