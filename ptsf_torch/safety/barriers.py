@@ -249,6 +249,48 @@ class TaskSpaceBarrier(Barrier):
         super().__init__(robot.block_dim, names, robot)
         self.functorch = bool(getattr(robot, "functorch", True))
 
+    @property
+    def analytic(self) -> bool:
+        """The robot gives closed-form point kinematics (``frame_kinematics``, e.g. URDFArm):
+        :meth:`jacobian` and :meth:`curvature` then use it instead of autograd through h."""
+        return callable(getattr(self.robot, "frame_kinematics", None))
+
+    def jacobian(self, x1):
+        """dh/dx_1 ``(..., d_h, m)``: n_l^T J_k (planes), 2 (p_k - c)^T J_k (circles), with the
+        point Jacobians J_k (..., 3, m) of ``robot.frame_kinematics``; autograd otherwise."""
+        if not self.analytic:
+            return super().jacobian(x1)
+        pts, Jp, _ = self.robot.frame_kinematics(x1, torch.zeros_like(x1))
+        pts, Jp = pts[..., self.points, :], Jp[..., self.points, :, :]  # (..., P, 3[, m])
+        out = []
+        if self.planes.shape[0]:
+            n = self.planes[:, :3].to(x1)  # (L, 3)
+            out.append((n @ Jp).flatten(-3, -2))  # (..., P*L, m) point-major
+        if self.circles.shape[0]:
+            c = self.circles[:, :3].to(x1)
+            diff = pts.unsqueeze(-2) - c  # (..., P, C, 3)
+            out.append((2 * diff.unsqueeze(-2) @ Jp.unsqueeze(-3)).squeeze(-2).flatten(-3, -2))
+        return torch.cat(out, dim=-2)
+
+    def curvature(self, x1, v):
+        """v^T (d^2 h) v ``(..., d_h)`` with a_k = (dJ_k/dt) v at dq = v (frame_kinematics):
+        n_l . a_k (planes), 2 |J_k v|^2 + 2 (p_k - c) . a_k (circles); autograd otherwise."""
+        if not self.analytic:
+            return super().curvature(x1, v)
+        pts, Jp, acc = self.robot.frame_kinematics(x1, v)
+        pts, acc = pts[..., self.points, :], acc[..., self.points, :]  # (..., P, 3)
+        out = []
+        if self.planes.shape[0]:
+            out.append((acc @ self.planes[:, :3].to(x1).T).flatten(-2))  # (..., P*L)
+        if self.circles.shape[0]:
+            c = self.circles[:, :3].to(x1)
+            vel = (Jp[..., self.points, :, :] @ v.unsqueeze(-2).unsqueeze(-1)).squeeze(-1)
+            d2 = 2 * vel.pow(2).sum(-1, keepdim=True) + 2 * (
+                (pts.unsqueeze(-2) - c) * acc.unsqueeze(-2)
+            ).sum(-1)  # (..., P, C)
+            out.append(d2.flatten(-2))
+        return torch.cat(out, dim=-1)
+
     def __call__(self, x1):
         pts = self.robot.frame_positions(x1)[..., self.points, :]  # (..., P, 3)
         out = []

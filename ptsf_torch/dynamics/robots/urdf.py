@@ -135,7 +135,7 @@ class URDFArm(Manipulator):
         parent_joint = {j.child: j for j in model.joints}
         self._set_joints(model, joints, parent_joint, frame_index, dtype)
         self._set_links(model, parent_joint, frame_index, dtype)
-        self._set_point_frames(tip_link, joints, frame_index)
+        self._set_point_frames(tip_link, joints, parent_joint, frame_index)
         lower, upper = chain.get_joint_limits()
         self.joint_limits = (
             torch.as_tensor(lower, dtype=dtype, device=self.device),
@@ -193,7 +193,7 @@ class URDFArm(Manipulator):
             device=self.device,
         )
 
-    def _set_point_frames(self, tip_link, joints, frame_index) -> None:
+    def _set_point_frames(self, tip_link, joints, parent_joint, frame_index) -> None:
         """The frames reported by :meth:`frame_positions`: each joint's child link, then the tip."""
         chain = self.chain
         point_links = [joints[n].child for n in self.joint_names]
@@ -203,6 +203,21 @@ class URDFArm(Manipulator):
         if tip not in point_links:
             point_links.append(tip)
         self._point_frames = torch.tensor([frame_index[name] for name in point_links])
+        # (K, m): joint j moves point k; (m, m): joint j moves the frame of joint i (incl. j = i)
+        self._point_ancestors = self._ancestors(point_links, parent_joint)
+        self._joint_ancestors = self._ancestors(
+            [joints[n].child for n in self.joint_names], parent_joint
+        )
+
+    def _ancestors(self, links, parent_joint) -> torch.Tensor:
+        """``(len(links), m)`` bool: joint j lies between link i and the root."""
+        return torch.tensor(
+            [
+                [n in _moving_ancestors(link, parent_joint) for n in self.joint_names]
+                for link in links
+            ],
+            device=self.device,
+        )
 
     def _exact_offsets(self, model, parent_joint, dtype) -> None:
         """pytorch-kinematics builds joint origins and axes in float32 (its URDF converter hard-codes
@@ -309,3 +324,66 @@ class URDFArm(Manipulator):
         T = self._transforms(q.reshape(-1, self.dof))
         pts = T[self._point_frames, :, :3, 3].transpose(0, 1)
         return pts.reshape(*q.shape[:-1], -1, 3)
+
+    def frame_kinematics(
+        self, q: torch.Tensor, dq: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Positions, Jacobians and velocity-product accelerations of the frame points, in closed
+        form from one forward-kinematics pass (no autograd through it):
+
+            p_k (..., K, 3),   J_k = dp_k/dq (..., K, 3, m),   a_k = (dJ_k/dt) dq (..., K, 3)
+
+        With z_i, o_i the world axis and origin of joint i (the origin of its child frame, on the
+        axis), omega_i = sum_{j moves i, revolute} z_j dq_j the angular velocity of that frame and
+        A_kj = 1 where joint j moves point k, the geometric Jacobian's columns are
+
+            J_k[:, i] = A_ki (z_i x (p_k - o_i))   (revolute),   A_ki z_i   (prismatic)
+
+        and, with zdot_i = omega_i x z_i, v_k = J_k dq and the joint-origin velocities
+        w_i = sum_j (joint j moves i) J_{o_i}[:, j] dq_j, the acceleration at ddq = 0 is
+
+            a_k = sum_i A_ki dq_i (zdot_i x (p_k - o_i) + z_i x (v_k - w_i))   (revolute)
+                                  + A_ki dq_i zdot_i                             (prismatic)
+
+        so that d^2/ds^2 p_k(q + s v)|_{s=0} = a_k at dq = v (the curvature of task-space
+        barriers). Built from differentiable torch ops: gradients (any order) flow as usual.
+        ``q, dq (..., m)``, broadcast against each other.
+        """
+        check_last_dim("q", q, self.dof)
+        check_last_dim("dq", dq, self.dof)
+        m = self.dof
+        batch = torch.broadcast_shapes(q.shape[:-1], dq.shape[:-1])
+        qf = q.expand(*batch, m).reshape(-1, m)
+        v = dq.expand(*batch, m).reshape(-1, m)
+        T = self._transforms(qf)
+        Rj = T[self._joint_frames, :, :3, :3].transpose(0, 1)  # (B, m, 3, 3)
+        z = (Rj @ self._joint_axes.to(qf).unsqueeze(-1)).squeeze(-1)  # (B, m, 3)
+        o = T[self._joint_frames, :, :3, 3].transpose(0, 1)  # (B, m, 3)
+        p = T[self._point_frames, :, :3, 3].transpose(0, 1)  # (B, K, 3)
+        rev = self._revolute.to(qf.device).unsqueeze(-1)  # (m, 1)
+        A_pt = self._point_ancestors.to(qf).unsqueeze(-1)  # (K, m, 1)
+        A_jt = self._joint_ancestors.to(qf).unsqueeze(-1)  # (m, m, 1)
+        dqc = v.unsqueeze(-2).unsqueeze(-1)  # (B, 1, m, 1): joint index along dim -2
+
+        def columns(points, mask):  # (B, P, 3) -> (B, P, m, 3) geometric Jacobian columns
+            lever = points.unsqueeze(-2) - o.unsqueeze(-3)
+            zb = z.unsqueeze(-3).expand_as(lever)
+            return mask * torch.where(rev, torch.linalg.cross(zb, lever, dim=-1), zb), lever
+
+        Jp, lever = columns(p, A_pt)  # (B, K, m, 3)
+        vel = (Jp * dqc).sum(-2)  # (B, K, 3)
+        omega = ((A_jt * rev.to(qf)) * z.unsqueeze(-3) * dqc).sum(-2)  # (B, m, 3)
+        zdot = torch.linalg.cross(omega, z, dim=-1)  # (B, m, 3)
+        Jo, _ = columns(o, A_jt)  # (B, m, m, 3)
+        w = (Jo * dqc).sum(-2)  # (B, m, 3)
+        zdot_b = zdot.unsqueeze(-3).expand_as(lever)
+        term_rev = torch.linalg.cross(zdot_b, lever, dim=-1) + torch.linalg.cross(
+            z.unsqueeze(-3).expand_as(lever), vel.unsqueeze(-2) - w.unsqueeze(-3), dim=-1
+        )
+        acc = (A_pt * torch.where(rev, term_rev, zdot_b) * dqc).sum(-2)  # (B, K, 3)
+        K = p.shape[-2]
+        return (
+            p.reshape(*batch, K, 3),
+            Jp.transpose(-1, -2).reshape(*batch, K, 3, m),
+            acc.reshape(*batch, K, 3),
+        )
