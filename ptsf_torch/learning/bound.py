@@ -57,7 +57,7 @@ from ptsf_torch.core.settings import (
     LIPSCHITZ_SAMPLES,
 )
 from ptsf_torch.learning.gp import MultiOutputGP
-from ptsf_torch.learning.kernels import lipschitz_constant
+from ptsf_torch.learning.kernels import kernel_from_sqdist, lipschitz_constant
 
 __all__ = ["ErrorBound", "beta_constant", "check_delta", "BOUNDS", "build_bound"]
 
@@ -158,9 +158,11 @@ class ErrorBound:
             if L_m is None:
                 L_m = _max_gradient_norm(gp.prior_mean.values, pts, gp, safety_factor)
             L_mu = L_mu + torch.as_tensor(L_m, dtype=L_mu.dtype, device=L_mu.device)
-        L_d = _max_gradient_norm(
-            lambda x: gp.posterior(x, return_var=False)[0], pts, gp, safety_factor
-        )
+        L_d = _max_mean_gradient_norm(gp, pts, safety_factor)
+        if L_d is None:  # a Kronecker posterior or a mean function: central differences
+            L_d = _max_gradient_norm(
+                lambda x: gp.posterior(x, return_var=False)[0], pts, gp, safety_factor
+            )
         gamma = (L_d + math.sqrt(beta) * L_sigma + L_mu) * tau
         return cls(beta, gamma, L_mu, L_sigma, L_d, L_k, delta, tau)
 
@@ -290,6 +292,52 @@ def _max_gradient_norm(fn, pts: torch.Tensor, gp: MultiOutputGP, factor: float) 
                 sq += ((fn(chunk + e) - fn(chunk - e)) / (2 * step)) ** 2
             norms = torch.maximum(norms, sq.sqrt().amax(dim=1))
     return factor * norms.detach()
+
+
+#: (run, point) pairs per chunk of the closed-form mean-gradient maximisation (memory ~ this x
+#: m x N x 8 bytes per temporary; the maximum does not depend on the chunking)
+MEAN_GRADIENT_CHUNK_POINTS = 100 * 64
+
+
+def _max_mean_gradient_norm(gp: MultiOutputGP, pts: torch.Tensor, factor: float):
+    """``factor`` times max over ``pts (R, Q, d_in)`` of ||grad_x mu_j(x)|| per run and output
+    ``(R, m)``, in closed form from the posterior cache (one kernel evaluation per point instead
+    of the 2 d_in of central differences), or None where it does not apply (Kronecker posterior,
+    a prior mean function: :func:`_max_gradient_norm` then).
+
+    With mu_j(x) = m_j + sum_n alpha_jn kappa_j(sq_jn), sq_jn = sum_d (x_d - X_nd)^2 / l_jd^2
+    (a constant prior mean m_j has no gradient) and kappa'_j = dkappa_j/dsq (autograd of the
+    kernel profile, elementwise, exact):
+
+        grad_x mu_j(x) = 2 / l_j^2 * (x sum_n w_jn - sum_n w_jn X_n),   w_jn = alpha_jn kappa'_j(sq_jn)
+
+    This is the derivative of the function the central differences approximated (their error
+    ~1e-8 relative); L_d enters gamma only as L_d tau (tau = 1e-10 by default).
+    """
+    c = gp.posterior_cache()
+    if "kron" in c or gp.prior_mean.function is not None:
+        return None
+    ls, X, alpha = c["ls"], c["X"], c["alpha"]  # (Rk, mk, 1, d|1), (Ri, 1, N, d), (R, m, N)
+    scale = c["outputscale"].unsqueeze(-1).unsqueeze(-1)  # (Rk, mk, 1, 1)
+    rq = None if c["rq_alpha"] is None else c["rq_alpha"].unsqueeze(-1).unsqueeze(-1)
+    b = X / ls
+    b_sq = b.pow(2).sum(-1).unsqueeze(-2)  # (., mk, 1, N)
+    inv_l2 = 2 / ls.pow(2)
+    norms = torch.zeros(gp.runs, gp.num_outputs, dtype=pts.dtype, device=pts.device)
+    size = max(1, MEAN_GRADIENT_CHUNK_POINTS // gp.runs)
+    for chunk in pts.split(size, dim=1):
+        xq = chunk.unsqueeze(1)  # (R, 1, Q, d)
+        a = xq / ls
+        sq = a.pow(2).sum(-1, keepdim=True) + b_sq - 2 * a @ b.transpose(-1, -2)  # (R, mk, Q, N)
+        with torch.enable_grad():
+            sq = sq.detach().requires_grad_(True)
+            k = kernel_from_sqdist(gp.kernel_name, sq, scale, rq)
+            dk = torch.autograd.grad(k.sum(), sq)[0]
+        with torch.no_grad():
+            w = dk * alpha.unsqueeze(-2)  # (R, m, Q, N)
+            grad = inv_l2 * (xq * w.sum(-1, keepdim=True) - w @ X)  # (R, m, Q, d)
+            norms = torch.maximum(norms, grad.norm(dim=-1).amax(dim=-1))
+    return factor * norms
 
 
 def _log_det_regularised(gp: MultiOutputGP) -> torch.Tensor:

@@ -234,3 +234,39 @@ def test_beta_constant_delta_range():
             beta_constant(delta, 1e-10, box)
     # delta in [1/m, 1) is valid for beta itself, only the m-output bound excludes it
     assert beta_constant(0.6, 1e-10, box) > 0
+
+
+@pytest.mark.parametrize("kernel", KERNEL_NAMES)
+@pytest.mark.parametrize("shared", [False, True])
+def test_closed_form_mean_gradient_norm_matches_autograd_and_differences(kernel, shared):
+    """L_d's closed form (bound._max_mean_gradient_norm) against autograd of the posterior mean
+    (to 1e-12) and against the central differences it replaced (to their ~1e-8 error), with
+    per-output (ARD) or shared hyperparameters; Kronecker posteriors keep the differences."""
+    from ptsf_torch.learning.bound import _max_gradient_norm, _max_mean_gradient_norm
+
+    # shared: one factorisation for all runs (grid inputs, dense to skip the Kronecker path)
+    gp = _gp(kernel, "grid" if shared else "uniform", ard=not shared, structure="dense")
+    if not shared:  # distinct per-run/per-output hyperparameters
+        f = torch.tensor([[[[0.8, 1.3]], [[1.1, 0.9]]], [[[1.2, 0.7]], [[0.9, 1.0]]]], dtype=F64)
+        with torch.no_grad():
+            gp.set_hyperparameters(lengthscale=gp.lengthscale.detach() * f)
+            gp.commit_hyperparameters()
+    pts = -2 + 4 * torch.rand(2, 40, 2, generator=torch.Generator().manual_seed(3), dtype=F64)
+    with torch.no_grad():  # as in ErrorBound.from_gp
+        assert gp._shared() == shared  # both layouts of the posterior cache
+        closed = _max_mean_gradient_norm(gp, pts, 1.0)
+    assert closed is not None and closed.shape == (2, 2)
+    x = pts.clone().requires_grad_(True)
+    mean = gp.posterior(x, return_var=False)[0]  # (R, Q, m)
+    grads = torch.stack(
+        [torch.autograd.grad(mean[..., j].sum(), x, retain_graph=True)[0] for j in range(2)], -1
+    )  # (R, Q, d, m)
+    ref = grads.norm(dim=-2).amax(dim=1)
+    torch.testing.assert_close(closed, ref, rtol=1e-12, atol=1e-13)
+    fd = _max_gradient_norm(lambda z: gp.posterior(z, return_var=False)[0], pts, gp, 1.0)
+    torch.testing.assert_close(closed, fd, rtol=1e-7, atol=1e-9)
+    if kernel == "rbf" and shared:
+        grid = _gp(kernel, "grid", ard=False)
+        with torch.no_grad():  # the Kronecker posterior is built under no_grad only
+            assert "kron" in grid.posterior_cache()
+            assert _max_mean_gradient_norm(grid, pts, 1.0) is None
