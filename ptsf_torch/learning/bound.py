@@ -57,7 +57,7 @@ from ptsf_torch.core.settings import (
     LIPSCHITZ_SAMPLES,
 )
 from ptsf_torch.learning.gp import MultiOutputGP
-from ptsf_torch.learning.kernels import kernel_from_sqdist, lipschitz_constant
+from ptsf_torch.learning.kernels import kernel_from_sqdist, kernel_matrix, lipschitz_constant
 
 __all__ = ["ErrorBound", "beta_constant", "check_delta", "BOUNDS", "build_bound"]
 
@@ -327,12 +327,16 @@ def _max_mean_gradient_norm(gp: MultiOutputGP, pts: torch.Tensor, factor: float)
     size = max(1, MEAN_GRADIENT_CHUNK_POINTS // gp.runs)
     for chunk in pts.split(size, dim=1):
         xq = chunk.unsqueeze(1)  # (R, 1, Q, d)
-        a = xq / ls
-        sq = a.pow(2).sum(-1, keepdim=True) + b_sq - 2 * a @ b.transpose(-1, -2)  # (R, mk, Q, N)
-        with torch.enable_grad():
-            sq = sq.detach().requires_grad_(True)
-            k = kernel_from_sqdist(gp.kernel_name, sq, scale, rq)
-            dk = torch.autograd.grad(k.sum(), sq)[0]
+        if gp.kernel_name == "rbf":  # kappa' = -kappa / 2 (kappa = s^2 exp(-sq / 2))
+            with torch.no_grad():
+                dk = kernel_matrix("rbf", xq, X, ls, c["outputscale"]).mul_(-0.5)
+        else:
+            a = xq / ls
+            sq = a.pow(2).sum(-1, keepdim=True) + b_sq - 2 * a @ b.transpose(-1, -2)
+            with torch.enable_grad():  # (R, mk, Q, N)
+                sq = sq.detach().requires_grad_(True)
+                k = kernel_from_sqdist(gp.kernel_name, sq, scale, rq)
+                dk = torch.autograd.grad(k.sum(), sq)[0]
         with torch.no_grad():
             w = dk * alpha.unsqueeze(-2)  # (R, m, Q, N)
             grad = inv_l2 * (xq * w.sum(-1, keepdim=True) - w @ X)  # (R, m, Q, d)

@@ -122,6 +122,8 @@ def kernel_matrix(
     check_kernel(name)
     a = x1 / lengthscale
     b = x2 / lengthscale
+    if name == "rbf" and not _needs_graph(a, b, outputscale):
+        return _rbf_in_place(a, b, outputscale)
     sq = (
         a.pow(2).sum(-1, keepdim=True)
         + b.pow(2).sum(-1).unsqueeze(-2)
@@ -133,6 +135,26 @@ def kernel_matrix(
         outputscale.unsqueeze(-1).unsqueeze(-1),
         None if rq_alpha is None else rq_alpha.unsqueeze(-1).unsqueeze(-1),
     )
+
+
+def _needs_graph(*tensors: torch.Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def _rbf_in_place(a: torch.Tensor, b: torch.Tensor, outputscale: torch.Tensor) -> torch.Tensor:
+    """The rbf branch of :func:`kernel_matrix` without an autograd graph, bit-identical to it
+    (the same IEEE operations in the same order: ((|a|^2 + |b|^2) - 2 a b^T) clamped at 0,
+    times -1/2, exp, times s^2) but in two (..., Q, N) buffers instead of eight: the kernel
+    rows of the uniform check and the error bound (R = 100 runs x 7 outputs x 512 points x N)
+    are memory-bound."""
+    cross = a @ b.transpose(-1, -2)
+    sq = a.pow(2).sum(-1, keepdim=True) + b.pow(2).sum(-1).unsqueeze(-2)
+    if sq.shape != cross.shape:  # broadcast the norms to the full (..., Q, N) block
+        sq = sq.expand(cross.shape).clone()
+    sq.sub_(cross.mul_(2))
+    del cross
+    k = sq.clamp_min_(0.0).mul_(-0.5).exp_()
+    return k.mul_(outputscale.unsqueeze(-1).unsqueeze(-1))
 
 
 def kernel_from_sqdist(
