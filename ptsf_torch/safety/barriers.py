@@ -68,7 +68,7 @@ class Barrier(ABC):
         (..., m)`` is a ShapeError naming the fix, not a bare broadcasting RuntimeError (or a
         silently wrong shape) from deep inside h."""
         super().__init_subclass__(**kwargs)
-        for name in ("__call__", "jacobian", "curvature"):
+        for name in ("__call__", "jacobian", "curvature", "terms"):
             method = cls.__dict__.get(name)
             if method is not None and not getattr(method, "_checks_input", False):
                 setattr(cls, name, _checking_input(method))
@@ -127,6 +127,15 @@ class Barrier(ABC):
             return autograd_jvp(self.__call__, (q,), (v,))[1]
 
         return autograd_jvp(dir1, (x1,), (v,))[1]
+
+    def terms(
+        self, x1: torch.Tensor, v: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(h (..., d_h), dh/dx_1 (..., d_h, m), v^T (d^2 h) v (..., d_h))`` at ``x1, v (...,
+        m)``: what the chain's n = 2 fast path needs, in one call (a barrier sharing work
+        between the three, e.g. one forward-kinematics pass, overrides it; the values must be
+        those of ``__call__``, :meth:`jacobian` and :meth:`curvature`)."""
+        return self(x1), self.jacobian(x1), self.curvature(x1, v)
 
 
 def _checking_input(method):
@@ -260,8 +269,34 @@ class TaskSpaceBarrier(Barrier):
         point Jacobians J_k (..., 3, m) of ``robot.frame_kinematics``; autograd otherwise."""
         if not self.analytic:
             return super().jacobian(x1)
-        pts, Jp, _ = self.robot.frame_kinematics(x1, torch.zeros_like(x1))
-        pts, Jp = pts[..., self.points, :], Jp[..., self.points, :, :]  # (..., P, 3[, m])
+        pts, Jp, _ = self._kinematics(x1, torch.zeros_like(x1))
+        return self._jacobian_from(x1, pts, Jp)
+
+    def curvature(self, x1, v):
+        """v^T (d^2 h) v ``(..., d_h)`` with a_k = (dJ_k/dt) v at dq = v (frame_kinematics):
+        n_l . a_k (planes), 2 |J_k v|^2 + 2 (p_k - c) . a_k (circles); autograd otherwise."""
+        if not self.analytic:
+            return super().curvature(x1, v)
+        return self._curvature_from(x1, v, *self._kinematics(x1, v))
+
+    def terms(self, x1, v):
+        """h, Jacobian and curvature from one ``frame_kinematics`` pass (the same values as the
+        three separate calls, bit for bit)."""
+        if not self.analytic:
+            return super().terms(x1, v)
+        pts, Jp, acc = self._kinematics(x1, v)
+        return (
+            self._value_from(x1, pts),
+            self._jacobian_from(x1, pts, Jp),
+            self._curvature_from(x1, v, pts, Jp, acc),
+        )
+
+    def _kinematics(self, x1, v):
+        """The chosen points' ``p (..., P, 3)``, ``J (..., P, 3, m)``, ``a (..., P, 3)``."""
+        pts, Jp, acc = self.robot.frame_kinematics(x1, v)
+        return pts[..., self.points, :], Jp[..., self.points, :, :], acc[..., self.points, :]
+
+    def _jacobian_from(self, x1, pts, Jp):
         out = []
         if self.planes.shape[0]:
             n = self.planes[:, :3].to(x1)  # (L, 3)
@@ -272,19 +307,13 @@ class TaskSpaceBarrier(Barrier):
             out.append((2 * diff.unsqueeze(-2) @ Jp.unsqueeze(-3)).squeeze(-2).flatten(-3, -2))
         return torch.cat(out, dim=-2)
 
-    def curvature(self, x1, v):
-        """v^T (d^2 h) v ``(..., d_h)`` with a_k = (dJ_k/dt) v at dq = v (frame_kinematics):
-        n_l . a_k (planes), 2 |J_k v|^2 + 2 (p_k - c) . a_k (circles); autograd otherwise."""
-        if not self.analytic:
-            return super().curvature(x1, v)
-        pts, Jp, acc = self.robot.frame_kinematics(x1, v)
-        pts, acc = pts[..., self.points, :], acc[..., self.points, :]  # (..., P, 3)
+    def _curvature_from(self, x1, v, pts, Jp, acc):
         out = []
         if self.planes.shape[0]:
             out.append((acc @ self.planes[:, :3].to(x1).T).flatten(-2))  # (..., P*L)
         if self.circles.shape[0]:
             c = self.circles[:, :3].to(x1)
-            vel = (Jp[..., self.points, :, :] @ v.unsqueeze(-2).unsqueeze(-1)).squeeze(-1)
+            vel = (Jp @ v.unsqueeze(-2).unsqueeze(-1)).squeeze(-1)  # J_k v (..., P, 3)
             d2 = 2 * vel.pow(2).sum(-1, keepdim=True) + 2 * (
                 (pts.unsqueeze(-2) - c) * acc.unsqueeze(-2)
             ).sum(-1)  # (..., P, C)
@@ -292,7 +321,10 @@ class TaskSpaceBarrier(Barrier):
         return torch.cat(out, dim=-1)
 
     def __call__(self, x1):
-        pts = self.robot.frame_positions(x1)[..., self.points, :]  # (..., P, 3)
+        return self._value_from(x1, self.robot.frame_positions(x1)[..., self.points, :])
+
+    def _value_from(self, x1, pts):
+        """h from the chosen points ``pts (..., P, 3)``."""
         out = []
         if self.planes.shape[0]:
             n, o = self.planes[:, :3].to(x1), self.planes[:, 3].to(x1)
@@ -353,3 +385,7 @@ class StackedBarrier(Barrier):
 
     def curvature(self, x1, v):
         return torch.cat([b.curvature(x1, v) for b in self.parts], dim=-1)
+
+    def terms(self, x1, v):
+        h, J, curv = zip(*(b.terms(x1, v) for b in self.parts))
+        return torch.cat(h, dim=-1), torch.cat(J, dim=-2), torch.cat(curv, dim=-1)

@@ -16,8 +16,8 @@ of h_i in the direction (dt = 1, dx = [x_2, ..., x_n, 0]); nesting gives any ord
 where L h_n is the jvp of h_n in the direction (1, [x_2, ..., x_n, 0]) and J = dh_n/dx_n.
 
 For n = 2 (every manipulator) a fast path evaluates the same link in closed form from the
-barrier's value h, Jacobian J and curvature dq^T (d^2 h) dq (analytic for linear barriers,
-autograd otherwise) and the explicit phi, dphi of the capped blow-up:
+barrier's value h, Jacobian J and curvature dq^T (d^2 h) dq (``Barrier.terms``: analytic for
+linear barriers and for task-space barriers on a URDF arm, autograd otherwise) and the explicit phi, dphi of the capped blow-up:
 
     h_2 = J dq + c_1 phi h,    L h_2 = dq^T (d^2 h) dq + c_1 dphi h + c_1 phi J dq
 
@@ -235,13 +235,12 @@ class BarrierChain:
         q = x[..., : self.m]
         if self.fast and self.n == 2:
             dq = x[..., self.m :]
-            h1 = self.barrier(q)
-            J = self.barrier.jacobian(q)
+            h1, J, curv = self.barrier.terms(q, dq)  # h, dh/dq, dq^T (d^2 h) dq
             Jdq = (J @ dq.unsqueeze(-1)).squeeze(-1)
             p, dp = self._phi_explicit(t)
             c1, c2 = self.gains
             h_n = Jdq + c1 * p * h1
-            Lh = self.barrier.curvature(q, dq) + c1 * dp * h1 + c1 * p * Jdq
+            Lh = curv + c1 * dp * h1 + c1 * p * Jdq
             cp = c2 * p
         else:
             tt = torch.full((R, 1), float(t), dtype=x.dtype, device=x.device)

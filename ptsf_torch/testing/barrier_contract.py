@@ -153,6 +153,18 @@ class BarrierContract:
         ref = torch.stack([self._autograd_curvature(barrier, qi, vi) for qi, vi in zip(q, v)])
         torch.testing.assert_close(curv, ref, rtol=self.tol_autograd, atol=self.tol_autograd)
 
+    def test_terms_equal_the_separate_calls(self):
+        """``terms(x1, v)`` (the chain's one-call fast path) returns exactly the values of
+        ``__call__``, ``jacobian`` and ``curvature`` (bit for bit: a shared kinematics pass must
+        not change the arithmetic)."""
+        barrier = self.make_barrier()
+        q = self.sample_points(barrier, batch=(3, 2), seed=4)
+        v = self._directions(barrier, batch=(3, 2), seed=104)
+        h, J, curv = barrier.terms(q, v)
+        assert torch.equal(h, barrier(q))
+        assert torch.equal(J, barrier.jacobian(q))
+        assert torch.equal(curv, barrier.curvature(q, v))
+
     def test_chain_fast_path_matches_generic_autograd_chain(self):
         """The n = 2 constraint A u >= b from h, jacobian() and curvature() (closed form) equals
         the one the chain derives by nested autograd of __call__ alone (safety.chain)."""
@@ -209,6 +221,8 @@ class BarrierContract:
             x = torch.zeros(3, width, dtype=F64, device=self.device)
             with pytest.raises(ShapeError, match=rf"x\[\.\.\., :{m}\]"):
                 barrier(x)
+            with pytest.raises(ShapeError, match=rf"x\[\.\.\., :{m}\]"):
+                barrier.terms(x, x)
         if m > 1:
             with pytest.raises(ShapeError):
                 barrier(torch.zeros(3, m - 1, dtype=F64, device=self.device))

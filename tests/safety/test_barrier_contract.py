@@ -86,11 +86,12 @@ class TestTaskSpaceBarrierAnalytic(BarrierContract):
 
 
 class TestTaskSpaceBarrierURDF(BarrierContract):
-    """pytorch-kinematics forward kinematics (functorch = False: reverse-mode fallbacks)."""
+    """pytorch-kinematics forward kinematics (functorch = False), Jacobian and curvature in
+    closed form from URDFArm.frame_kinematics (checked here against autograd of h)."""
 
     def make_barrier(self):
         barrier = TaskSpaceBarrier(_urdf_arm(), circles=[[0.5, -0.5, 0.0, 0.2]])
-        assert not barrier.functorch
+        assert not barrier.functorch and barrier.analytic
         return barrier
 
 
@@ -151,3 +152,31 @@ def test_import_ptsf_torch_does_not_load_the_testing_package():
         check=True,
     )
     assert out.stdout.split() == ["False", "False"]
+
+
+class TestTaskSpaceBarrierIiwa(BarrierContract):
+    """Closed-form kinematics (URDFArm.frame_kinematics) on the 7-DoF iiwa, planes and a sphere
+    on the wrist and flange points, stacked with its joint limits (as conf/experiment/iiwa7)."""
+
+    q_range = 2.0
+
+    def make_barrier(self):
+        import pytest
+
+        pytest.importorskip("pybullet_data")
+        arm = _iiwa()
+        barrier = StackedBarrier(
+            [
+                joint_limit_barrier(arm, margin=0.25),
+                TaskSpaceBarrier(arm, points=[5, 6], planes=[[0.0, 0.0, 1.0, -0.3]], circles=[]),
+                TaskSpaceBarrier(arm, points=[6], planes=[], circles=[[0.57, 0.32, 0.52, 0.25]]),
+            ],
+            robot=arm,
+        )
+        assert all(getattr(p, "analytic", True) for p in barrier.parts)
+        return barrier
+
+
+@functools.cache
+def _iiwa():
+    return URDFArm("pybullet_data:kuka_iiwa/model.urdf")
