@@ -15,6 +15,7 @@ kinematics runs with ``analytical_grad=False`` so second derivatives (C, barrier
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -319,11 +320,48 @@ class URDFArm(Manipulator):
         V = -torch.einsum("bld,l,d->b", p, self._masses.to(q), self.gravity_vector.to(q))
         return V.reshape(q.shape[:-1])
 
+    def __getstate__(self) -> dict:
+        """Copies and pickles leave the kinematics memo (weak references) behind."""
+        state = self.__dict__.copy()
+        state.pop("_kinematics_memo", None)
+        return state
+
+    def _memoised(self, kind: str, inputs: tuple[torch.Tensor, ...], compute):
+        """``compute()``, reused while the same input tensor objects come back unchanged (e.g.
+        the parts of a StackedBarrier, each asking for the kinematics of the same ``x1``):
+        one entry per ``kind``, hit only for identical objects (weak references) with
+        unchanged in-place versions of inputs and outputs, and never while autograd records a
+        graph (a shared graph could be freed by one backward and used by another)."""
+        if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
+            return compute()
+        memo = self.__dict__.setdefault("_kinematics_memo", {})
+        versions = tuple(t._version for t in inputs)
+        hit = memo.get(kind)
+        if (
+            hit is not None
+            and all(ref() is t for ref, t in zip(hit[0], inputs))
+            and hit[1] == versions
+            and hit[3] == tuple(o._version for o in hit[2])
+        ):
+            return hit[2]
+        out = compute()
+        memo[kind] = (
+            tuple(weakref.ref(t) for t in inputs),
+            versions,
+            out,
+            tuple(o._version for o in out),
+        )
+        return out
+
     def frame_positions(self, q):
         check_last_dim("q", q, self.dof)
-        T = self._transforms(q.reshape(-1, self.dof))
-        pts = T[self._point_frames, :, :3, 3].transpose(0, 1)
-        return pts.reshape(*q.shape[:-1], -1, 3)
+
+        def compute():
+            T = self._transforms(q.reshape(-1, self.dof))
+            pts = T[self._point_frames, :, :3, 3].transpose(0, 1)
+            return (pts.reshape(*q.shape[:-1], -1, 3),)
+
+        return self._memoised("positions", (q,), compute)[0]
 
     def frame_kinematics(
         self, q: torch.Tensor, dq: torch.Tensor
@@ -351,6 +389,9 @@ class URDFArm(Manipulator):
         """
         check_last_dim("q", q, self.dof)
         check_last_dim("dq", dq, self.dof)
+        return self._memoised("kinematics", (q, dq), lambda: self._frame_kinematics(q, dq))
+
+    def _frame_kinematics(self, q, dq):
         m = self.dof
         batch = torch.broadcast_shapes(q.shape[:-1], dq.shape[:-1])
         qf = q.expand(*batch, m).reshape(-1, m)

@@ -108,3 +108,29 @@ def test_task_space_barrier_gradients_flow_through_the_closed_form():
     v.requires_grad_(True)
     assert torch.autograd.gradcheck(lambda a, b: barrier.curvature(a, b), (q, v))
     assert torch.autograd.gradcheck(lambda a: barrier.jacobian(a), (q,))
+
+
+def test_memo_reuses_only_identical_unchanged_inputs_without_a_graph():
+    import copy
+    import pickle
+
+    arm = URDFArm("two_link.urdf", gravity=(0.0, -9.81, 0.0))
+    q, v = _states(arm, batch=3, seed=4)
+    with torch.no_grad():
+        p1 = arm.frame_positions(q)
+        assert arm.frame_positions(q) is p1  # same object, unchanged: reused
+        assert arm.frame_positions(q.clone()) is not p1  # equal values, other tensor: computed
+        k1 = arm.frame_kinematics(q, v)
+        assert arm.frame_kinematics(q, v) is k1
+        q2 = q.clone()
+        p2 = arm.frame_positions(q2)
+        q2 += 0.1  # in place: the memo must not answer with the old values
+        torch.testing.assert_close(arm.frame_positions(q2), arm.frame_positions(q2.clone()))
+        assert not torch.allclose(arm.frame_positions(q2), p2)
+        out = arm.frame_positions(q)
+        out.zero_()  # a caller's in-place change of an output is not served again
+        assert not torch.equal(arm.frame_positions(q), out)
+    qg = q.clone().requires_grad_(True)
+    assert arm.frame_positions(qg) is not arm.frame_positions(qg)  # a graph: never shared
+    copy.deepcopy(arm)
+    pickle.loads(pickle.dumps(arm))
