@@ -40,8 +40,8 @@ barrier:
       circles: [[0.57, 0.32, 0.52, 0.25]]
 
 sim:
-  dt: 0.004          # 750 control steps; the barrier chain's autograd through forward kinematics
-  horizon: 3.0       # (~40 ms per step at R = 100) dominates the rollouts, not the dynamics
+  dt: 0.004          # 750 control steps; the QP (~36 ms per step at R = 100) dominates the
+  horizon: 3.0       # rollouts, then the barrier chain (closed-form kinematics, ~10 ms)
 
 initial_state:
   spread: 0.1
@@ -57,8 +57,8 @@ nominal:             # PD per joint (no gravity compensation): natural frequenci
   kd: [50.0, 80.0, 12.0, 22.0, 0.6, 0.5, 0.05]
 
 data:                # 7-D input: uniform samples (a grid would need k^7 points) around the task
-  num_points: 200    # the error bound's Lipschitz estimate (1024 points x 2 d_in posterior calls per
-  sampling: uniform  # run) and the fit grow with N: 300 points cost ~110 s + ~9 s per fit step
+  num_points: 200    # the fit grows with N (~4 s per Adam step at N = 200, R = 100); the bound's
+  sampling: uniform  # L_d is one closed-form kernel pass over 1024 + N points per run
   box: [[-0.8, 0.8], [0.3, 1.6], [-0.6, 0.6], [-2.2, -0.8], [-0.6, 0.6], [0.2, 1.6], [-0.8, 0.8]]
   # per-joint measurement noise, ~0.2% of each joint's d (the wrist's d is ~1000x smaller than
   # the shoulder's; one noise level would bury it and the fitted signal std collapses to 0)

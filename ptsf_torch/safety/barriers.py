@@ -1,7 +1,8 @@
 """Barrier functions h(x_1): R^m -> R^{d_h} (paper eq. 9, Remark 1: d_h >= 1 constraints).
 
-A barrier only defines h (and optionally an analytic Jacobian); the chain h_1 .. h_{n+1} is
-derived by autograd in safety.chain. Shapes: ``x1 (..., m)`` -> ``h (..., d_h)``; Jacobian
+A barrier only defines h (and optionally an analytic Jacobian and curvature, e.g.
+TaskSpaceBarrier from the robot's closed-form ``frame_kinematics``); the chain h_1 .. h_{n+1} is
+derived in safety.chain (``Barrier.terms`` for its n = 2 fast path). Shapes: ``x1 (..., m)`` -> ``h (..., d_h)``; Jacobian
 ``(..., d_h, m)``.
 
 The paper's safe set (section IV): the whole arm in the first quadrant, in joint space
