@@ -17,7 +17,8 @@ where L h_n is the jvp of h_n in the direction (1, [x_2, ..., x_n, 0]) and J = d
 
 For n = 2 (every manipulator) a fast path evaluates the same link in closed form from the
 barrier's value h, Jacobian J and curvature dq^T (d^2 h) dq (``Barrier.terms``: analytic for
-linear barriers and for task-space barriers on a URDF arm, autograd otherwise) and the explicit phi, dphi of the capped blow-up:
+linear barriers and for task-space barriers on a URDF arm, autograd otherwise) and the explicit
+phi, dphi of the capped blow-up:
 
     h_2 = J dq + c_1 phi h,    L h_2 = dq^T (d^2 h) dq + c_1 dphi h + c_1 phi J dq
 
