@@ -30,7 +30,7 @@ import torch
 from ptsf_torch.dynamics.systems import Plant
 from ptsf_torch.sim.rollout import rollout
 
-__all__ = ["RobotContract", "ZeroInput", "random_states"]
+__all__ = ["RobotContract", "ZeroInput", "random_states", "rel_err"]
 
 F64 = torch.float64
 
@@ -43,7 +43,7 @@ def random_states(m: int, batch=(4,), seed: int = 0, q_range: float = 3.0, dq_sc
     return q, dq
 
 
-def _rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
+def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
     """max |a - b| / max |b| (max-norm relative error)."""
     return float((a - b).abs().max() / b.abs().max().clamp_min(1e-300))
 
@@ -126,7 +126,7 @@ class RobotContract:
         M = robot.mass_matrix(q)
         assert M.shape == (16, robot.dof, robot.dof)
         assert M.dtype == F64
-        assert _rel_err(M, M.transpose(-1, -2)) < self.rtol_exact
+        assert rel_err(M, M.transpose(-1, -2)) < self.rtol_exact
         eig = torch.linalg.eigvalsh(M)
         assert bool((eig > self.min_mass_eigenvalue).all()), eig.min()
 
@@ -164,7 +164,7 @@ class RobotContract:
         C_ref = torch.einsum("...kij,...j,...k->...i", dM, dq, dq) - 0.5 * torch.einsum(
             "...ijk,...j,...k->...i", dM, dq, dq
         )
-        assert _rel_err(robot.coriolis(q, dq), C_ref) < self.rtol_fd
+        assert rel_err(robot.coriolis(q, dq), C_ref) < self.rtol_fd
 
     def test_coriolis_is_quadratic_in_velocity(self):
         robot = self.make_robot()
@@ -184,7 +184,7 @@ class RobotContract:
         (dV,) = torch.autograd.grad(V.sum(), qg)
         G = robot.gravity(q)
         assert G.abs().max() > self.min_gravity
-        assert _rel_err(G, dV) < self.rtol_identity
+        assert rel_err(G, dV) < self.rtol_identity
 
     def test_f_and_g_consistent_with_dynamics_terms(self):
         robot = self.make_robot()
@@ -196,7 +196,7 @@ class RobotContract:
         eye = torch.eye(robot.dof, dtype=F64).expand_as(M)
         torch.testing.assert_close(g @ M, eye, rtol=0, atol=self.tol_inverse)
         f_ref = -torch.linalg.solve(M, (C + G).unsqueeze(-1)).squeeze(-1)
-        assert _rel_err(f, f_ref) < self.rtol_identity
+        assert rel_err(f, f_ref) < self.rtol_identity
         torch.testing.assert_close(robot.f(x), f, rtol=0, atol=0)
         torch.testing.assert_close(robot.g(x), g, rtol=0, atol=0)
 
@@ -210,13 +210,13 @@ class RobotContract:
         f, g = robot.f_and_g(x)
         ddq = f + (g @ u.unsqueeze(-1)).squeeze(-1)
         tau = robot.inverse_dynamics(q, dq, ddq)
-        assert _rel_err(tau, u) < self.tol_inverse
+        assert rel_err(tau, u) < self.tol_inverse
         dx = robot.dynamics(x, u)
         torch.testing.assert_close(dx[..., : robot.dof], dq, rtol=0, atol=0)
-        assert _rel_err(dx[..., robot.dof :], ddq) < self.rtol_exact
+        assert rel_err(dx[..., robot.dof :], ddq) < self.rtol_exact
         # d enters additively as an acceleration (eq. 1), not through g.
         dx_d = robot.dynamics(x, u, d)
-        assert _rel_err(dx_d[..., robot.dof :] - dx[..., robot.dof :], d) < self.rtol_identity
+        assert rel_err(dx_d[..., robot.dof :] - dx[..., robot.dof :], d) < self.rtol_identity
         # the Plant integrates the known model plus its uncertainty
         plant = Plant(robot, uncertainty=lambda xx: d)
         torch.testing.assert_close(plant(x, u), dx_d, rtol=0, atol=0)
@@ -240,9 +240,9 @@ class RobotContract:
         T = robot.kinetic_energy(q, dq)
         assert bool((T > 0).all())
         ref = 0.5 * torch.einsum("bi,bij,bj->b", dq, robot.mass_matrix(q), dq)
-        assert _rel_err(T, ref) < self.rtol_exact
+        assert rel_err(T, ref) < self.rtol_exact
         E = robot.total_energy(torch.cat([q, dq], -1))
-        assert _rel_err(E, T + robot.potential_energy(q)) < self.rtol_exact
+        assert rel_err(E, T + robot.potential_energy(q)) < self.rtol_exact
 
     def test_batched_evaluation_matches_elementwise(self):
         robot = self.make_robot()

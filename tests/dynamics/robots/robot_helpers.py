@@ -5,6 +5,9 @@ from __future__ import annotations
 import torch
 
 from ptsf_torch.dynamics.robots import TwoLinkArm, URDFArm, urdf_robot
+from ptsf_torch.testing.robot_contract import random_states, rel_err
+
+__all__ = ["F64", "PLANAR_GRAVITY", "ROBOT_NAMES", "make_robot", "random_states", "rel_err"]
 
 try:  # the pinocchio backend (the [robots] extra): its contract runs wherever it is installed
     import pinocchio  # noqa: F401
@@ -39,29 +42,3 @@ def make_robot(name: str):
     if name not in _CACHE:
         _CACHE[name] = ROBOT_FACTORIES[name]()
     return _CACHE[name]
-
-
-def random_states(m: int, batch=(4,), seed: int = 0, q_range: float = 3.0, dq_scale: float = 1.5):
-    """Seeded ``q ~ U[-q_range, q_range]``, ``dq ~ N(0, dq_scale^2)``, each ``(*batch, m)``."""
-    gen = torch.Generator().manual_seed(seed)
-    q = (2 * torch.rand(*batch, m, generator=gen, dtype=F64) - 1) * q_range
-    dq = dq_scale * torch.randn(*batch, m, generator=gen, dtype=F64)
-    return q, dq
-
-
-def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
-    """max |a - b| / max |b| (max-norm relative error)."""
-    return float((a - b).abs().max() / b.abs().max().clamp_min(1e-300))
-
-
-class ZeroController:
-    """u = 0 for every run."""
-
-    def __init__(self, m: int):
-        self.m = m
-
-    def reset(self, t0, x0):
-        pass
-
-    def __call__(self, t, x):
-        return torch.zeros(x.shape[0], self.m, dtype=x.dtype, device=x.device), {}
