@@ -108,7 +108,7 @@ def test_no_import_cycles():
             visit(m)
 
 
-def test_checker_catches_a_cycle_and_an_upward_import(tmp_path):
+def test_checker_catches_a_cycle_and_an_upward_import():
     """The two checks can fail: an upward import and a cycle in a made-up graph."""
     assert _layer("ptsf_torch.core.settings") < _layer("ptsf_torch.app.train")
     saved = dict(GRAPH)

@@ -23,8 +23,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from ptsf_torch._version import __version__
-from ptsf_torch.app.config import plain as _plain
-from ptsf_torch.app.config import validate_top_level
+from ptsf_torch.app.config import plain, validate_top_level
 from ptsf_torch.app.jobs import provenance
 from ptsf_torch.control.controllers import ControllerSpec
 from ptsf_torch.core.exceptions import ConfigError, ShapeError, expected
@@ -172,7 +171,7 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict[str, ControllerS
         progress=cfg.progress,
         batch_size=OmegaConf.select(cfg, "sim.batch_size", default=None),
         on_fault=OmegaConf.select(cfg, "sim.on_fault", default="raise"),
-        sampled_data=_plain(OmegaConf.select(cfg, "safety.sampled_data", default=None)),
+        sampled_data=plain(OmegaConf.select(cfg, "safety.sampled_data", default=None)),
         fine_substeps=OmegaConf.select(cfg, "metrics.fine_substeps", default=10),
     )
     return setup, specs
@@ -201,7 +200,7 @@ def _safety_parts(cfg: DictConfig, barrier, *, order: int, dof: int):
     """Window schedule, gain policy and phi cap; one chain is built now so that gain lengths
     and the like fail before any work (safety.chain)."""
     with config_path("safety"):
-        schedule = WindowSchedule(_plain(cfg.safety.windows), cfg.safety.alpha)
+        schedule = WindowSchedule(plain(cfg.safety.windows), cfg.safety.alpha)
     with config_path("safety.gains"):
         gains = GainPolicy(**OmegaConf.to_container(cfg.safety.gains))
     cap = _phi_cap(cfg)
@@ -243,7 +242,7 @@ def _qp_options(cfg: DictConfig, robot, barrier, kw: dict) -> dict:
 
     with config_path("qp", torque_limits="robot"):
         u_min, u_max = resolve_input_limits(
-            robot, u_min=_plain(cfg.qp.u_min), u_max=_plain(cfg.qp.u_max)
+            robot, u_min=plain(cfg.qp.u_min), u_max=plain(cfg.qp.u_max)
         )
         options = dict(
             solver=cfg.qp.solver,
@@ -355,7 +354,7 @@ def _check_learning_config(cfg: DictConfig, m: int, d_in: int) -> None:
                     cfg.data.num_points,
                 )
             )
-    box = _plain(cfg.data.box)
+    box = plain(cfg.data.box)
     if box is not None:
         ok = isinstance(box, list) and len(box) == d_in
         ok = ok and all(
@@ -373,10 +372,10 @@ def _check_learning_config(cfg: DictConfig, m: int, d_in: int) -> None:
             )
     _check_bound_config(cfg, m)
     for key, size in (("data.noise_std", m), ("gp.noise_std", m)):
-        value = _plain(OmegaConf.select(cfg, key, default=None))
+        value = plain(OmegaConf.select(cfg, key, default=None))
         if isinstance(value, list) and len(value) != size:
             raise ConfigError(expected(key, f"a number or {size} numbers (one per output)", value))
-    ls = _plain(OmegaConf.select(cfg, "kernel.lengthscale", default=None))
+    ls = plain(OmegaConf.select(cfg, "kernel.lengthscale", default=None))
     if isinstance(ls, list) and len(ls) != 1:
         ard = bool(OmegaConf.select(cfg, "kernel.ard", default=False))
         if not ard or len(ls) != d_in:
@@ -393,7 +392,7 @@ def _check_bound_config(cfg: DictConfig, m: int) -> None:
     """Keys that only make sense together (bound kind and its parameters, the prior mean and its
     value / function): a value that would be silently ignored is an error too."""
     rkhs = cfg.bound.kind == "rkhs"
-    norm = _plain(cfg.bound.rkhs_norm)
+    norm = plain(cfg.bound.rkhs_norm)
     if rkhs != (norm is not None):
         raise ConfigError(
             expected(
@@ -403,13 +402,13 @@ def _check_bound_config(cfg: DictConfig, m: int) -> None:
             )
         )
     for key in ("bound.rkhs_norm", "bound.noise_bound"):
-        value = _plain(OmegaConf.select(cfg, key))
+        value = plain(OmegaConf.select(cfg, key))
         if isinstance(value, list) and len(value) != m:
             raise ConfigError(expected(key, f"a number or {m} numbers (one per output)", value))
-    if not rkhs and _plain(cfg.bound.noise_bound) is not None:
+    if not rkhs and plain(cfg.bound.noise_bound) is not None:
         raise ConfigError(
             expected(
-                "bound.noise_bound", "null unless bound.kind=rkhs", _plain(cfg.bound.noise_bound)
+                "bound.noise_bound", "null unless bound.kind=rkhs", plain(cfg.bound.noise_bound)
             )
         )
     mean = cfg.gp.mean
@@ -420,18 +419,18 @@ def _check_bound_config(cfg: DictConfig, m: int) -> None:
                 "gp.mean.value",
                 "a number (or one per output) exactly when gp.mean.kind=constant and "
                 "gp.mean.estimate=fixed",
-                _plain(mean.value),
+                plain(mean.value),
             )
         )
-    if isinstance(_plain(mean.value), list) and len(mean.value) != m:
-        raise ConfigError(expected("gp.mean.value", f"a number or {m} numbers", _plain(mean.value)))
+    if isinstance(plain(mean.value), list) and len(mean.value) != m:
+        raise ConfigError(expected("gp.mean.value", f"a number or {m} numbers", plain(mean.value)))
     if (mean.kind == "function") != (mean.function is not None):
         raise ConfigError(
             expected(
                 "gp.mean.function",
                 "a node with _target_ (a callable of the GP input) exactly when "
                 "gp.mean.kind=function",
-                _plain(mean.function),
+                plain(mean.function),
             )
         )
 
@@ -465,7 +464,7 @@ def _training_data(cfg: DictConfig, setup: MonteCarloSetup):
             box,
             cfg.data.num_points,
             cfg.data.sampling,
-            _plain(cfg.data.noise_std),
+            plain(cfg.data.noise_std),
             seeded(cfg.seed, 3),
             setup.x0.dtype,
             setup.x0.device,
@@ -488,7 +487,7 @@ def _gp_model(cfg: DictConfig, data, *, dtype, device):
             variance_mode=cfg.gp.variance_mode,
             prior_mean=mean.kind,
             mean_estimate=mean.estimate,
-            mean_value=_plain(mean.value),
+            mean_value=plain(mean.value),
             mean_function=function,
         )
 
@@ -501,10 +500,8 @@ def _fit_or_cached(cfg: DictConfig, gp, data):
     cache_dir = OmegaConf.select(cfg, "gp.cache_dir", default=None)
     cached, key, device = None, None, data.targets.device
     if cache_dir is not None:
-        gp_cfg = {k: v for k, v in _plain(cfg.gp).items() if k != "cache_dir"}
-        key = gp_cache_key(
-            data, {"kernel": _plain(cfg.kernel), "gp": gp_cfg, "device": str(device)}
-        )
+        gp_cfg = {k: v for k, v in plain(cfg.gp).items() if k != "cache_dir"}
+        key = gp_cache_key(data, {"kernel": plain(cfg.kernel), "gp": gp_cfg, "device": str(device)})
         cached = load_cached_gp(cache_dir, key, data, device)
     losses: list[float] = []
     if cached is not None:
@@ -548,7 +545,7 @@ def error_bound(cfg: DictConfig, gp) -> ErrorBound:
     b = cfg.bound
     if b.kind == "rkhs":
         options = dict(
-            norm_bound=_plain(b.rkhs_norm), noise_bound=_plain(b.noise_bound), delta=b.delta
+            norm_bound=plain(b.rkhs_norm), noise_bound=plain(b.noise_bound), delta=b.delta
         )
     else:
         options = dict(

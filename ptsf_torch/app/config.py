@@ -61,9 +61,6 @@ def plain(value):
     return OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
 
 
-_plain = plain
-
-
 def compose_config(overrides: Sequence[str] = (), *, config_name: str = "config"):
     """The packaged config composed with ``overrides`` (Hydra's command-line syntax), without
     Hydra's decorator: ``build(compose_config(["+experiment=two_link", "runs=10"]))``."""
@@ -330,7 +327,7 @@ def _check_node_keys(node, path: str, known: dict[str, frozenset[str]]) -> None:
         if params is not None:
             for key in keys:
                 if key not in params and key not in _HYDRA_NODE_KEYS:
-                    raise _unknown_key_error(path, key, params, _plain(node[key]))
+                    raise _unknown_key_error(path, key, params, plain(node[key]))
     elif path in _NAMED_SECTIONS:
         for key in keys:
             _check_node_keys(node[key], f"{path}.{key}", known)
@@ -338,7 +335,7 @@ def _check_node_keys(node, path: str, known: dict[str, frozenset[str]]) -> None:
     elif path in known:
         for key in keys:
             if key not in known[path]:
-                raise _unknown_key_error(path, key, known[path], _plain(node[key]))
+                raise _unknown_key_error(path, key, known[path], plain(node[key]))
     for key in keys:
         if key != "hydra" and OmegaConf.is_dict(node._get_node(key)):
             _check_node_keys(node[key], f"{path}.{key}" if path else key, known)
@@ -379,17 +376,17 @@ def validate_values(cfg) -> None:
         value = _select(cfg, key)
         if value is _MISSING:
             continue
-        value = _plain(value)
+        value = plain(value)
         if not rng.ok(value):
             raise ConfigError(expected(key, rng.form(), value))
     for key, options in CHOICES.items():
         value = _select(cfg, key)
         if value is not _MISSING and value not in options:
-            raise ConfigError(expected(key, f"one of {list(options)}", _plain(value)))
+            raise ConfigError(expected(key, f"one of {list(options)}", plain(value)))
     for key in BOOLS:
         value = _select(cfg, key)
         if value is not _MISSING and not isinstance(value, bool):
-            raise ConfigError(expected(key, "true or false", _plain(value)))
+            raise ConfigError(expected(key, "true or false", plain(value)))
     _check_names(cfg)
     # safety.windows: WindowSchedule names the offending window and field (compose.build_setup)
     for key in cfg.keys():
@@ -409,11 +406,11 @@ def _check_names(cfg) -> None:
         from ptsf_torch.learning.kernels import KERNELS
 
         if name not in KERNELS:
-            raise ConfigError(expected("kernel.kernel", f"one of {list(KERNELS)}", _plain(name)))
+            raise ConfigError(expected("kernel.kernel", f"one of {list(KERNELS)}", plain(name)))
     cache = _select(cfg, "gp.cache_dir")
     if cache is not _MISSING and cache is not None and not (isinstance(cache, str) and cache):
-        raise ConfigError(expected("gp.cache_dir", "null or a directory path", _plain(cache)))
-    trainable = _plain(_select(cfg, "finetune.trainable"))
+        raise ConfigError(expected("gp.cache_dir", "null or a directory path", plain(cache)))
+    trainable = plain(_select(cfg, "finetune.trainable"))
     if trainable is not _MISSING:
         from ptsf_torch.study.finetune import TRAINABLE
 
@@ -423,7 +420,7 @@ def _check_names(cfg) -> None:
                     "finetune.trainable", f"a non-empty list from {list(TRAINABLE)}", trainable
                 )
             )
-    formats = _plain(_select(cfg, "output.formats"))
+    formats = plain(_select(cfg, "output.formats"))
     if formats is not _MISSING:
         ok = isinstance(formats, list) and len(formats) > 0
         ok = ok and all(isinstance(f, str) and f in FIGURE_FORMATS for f in formats)

@@ -9,6 +9,7 @@ what is written) and ``Study.run() -> Results``. No config here: ``ptsf_torch.bu
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -153,7 +154,7 @@ class Study:
         )
         metrics["timings_s"]["total"] = time.perf_counter() - start
         rss = peak_rss_gib()
-        metrics["peak_rss_gib"] = None if rss != rss else rss  # NaN: not measurable here
+        metrics["peak_rss_gib"] = None if math.isnan(rss) else rss  # NaN: not measurable here
         metrics.update(meta or {})
         metrics["complete"] = True  # written last: report and skip_finished require it
         atomic_write_json(out_dir / "metrics.json", metrics)
