@@ -314,7 +314,8 @@ def _max_mean_gradient_norm(gp: MultiOutputGP, pts: torch.Tensor, factor: float)
     This is the derivative of the function the central differences approximated (their error
     ~1e-8 relative); L_d enters gamma only as L_d tau (tau = 1e-10 by default).
     """
-    c = gp.posterior_cache()
+    with torch.no_grad():  # under autograd the cache would be a dense Cholesky: never Kronecker
+        c = gp.posterior_cache()  # (the default experiment built it densely: +~18 s, measured)
     if "kron" in c or gp.prior_mean.function is not None:
         return None
     ls, X, alpha = c["ls"], c["X"], c["alpha"]  # (Rk, mk, 1, d|1), (Ri, 1, N, d), (R, m, N)

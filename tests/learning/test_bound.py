@@ -270,3 +270,24 @@ def test_closed_form_mean_gradient_norm_matches_autograd_and_differences(kernel,
         with torch.no_grad():  # the Kronecker posterior is built under no_grad only
             assert "kron" in grid.posterior_cache()
             assert _max_mean_gradient_norm(grid, pts, 1.0) is None
+
+
+def test_bound_of_a_kronecker_gp_factorises_nothing_densely(monkeypatch):
+    """ErrorBound.from_gp is called with autograd on (app.compose): building L_d must not turn the
+    Kronecker posterior of a grid GP into a dense Cholesky (it did: ~18 s of the default
+    experiment's 900-point GP). The bound equals the one built under no_grad."""
+    grid = _gp("rbf", "grid", ard=False)
+    gen = torch.Generator
+    with torch.no_grad():
+        ref = ErrorBound.from_gp(grid, samples=32, generator=gen().manual_seed(1))
+    fresh = _gp("rbf", "grid", ard=False)
+
+    def no_dense(*args, **kwargs):
+        raise AssertionError("dense Cholesky of a Kronecker GP")
+
+    monkeypatch.setattr(torch.linalg, "cholesky", no_dense)
+    assert torch.is_grad_enabled()
+    bound = ErrorBound.from_gp(fresh, samples=32, generator=gen().manual_seed(1))
+    assert "kron" in fresh._cache
+    for name in ("gamma", "L_mu", "L_sigma", "L_d"):
+        torch.testing.assert_close(getattr(bound, name), getattr(ref, name), rtol=0, atol=0)
