@@ -173,6 +173,7 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict[str, ControllerS
         on_fault=OmegaConf.select(cfg, "sim.on_fault", default="raise"),
         sampled_data=plain(OmegaConf.select(cfg, "safety.sampled_data", default=None)),
         fine_substeps=OmegaConf.select(cfg, "metrics.fine_substeps", default=10),
+        fused_step=OmegaConf.select(cfg, "sim.fused_step", default=False),
     )
     return setup, specs
 

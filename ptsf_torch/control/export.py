@@ -10,7 +10,9 @@ TorchScript code only (no Python pickles of library objects, no Hydra, cvxpy or 
 - the GP posterior in its cached Kronecker form (eigenvectors Q_i of the axis kernels,
   D = (Lambda + sigma_n^2 + jitter)^-1, alpha; mean = s^2 sum k_1 k_2 alpha,
   var = s^2 - s^4 sum (k_1 Q_1)^2 (k_2 Q_2)^2 D), the constant prior mean, and the bound
-  eta = sqrt(beta) sigma + gamma (or the per-run scale of the rkhs bound);
+  eta = sqrt(beta) sigma + gamma (or the per-run scale of the rkhs bound); or no model (PTSC);
+  or, for simulation only, the oracle's exact sinusoidal d (mu = d, eta = 0: the fused step of
+  the oracle ablation, control.fused);
 - the barrier chain for n = 2 in closed form (a linear barrier h = N q + o): the window
   schedule, the blow-up phi with its cap (relative: kappa / dt, or absolute), the gains;
 - the sampled-data margin (constant + drift factor) and the QP solved exactly by enumeration
@@ -114,7 +116,8 @@ class ExportedController(torch.nn.Module):
             slack_weight=qp.slack_weight,
         )
         self.m, self.dh = int(qp.m), int(qp.k)
-        R = int(self.alpha_gp.shape[0])
+        R = int(self.d_offset.shape[0]) if self.d_offset.ndim == 2 else 1
+        R = max(R, int(self.alpha_gp.shape[0]))  # the runs a per-run buffer holds (else 1)
         self.runs = R
         zeros = torch.zeros(R, self.dh, dtype=dt)
         self.window = -1
@@ -127,9 +130,25 @@ class ExportedController(torch.nn.Module):
         self.register_buffer("b_last", zeros.clone())
         self.register_buffer("u_last", torch.zeros(R, self.m, dtype=dt))
 
-    def _gp_buffers(self, model, m: int, dh: int) -> None:
-        """GP factors and bound (GPModel) or none (ZeroModel: mu = 0, eta = 0)."""
+    def _oracle_buffers(self, model) -> None:
+        """The exact d of an OracleModel (a SinusoidalUncertainty: sin(q) S^T + cos(q) C^T + c +
+        offset; mu = d, eta = 0), for simulation: the fused step of the oracle ablation."""
+        from ptsf_torch.control.models import OracleModel
+
         dt = torch.float64
+        self.has_oracle = isinstance(model, OracleModel)
+        d = model.d_true if self.has_oracle else None
+        none = torch.zeros(1, dtype=dt)
+        self.has_offset = d is not None and d.offset is not None
+        for name, value in (("d_S", "S"), ("d_C", "C"), ("d_c", "c"), ("d_offset", "offset")):
+            v = getattr(d, value) if d is not None else None
+            self.register_buffer(name, none.clone() if v is None else v.detach().to(dt).clone())
+
+    def _gp_buffers(self, model, m: int, dh: int) -> None:
+        """GP factors and bound (GPModel) or none (ZeroModel: mu = 0, eta = 0; OracleModel:
+        mu = d, eta = 0)."""
+        dt = torch.float64
+        self._oracle_buffers(model)
         self.has_gp = model is not None and hasattr(model, "gp")
         self.use_bound = self.has_gp and bool(model.use_bound)
         self.x1_input = True
@@ -218,6 +237,12 @@ class ExportedController(torch.nn.Module):
     def model(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """mu, eta ``(R, m)``: the Kronecker GP posterior mean and the bound (zeros without GP)."""
         R = x.shape[0]
+        if self.has_oracle:  # as dynamics.uncertainty.SinusoidalUncertainty, op for op
+            q = x[..., : self.m]
+            d = torch.sin(q) @ self.d_S.T + torch.cos(q) @ self.d_C.T + self.d_c
+            if self.has_offset:
+                d = d + self.d_offset
+            return d, torch.zeros(R, self.m, dtype=x.dtype)
         if not self.has_gp:
             z = torch.zeros(R, self.m, dtype=x.dtype)
             return z, z
@@ -308,7 +333,7 @@ class ExportedController(torch.nn.Module):
         h_n = Jdq + c1 * p * h1
         Lh = torch.zeros(R, self.dh, dtype=x.dtype) + c1 * dp * h1 + c1 * p * Jdq
         cp = c2 * p
-        drift = f + mu if self.has_gp else f
+        drift = f + mu if self.has_gp or self.has_oracle else f
         known = Lh + cp * h_n + (J @ drift.unsqueeze(-1)).squeeze(-1)
         if self.use_bound:
             known = known - (J.abs() @ eta.unsqueeze(-1)).squeeze(-1)
@@ -366,8 +391,10 @@ class ExportedController(torch.nn.Module):
 def _check_supported(controller) -> None:
     """What the artefact can hold (module docstring); a clear error for anything else."""
     from ptsf_torch.control.controllers import GPModel, SafetyFilterController, ZeroModel
+    from ptsf_torch.control.models import OracleModel
     from ptsf_torch.control.reference import LinearFeedbackController, SinusoidalReference
     from ptsf_torch.dynamics.robots.two_link import TwoLinkArm
+    from ptsf_torch.dynamics.uncertainty import SinusoidalUncertainty
     from ptsf_torch.safety.barriers import LinearBarrier
 
     if not isinstance(controller, SafetyFilterController):
@@ -385,7 +412,15 @@ def _check_supported(controller) -> None:
         ),
         ("barrier", isinstance(controller.chain.barrier, LinearBarrier), "a LinearBarrier"),
         ("chain", controller.chain.n == 2 and controller.chain.fast, "order 2 (fast path)"),
-        ("model", isinstance(controller.model, GPModel | ZeroModel), "a GPModel or ZeroModel"),
+        (
+            "model",
+            isinstance(controller.model, GPModel | ZeroModel)
+            or (
+                isinstance(controller.model, OracleModel)
+                and isinstance(controller.model.d_true, SinusoidalUncertainty)
+            ),
+            "a GPModel, ZeroModel or OracleModel of a SinusoidalUncertainty",
+        ),
         ("safety.cap.substeps", controller.chain.cap.substeps == 1, "1"),
     ]
     if isinstance(controller.model, GPModel):

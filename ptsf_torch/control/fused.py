@@ -8,12 +8,14 @@ takes that step once so that its sampled-data margin history is the library's. I
 :class:`FusedFilterController` calls ``window_step`` of the scripted module: nominal PD, two-link
 f and g, the Kronecker GP mean and bound, the n = 2 chain, the margin and the enumerated QP, with
 no Python in between. The math is the library's operation for operation (bit-identical u and
-diagnostics along rollouts, tests/test_fused.py).
+diagnostics along rollouts, tests/control/test_fused.py).
 
-Only for what the artefact holds (ptsf_torch.control.export: two-link arm, linear barrier, Kronecker GP
-or no model, ...) and without gradients: the GP factors are frozen buffers, so a differentiable
-rollout (fine-tuning through the filter) must use the library controller. :func:`fuse` returns
-the fused controller where possible and the library controller otherwise.
+Only for what the artefact holds (ptsf_torch.control.export: two-link arm, linear barrier,
+Kronecker GP, no model or the oracle's sinusoidal d, ...) and without gradients: the GP factors
+are frozen buffers, so a differentiable rollout (fine-tuning through the filter) must use the
+library controller. :func:`fuse` returns the fused controller where possible and the library
+controller otherwise. Studies use it by default (``sim.fused_step``,
+``MonteCarloSetup.simulated_controller``).
 
 Shapes: ``x (R, 4)``, ``u (R, 2)``; ``info`` as SafetyFilterController's.
 """

@@ -31,6 +31,7 @@ from ptsf_torch.control.controllers import (
     NominalController,
     SafetyFilterController,
 )
+from ptsf_torch.control.fused import fuse
 from ptsf_torch.control.models import ModelContext, build_model
 from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.io import _atomic
@@ -80,6 +81,10 @@ GP_QUALITY_CHUNK = 250
 #: paper experiment's file: 38.7 MB); the metrics are computed in float64 either way
 ARRAY_DTYPES = ("float32", "float64")
 
+#: zlib level of rollouts.npz: 1 wrote the paper experiment's 64.7 MB of arrays in 1.3 s (39.4 MB)
+#: against 2.2 s (38.7 MB) at numpy's default 6 (measured); numpy.load reads either
+NPZ_COMPRESSLEVEL = 1
+
 
 @dataclass
 class MonteCarloSetup:
@@ -116,6 +121,9 @@ class MonteCarloSetup:
     sampled_data: dict | None = None
     #: re-check the PTSf rates on this many times finer grid of the held inputs (<= 1: off)
     fine_substeps: int = 10
+    #: simulate supported filters with the fused step (control.fused: in-window steps as one
+    #: TorchScript call, bit-identical u and diagnostics); False: the library's Python step
+    fused_step: bool = False
 
     def subset(self, index: torch.Tensor) -> MonteCarloSetup:
         """The same study restricted to the runs ``index``: x0, the per-run d (``d_true.subset``),
@@ -155,6 +163,15 @@ class MonteCarloSetup:
             kappa=self.kappa,
             cap=self.cap,
         )
+
+    def simulated_controller(self, spec: ControllerSpec):
+        """:meth:`controller` as the study's (gradient-free) rollouts run it: fused where
+        ``fused_step`` is set and control.fused can hold the filter."""
+        controller = self.controller(spec)
+        if not self.fused_step:
+            return controller
+        with torch.no_grad():
+            return fuse(controller)
 
     def controller(self, spec: ControllerSpec):
         if not spec.filter:
@@ -207,7 +224,7 @@ def run_controllers(
         start = time.perf_counter()
         out[name] = rollout(
             Plant(setup.system, setup.d_true),
-            setup.controller(spec),
+            setup.simulated_controller(spec),
             setup.x0,
             setup.horizon,
             setup.dt,
@@ -290,7 +307,7 @@ class BatchedRollouts(Mapping):
         start = time.perf_counter()
         ro = rollout(
             Plant(part.system, part.d_true),
-            part.controller(self.specs[name]),
+            part.simulated_controller(self.specs[name]),
             part.x0,
             part.horizon,
             part.dt,
@@ -884,13 +901,16 @@ class _Arrays:
         )
 
     def _join(self, fh) -> None:
-        """rollouts.npz (compressed, as numpy.savez_compressed writes it) into ``fh``, key by
+        """rollouts.npz (deflate-compressed as numpy.savez_compressed writes it, at
+        NPZ_COMPRESSLEVEL) into ``fh``, key by
         key: a kept array as it is (a record in :func:`_time_series_layout`, converted one array
         at a time); a spooled key's .npy header for all runs, then the raw data of each batch
         copied in 1 MiB pieces (C order: the batches' rows follow each other)."""
         spools = [zipfile.ZipFile(f) for f in self.files]
         try:
-            with zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+            with zipfile.ZipFile(
+                fh, "w", zipfile.ZIP_DEFLATED, allowZip64=True, compresslevel=NPZ_COMPRESSLEVEL
+            ) as zf:
                 for key, value in (*self.head.items(), *self.tail.items()):
                     if value is not _SPOOLED:
                         self._write(zf, key, _time_series_layout(np.asanyarray(value)))

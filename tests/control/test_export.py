@@ -12,6 +12,7 @@ from ptsf_torch.app.compose import build_setup, train_gp
 from ptsf_torch.app.config import config_dir
 from ptsf_torch.control.controllers import ControllerSpec
 from ptsf_torch.control.export import ExportedController, export_controller, load_controller
+from ptsf_torch.control.models import OracleModel
 from ptsf_torch.core.exceptions import ConfigError
 from ptsf_torch.dynamics.systems import Plant
 from ptsf_torch.sim.rollout import rollout
@@ -132,7 +133,7 @@ def test_unsupported_controllers_are_refused(default_setup, tmp_path):
     cfg, setup, specs = default_setup
     with pytest.raises(ConfigError, match="^controller: expected a SafetyFilterController"):
         export_controller(setup.controller(specs["nominal"]), tmp_path / "nominal.pt")
-    with pytest.raises(ConfigError, match="^model: expected a GPModel or ZeroModel"):
-        export_controller(
-            setup.controller(ControllerSpec("oracle", True, "oracle")), tmp_path / "oracle.pt"
-        )
+    oracle = setup.controller(ControllerSpec("oracle", True, "oracle"))
+    oracle.model = OracleModel(lambda x: setup.d_true(x))  # not a SinusoidalUncertainty
+    with pytest.raises(ConfigError, match="^model: expected a GPModel, ZeroModel or OracleModel"):
+        export_controller(oracle, tmp_path / "oracle.pt")

@@ -7,6 +7,7 @@ from hydra import compose, initialize_config_dir
 from ptsf_torch.app.compose import build_setup, train_gp
 from ptsf_torch.app.config import config_dir
 from ptsf_torch.control.fused import FusedFilterController, fuse
+from ptsf_torch.control.models import OracleModel
 from ptsf_torch.dynamics.systems import Plant
 from ptsf_torch.sim.rollout import rollout
 
@@ -23,14 +24,15 @@ TINY = [
 
 @pytest.mark.parametrize("gains", ["feasible", "theorem1"])
 def test_fused_rollouts_equal_the_library_bit_for_bit(gains):
-    """States, inputs and every diagnostic of PTSGPC and PTSC rollouts over both windows; the
-    theorem1 policy has infeasible (relaxed) steps, the feasible one LP gains at window starts."""
+    """States, inputs and every diagnostic of PTSGPC, PTSC and oracle rollouts over both windows;
+    the theorem1 policy has infeasible (relaxed) steps, the feasible one LP gains at window
+    starts."""
     with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
         cfg = compose(config_name="config", overrides=TINY + [f"safety.gains.kind={gains}"])
     setup, specs = build_setup(cfg)
     setup.gp, setup.bound, _, _ = train_gp(cfg, setup)
     plant, horizon = Plant(setup.system, setup.d_true), float(cfg.sim.horizon)
-    for name in ("ptsgpc", "ptsc"):
+    for name in ("ptsgpc", "ptsc", "oracle"):
         with torch.no_grad():
             ref = rollout(plant, setup.controller(specs[name]), setup.x0, horizon, setup.dt)
             fused = fuse(setup.controller(specs[name]))
@@ -50,7 +52,33 @@ def test_fuse_keeps_the_library_controller_where_it_cannot_fuse():
     setup, specs = build_setup(cfg)
     setup.gp, setup.bound, _, _ = train_gp(cfg, setup)
     oracle = setup.controller(specs["oracle"])
+    oracle.model = OracleModel(lambda x: setup.d_true(x))  # a d the artefact cannot hold
     with torch.no_grad():
-        assert fuse(oracle) is oracle  # the exact d is not in the artefact
+        assert fuse(oracle) is oracle
     ptsgpc = setup.controller(specs["ptsgpc"])
     assert fuse(ptsgpc) is ptsgpc  # autograd on: the GP factors would be frozen
+
+
+def test_study_rollouts_use_the_fused_step_by_config_and_match_without_it():
+    """sim.fused_step (default true) makes run_controllers simulate the filters with the fused
+    step and the nominal controller as it is; the rollouts equal those of sim.fused_step=false
+    bit for bit."""
+    from ptsf_torch.study.experiment import run_controllers
+
+    out = {}
+    for flag in ("true", "false"):
+        with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+            cfg = compose(config_name="config", overrides=TINY + [f"sim.fused_step={flag}"])
+        setup, specs = build_setup(cfg)
+        assert setup.fused_step is (flag == "true")
+        setup.gp, setup.bound, _, _ = train_gp(cfg, setup)
+        kinds = {n: type(setup.simulated_controller(s)).__name__ for n, s in specs.items()}
+        out[flag] = run_controllers(setup, specs)
+        fused = dict.fromkeys(("ptsgpc", "ptsc", "oracle"), "FusedFilterController")
+        library = dict.fromkeys(("ptsgpc", "ptsc", "oracle"), "SafetyFilterController")
+        assert kinds["nominal"] == "NominalController"
+        assert {n: kinds[n] for n in fused} == (fused if flag == "true" else library)
+    for name, ref in out["false"].items():
+        got = out["true"][name]
+        assert torch.equal(got.x, ref.x) and torch.equal(got.u, ref.u), name
+        assert all(torch.equal(got.info[k], ref.info[k]) for k in ref.info), name

@@ -6,6 +6,7 @@ marked; the QP never crashes the batch."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 
@@ -21,6 +22,7 @@ from ptsf_torch.app.train import run
 from ptsf_torch.core.exceptions import SimulationError
 from ptsf_torch.dynamics.robots import TwoLinkArm
 from ptsf_torch.dynamics.robots.base import Manipulator
+from ptsf_torch.dynamics.systems import ControlAffineSystem
 from ptsf_torch.safety import SafetyQP
 from ptsf_torch.sim.metrics import ptsf_metrics, rollout_summary
 from ptsf_torch.sim.rollout import Fault, Rollout, concat_rollouts
@@ -38,6 +40,7 @@ TINY = [
     "bound.test_points=50",
     "data.num_points=100",
     "progress=false",
+    "sim.fused_step=false",  # the faults are injected into the library's Python step
 ]
 
 
@@ -153,6 +156,18 @@ def _singular_mass_matrix(monkeypatch, robot, clock, run=2):
         return M, C, G
 
     monkeypatch.setattr(robot, "dynamics_terms", patched)
+    # the plant's closed-form TwoLinkArm.dynamics does not call dynamics_terms: the faulted run's
+    # row comes from the generic f + g u + d, which does (the others stay the closed form)
+    closed, generic = robot.dynamics, functools.partial(ControlAffineSystem.dynamics, robot)
+
+    def dynamics(x, u, d=None):
+        out = closed(x, u, d)
+        if clock["t"] >= T_FAULT - 1e-12 and x.shape[0] == 3:
+            out = out.clone()
+            out[run] = generic(x, u, d)[run]
+        return out
+
+    monkeypatch.setattr(robot, "dynamics", dynamics)
 
 
 def test_singular_g_in_filter_isolated(study, clock, monkeypatch):
@@ -402,3 +417,33 @@ def test_train_run_reports_faulted_runs_in_metrics_json(tmp_path, monkeypatch):
     assert arrays["ptsgpc/fault"].tolist() == [False, True, False]
     assert arrays["ptsgpc/qp_failed"].sum() == saved["controllers"]["ptsgpc"]["qp_failed_steps"]
     assert metrics["controllers"]["ptsgpc"]["faulted_runs"] == faulted
+
+
+def test_fused_step_isolates_a_faulted_run():
+    """With sim.fused_step (the default) a run whose state turns non-finite (d NaN in run 2 in
+    the step from T_FAULT) is frozen and recorded; the fused controller's other runs stay
+    bit-identical to the clean fused rollout (every operation of the scripted step is per run)."""
+    from ptsf_torch.control.fused import FusedFilterController
+
+    cfg = _cfg("sim.fused_step=true")
+    setup, specs = build_setup(cfg)
+    setup.gp, setup.bound, _, _ = train_gp(cfg, setup)
+    chosen = {"ptsgpc": specs["ptsgpc"]}
+    assert isinstance(setup.simulated_controller(chosen["ptsgpc"]), FusedFilterController)
+    clean = run_controllers(setup, chosen)["ptsgpc"]
+    d_true, calls = setup.d_true, {"n": 0}
+
+    def faulty(x):  # the plant's 4 RK4 evaluations per step: step K_FAULT is calls 80-83
+        d = d_true(x)
+        calls["n"] += 1
+        if calls["n"] > 4 * K_FAULT:
+            d = d.clone()
+            d[2] = math.nan
+        return d
+
+    ro = run_controllers(dataclasses.replace(_isolating(setup), d_true=faulty), chosen)["ptsgpc"]
+    assert ro.faults == [Fault(2, pytest.approx(T_FAULT + DT), "non-finite state 'x'")]
+    others = torch.tensor([True, True, False])
+    assert torch.equal(ro.x[others], clean.x[others]) and torch.equal(ro.u[others], clean.u[others])
+    assert torch.equal(ro.x[2, : K_FAULT + 1], clean.x[2, : K_FAULT + 1])
+    assert (ro.x[2, K_FAULT:] == clean.x[2, K_FAULT]).all()  # frozen at t_fault

@@ -108,6 +108,35 @@ class TwoLinkArm(Manipulator):
         )
         return f, g
 
+    def dynamics(
+        self, x: torch.Tensor, u: torch.Tensor, d: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """State derivative ``(..., 4)`` of eq. 1, ``[dq, M^-1 (u - C - G) + d]``, in closed form:
+        with v = u - C - G and det = M11 M22 - M12^2,
+
+            ddq = [M22 v1 - M12 v2, M11 v2 - M12 v1] / det (+ d),
+
+        the same function as ``f + g u + d`` of :meth:`f_and_g` in about half the tensor
+        operations (the simulator evaluates it four times per RK4 step and 40 times per step in
+        the between-samples re-check; equal to round-off, tests/dynamics)."""
+        check_last_dim("x", x, 4)
+        check_last_dim("u", u, 2)
+        a1, a2, a3, g1, g2 = self._constants()
+        q1, q2, dq1, dq2 = x.unbind(-1)
+        u1, u2 = u.unbind(-1)
+        c2 = torch.cos(q2)
+        m11, m12 = a1 + 2 * a2 * c2, a3 + a2 * c2
+        h = a2 * torch.sin(q2)
+        gc12 = g2 * torch.cos(q1 + q2)
+        v1 = u1 + h * dq2 * (2 * dq1 + dq2) - g1 * torch.cos(q1) - gc12
+        v2 = u2 - h * dq1 * dq1 - gc12
+        acc = torch.stack([a3 * v1 - m12 * v2, m11 * v2 - m12 * v1], -1) / (
+            m11 * a3 - m12 * m12
+        ).unsqueeze(-1)
+        if d is not None:
+            acc = acc + d
+        return torch.cat([x[..., 2:], acc], dim=-1)
+
     def coriolis_matrix(self, q: torch.Tensor, dq: torch.Tensor) -> torch.Tensor:
         """Christoffel-form C_matrix ``(..., 2, 2)`` with C_matrix dq = C and dM/dt - 2 C_matrix
         skew-symmetric."""

@@ -9,7 +9,7 @@ import pytest
 import torch
 from robot_helpers import F64, PLANAR_GRAVITY, make_robot, random_states
 
-from ptsf_torch.core.exceptions import PTSFError
+from ptsf_torch.core.exceptions import PTSFError, ShapeError
 from ptsf_torch.dynamics.robots import TwoLinkArm, URDFArm
 
 G0 = 9.81
@@ -181,3 +181,28 @@ def test_urdf_two_link_frames_match_analytic_at_zero():
     P = urdf.frame_positions(torch.zeros(2, dtype=F64))
     torch.testing.assert_close(P, _t(0, 0, 0, 1, 0, 0, 2, 0, 0).reshape(3, 3), rtol=0, atol=0)
     assert urdf.joint_names == ["joint1", "joint2"]
+
+
+@pytest.mark.parametrize("batch", [(7,), (3, 5)])
+def test_closed_form_dynamics_equals_generic_f_plus_g_u(batch):
+    """TwoLinkArm.dynamics (the simulator's closed form M^-1 (u - C - G) + d) equals the generic
+    ControlAffineSystem.dynamics f + g u + d to round-off, on unequal links (a non-symmetric
+    M), for (R, 4) and (R, T, 4) states (between_samples), with and without d; the known part
+    also equals M^-1 (u - C - G) by a dense solve."""
+    from ptsf_torch.dynamics.systems import ControlAffineSystem
+
+    arm = TwoLinkArm(masses=[1.3, 0.7], lengths=[0.9, 1.2], com=[0.35, 0.5], inertias=[0.1, 0.05])
+    gen = torch.Generator().manual_seed(5)
+    x = 3 * torch.randn(*batch, 4, generator=gen, dtype=F64)
+    u = 40 * torch.randn(*batch, 2, generator=gen, dtype=F64)
+    d = torch.randn(*batch, 2, generator=gen, dtype=F64)
+    for dd in (None, d):
+        new, ref = arm.dynamics(x, u, dd), ControlAffineSystem.dynamics(arm, x, u, dd)
+        assert new.shape == (*batch, 4)
+        torch.testing.assert_close(new[..., :2], x[..., 2:], rtol=0, atol=0)
+        torch.testing.assert_close(new, ref, rtol=1e-13, atol=1e-12)
+    M, C, G = arm.dynamics_terms(x[..., :2], x[..., 2:])
+    dense = torch.linalg.solve(M, (u - C - G).unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(arm.dynamics(x, u)[..., 2:], dense, rtol=1e-12, atol=1e-11)
+    with pytest.raises(ShapeError, match="u"):
+        arm.dynamics(x, u[..., :1])
