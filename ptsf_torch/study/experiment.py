@@ -535,12 +535,14 @@ def _between_samples(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> di
     chunk = R if subset is None else min(setup.batch_size or R, BETWEEN_SAMPLES_CHUNK)
     u_all = ro.info.get("u_sub", ro.u)  # the inputs actually held (several per step near T)
     fault_time = ro.info.get("fault_time")
-    parts = []
+    parts, start = [], time.perf_counter()
     for i in range(0, R, chunk):
         idx = slice(i, min(i + chunk, R))
         d = setup.d_true if chunk >= R else subset(torch.arange(idx.start, idx.stop))
         ft = None if fault_time is None else fault_time[idx]
         parts.append(_between_samples_chunk(setup, d, ro.t, ro.x[idx], u_all[idx], h[idx], ft))
+    elapsed = time.perf_counter() - start  # all controllers and batches together
+    setup.timings["between_samples"] = setup.timings.get("between_samples", 0.0) + elapsed
     return concat_reductions(parts)
 
 
@@ -654,7 +656,10 @@ def write_results(
         setup.schedule.describe(k, setup.horizon) for k in range(len(setup.schedule))
     ]
     if arrays is not None:
+        start = time.perf_counter()
         arrays.finish()
+        setup.timings["arrays"] = time.perf_counter() - start  # rollouts.npz
+        metrics["timings_s"] = dict(setup.timings)
     if figures:
         metrics["figures"] = _all_figures(
             setup, shown, t, out_dir, formats, plot_runs, bound_map, animation
