@@ -401,7 +401,11 @@ def _check_supported(controller) -> None:
         raise ConfigError(
             expected("controller", "a SafetyFilterController (export_controller)", controller)
         )
+    # the artefact's buffers are float64 CPU tensors (a non-linear barrier fails its own check)
+    ref = getattr(controller.chain.barrier, "normals", torch.zeros(1, dtype=torch.float64))
     checks = [
+        ("dtype", ref.dtype == torch.float64, "float64"),
+        ("device", ref.device.type == "cpu", "cpu"),
         ("system", isinstance(controller.system, TwoLinkArm), "robots.TwoLinkArm"),
         (
             "nominal",

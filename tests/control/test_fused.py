@@ -82,3 +82,28 @@ def test_study_rollouts_use_the_fused_step_by_config_and_match_without_it():
         got = out["true"][name]
         assert torch.equal(got.x, ref.x) and torch.equal(got.u, ref.u), name
         assert all(torch.equal(got.info[k], ref.info[k]) for k in ref.info), name
+
+
+@pytest.mark.parametrize(
+    ("change", "error"),
+    [
+        (lambda n: n.float(), "^dtype: expected float64"),
+        (lambda n: n.to("meta"), "^device: expected cpu"),
+    ],
+)
+def test_fuse_keeps_non_float64_or_non_cpu_filters_on_the_library_step(change, error, tmp_path):
+    """The artefact computes with float64 CPU buffers: a filter with other tensors (here its
+    barrier's) is refused by export with the reason and kept as it is by fuse, so
+    sim.fused_step=true never changes a study's dtype, device or results (e.g. device=cuda)."""
+    from ptsf_torch.control.export import export_controller
+    from ptsf_torch.core.exceptions import ConfigError
+
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=TINY + ["sim.horizon=0.01"])
+    setup, specs = build_setup(cfg)
+    ptsc = setup.controller(specs["ptsc"])
+    ptsc.chain.barrier.normals = change(ptsc.chain.barrier.normals)
+    with torch.no_grad():
+        assert fuse(ptsc) is ptsc
+    with pytest.raises(ConfigError, match=error):
+        export_controller(ptsc, tmp_path / "ptsc.pt")
