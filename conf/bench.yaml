@@ -29,12 +29,13 @@ bench:
     enabled: true
     overrides: ["+experiment=two_link_finetune", "progress=false"]
     target_s: 120.0         # the issue's target on the 2-core development machine
-  targets:
-    step_median_ms: 1.0
-    step_p99_ms: 2.0
-    experiment_s: 60.0
-    experiment_speedup: 10.0
-    throughput_r1000: 100000.0
+  targets:                  # issue 19's (second round; the first round's were 1 ms, 2 ms, 60 s,
+                            # 10x and 100k/s: README "First round")
+    step_median_ms: 0.25
+    step_p99_ms: 1.0
+    experiment_s: 10.0
+    experiment_speedup: 30.0
+    throughput_r1000: 400000.0
     peak_memory_gib: 4.0
     import_s: 2.0           # issue 19: start-up on this 2-core machine
     help_s: 3.0
