@@ -93,6 +93,34 @@ def _query_blocks(op, rows: torch.Tensor) -> torch.Tensor:
     return torch.cat(out, dim=-1)[..., :C]
 
 
+#: kernel-row elements (runs x outputs x queries x training points) per block of runs of the
+#: dense posterior with one factor per run: the (R, m, Q, N) rows of the uniform check (100 runs
+#: x 7 outputs x 512 points x 200 for the panda: 0.57 GB per temporary, written to fresh pages)
+#: stay ~16 MB, cache-sized (2.8x faster there, measured); each run's arithmetic is unchanged
+#: (the products and triangular solves are batched over runs, one problem per run)
+POSTERIOR_BLOCK_ELEMENTS = 2**21
+
+
+def _runs_per_block(c: dict, R: int, Q: int) -> int:
+    """Runs per block of the dense posterior for ``Q`` queries per run: all ``R`` unless the
+    cache has one factor per run (``L (R, mk, N, N)``) and the kernel rows exceed
+    POSTERIOR_BLOCK_ELEMENTS."""
+    L = c["L"]
+    if c["shared"] or R == 1 or L.shape[0] != R:
+        return R
+    per_run = L.shape[1] * max(Q, 1) * L.shape[-1]
+    return max(1, min(R, POSTERIOR_BLOCK_ELEMENTS // per_run))
+
+
+def cache_of_runs(c: dict, R: int, index: slice) -> dict:
+    """The dense posterior cache ``c`` of the runs ``index``: entries with a leading run
+    dimension ``R`` sliced (views), shared ones (leading 1) and flags as they are."""
+    return {
+        k: v[index] if isinstance(v, torch.Tensor) and v.ndim and v.shape[0] == R else v
+        for k, v in c.items()
+    }
+
+
 def _check_arguments(
     kernel, structure, variance_mode, lengthscale, signal_std, noise_std, rq_alpha
 ) -> torch.Tensor:
@@ -636,20 +664,43 @@ class MultiOutputGP(torch.nn.Module):
         inner = x.shape[1:-1]
         if "kron" in c:
             return self._kronecker_posterior(c, x, return_var)
-        ks = self._cross_kernel(c, x.reshape(R, 1, -1, self.input_dim))  # (R, mk, Q, N)
-        # mean (eq. 3) as products batched over the runs (not einsum, whose contraction path
-        # changes with the number of runs, e.g. for one run): the same arithmetic per run
-        if ks.shape[1] == 1:  # one kernel row for all outputs
-            mean = torch.bmm(ks[:, 0], c["alpha"].mT)  # (R, Q, m)
-        else:
-            mean = (ks @ c["alpha"].unsqueeze(-1)).squeeze(-1).transpose(1, 2)
-        mean = mean.reshape(R, *inner, self.num_outputs)
+        xf = x.reshape(R, -1, self.input_dim)
+        step = _runs_per_block(c, R, xf.shape[1])
+        if step >= R:
+            mean, var, one_row = self._dense_posterior(c, xf, return_var)
+        else:  # per-run factors and many queries: blocks of runs (same arithmetic per run)
+            parts = [
+                self._dense_posterior(
+                    cache_of_runs(c, R, slice(i, i + step)), xf[i : i + step], return_var
+                )
+                for i in range(0, R, step)
+            ]  # concatenated in their (contiguous) layout: the memory layout of one batch
+            mean, one_row = torch.cat([p[0] for p in parts]), parts[0][2]
+            var = torch.cat([p[1] for p in parts]) if return_var else None
+        mean = (mean if one_row else mean.transpose(1, 2)).reshape(R, *inner, self.num_outputs)
         if not self.prior_mean.is_zero:
             mean = mean + self.prior_mean.values(x)
         if not return_var:
             return mean, None
-        var = self._posterior_variance(c, ks)  # (R, Q, m)
+        var = var.transpose(1, 2).expand(R, var.shape[2], self.num_outputs)
         return mean, var.reshape(R, *inner, self.num_outputs)
+
+    def _dense_posterior(
+        self, c: dict, x: torch.Tensor, return_var: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None, bool]:
+        """The kernel part of eqs. (3)-(4) (no prior mean) at ``x (Rb, Q, d_in)`` from the dense
+        cache ``c`` of those ``Rb`` runs, before the layout steps of :meth:`posterior`:
+        ``(mean, var, one_row)`` with ``mean (Rb, Q, m)`` for one kernel row for all outputs
+        (``one_row``) else ``(Rb, m, Q)``, and ``var (Rb, mk, Q)`` or None."""
+        ks = self._cross_kernel(c, x.unsqueeze(1))  # (Rb, mk, Q, N)
+        # mean (eq. 3) as products batched over the runs (not einsum, whose contraction path
+        # changes with the number of runs, e.g. for one run): the same arithmetic per run
+        one_row = ks.shape[1] == 1
+        if one_row:
+            mean = torch.bmm(ks[:, 0], c["alpha"].mT)  # (Rb, Q, m)
+        else:
+            mean = (ks @ c["alpha"].unsqueeze(-1)).squeeze(-1)  # (Rb, m, Q)
+        return mean, self._posterior_variance(c, ks) if return_var else None, one_row
 
     def _kronecker_posterior(
         self, c: dict, x: torch.Tensor, return_var: bool
@@ -667,7 +718,7 @@ class MultiOutputGP(torch.nn.Module):
 
     def _cross_kernel(self, c: dict, xq: torch.Tensor) -> torch.Tensor:
         """k(x, X) (R, mk, Q, N) between the queries xq (R, 1, Q, d) and the training inputs."""
-        R = self.runs
+        R = xq.shape[0]
         if not c["shared"]:
             return kernel_matrix(
                 self.kernel_name, xq, c["X"], c["ls"], c["outputscale"], c["rq_alpha"]
@@ -685,8 +736,8 @@ class MultiOutputGP(torch.nn.Module):
         return ks.reshape(R, 1, xq.shape[2], -1)
 
     def _posterior_variance(self, c: dict, ks: torch.Tensor) -> torch.Tensor:
-        """Eq. (4), k(x, x) - |L^-1 k(x)|^2 clamped at 0, (R, Q, m), from ks = k(x, X)."""
-        R = self.runs
+        """Eq. (4), k(x, x) - |L^-1 k(x)|^2 clamped at 0, ``(R, mk, Q)``, from ks = k(x, X)."""
+        R = ks.shape[0]
         prior = c["outputscale"].unsqueeze(-1)  # (Rk, mk, 1): stationary kernels have k(x, x) = s^2
         mk, Q, N = ks.shape[1], ks.shape[2], ks.shape[3]
         if c["L"].shape[0] == 1 and self._allow_shared:
@@ -713,8 +764,7 @@ class MultiOutputGP(torch.nn.Module):
                     c["L"], ks.transpose(-1, -2), upper=False
                 ).transpose(-1, -2)
             vsq = v.pow(2).sum(-1)
-        var = (prior - vsq).clamp_min(0.0)  # (R, mk, Q)
-        return var.transpose(1, 2).expand(R, var.shape[2], self.num_outputs)
+        return (prior - vsq).clamp_min(0.0)  # (R, mk, Q)
 
     def posterior_grid(
         self, axes: Sequence[torch.Tensor], return_var: bool = True

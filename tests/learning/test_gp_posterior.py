@@ -296,3 +296,47 @@ def test_kronecker_grid_path_equals_dense_cholesky(runs, ard):
     assert torch.allclose(v1, v2, atol=1e-11, rtol=1e-8)
     # under autograd the dense path is used (differentiable w.r.t. hyperparameters)
     assert "kron" not in kron.posterior_cache()
+
+
+@pytest.mark.parametrize("mode", ["exact", "cached"])
+@pytest.mark.parametrize("kernel", ["rbf", "rq"])
+def test_posterior_in_run_blocks_equals_one_batch(monkeypatch, kernel, mode):
+    """Per-run inputs and per-(run, output) lengthscales (one factor per run): the posterior in
+    blocks of runs (POSTERIOR_BLOCK_ELEMENTS) is bit-identical to one batch over all runs, for
+    mean and variance (values and memory layout), with and without the variance, for blocks of
+    1 and 2 of 3 runs."""
+    import ptsf_torch.learning.gp as gp_module
+
+    data, gp = _gp("uniform", kernel, mode=mode)
+    ls = [[0.4 + 0.1 * r + 0.3 * j for j in range(2)] for r in range(3)]
+    with torch.no_grad():
+        gp.model.covar_module.base_kernel.lengthscale = torch.tensor(ls, dtype=F64)[..., None, None]
+    xq = _queries(q=25)
+    N = data.inputs.shape[1]
+    with torch.no_grad():
+        assert gp_module._runs_per_block(gp.posterior_cache(), 3, 25) == 3
+        mean, var = gp.posterior(xq)
+        mean_only, none = gp.posterior(xq, return_var=False)
+        for runs in (1, 2):  # 2: blocks of 2 + 1 runs
+            monkeypatch.setattr(gp_module, "POSTERIOR_BLOCK_ELEMENTS", runs * 2 * 25 * N)
+            assert gp_module._runs_per_block(gp.posterior_cache(), 3, 25) == runs
+            m_b, v_b = gp.posterior(xq)
+            assert torch.equal(m_b, mean) and torch.equal(v_b, var)
+            # the same memory layout too (reductions over it then add in the same order)
+            assert m_b.stride() == mean.stride() and v_b.stride() == var.stride()
+            m_b, v_none = gp.posterior(xq, return_var=False)
+            assert torch.equal(m_b, mean_only) and v_none is None and none is None
+    ref_mean, ref_var = _reference(data, kernel, xq, ls, SIGNAL**2, NOISE**2)
+    torch.testing.assert_close(mean, ref_mean, rtol=0, atol=1e-8)
+    torch.testing.assert_close(var, ref_var, rtol=0, atol=1e-8)
+
+
+def test_shared_factor_is_never_blocked(monkeypatch):
+    """A factorisation shared by all runs (shared grid, equal hyperparameters) keeps one batch."""
+    import ptsf_torch.learning.gp as gp_module
+
+    _, gp = _gp("grid", "rq")
+    monkeypatch.setattr(gp_module, "POSTERIOR_BLOCK_ELEMENTS", 1)
+    with torch.no_grad():
+        c = gp.posterior_cache()
+        assert c["shared"] and gp_module._runs_per_block(c, 3, 25) == 3
