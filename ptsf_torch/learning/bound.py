@@ -56,7 +56,7 @@ from ptsf_torch.core.settings import (
     LIPSCHITZ_SAFETY_FACTOR,
     LIPSCHITZ_SAMPLES,
 )
-from ptsf_torch.learning.gp import MultiOutputGP
+from ptsf_torch.learning.gp import POSTERIOR_BLOCK_ELEMENTS, MultiOutputGP, cache_of_runs
 from ptsf_torch.learning.kernels import kernel_from_sqdist, kernel_matrix, lipschitz_constant
 
 __all__ = ["ErrorBound", "beta_constant", "check_delta", "BOUNDS", "build_bound"]
@@ -318,17 +318,31 @@ def _max_mean_gradient_norm(gp: MultiOutputGP, pts: torch.Tensor, factor: float)
         c = gp.posterior_cache()  # (the default experiment built it densely: +~18 s, measured)
     if "kron" in c or gp.prior_mean.function is not None:
         return None
+    size = max(1, MEAN_GRADIENT_CHUNK_POINTS // gp.runs)
+    # blocks of runs (each run's arithmetic unchanged: the products are batched over runs) whose
+    # (runs, m, size, N) temporaries stay ~16 MB (cache-sized, no fresh pages per chunk)
+    per_run = gp.num_outputs * size * c["alpha"].shape[-1]
+    step = max(1, min(gp.runs, POSTERIOR_BLOCK_ELEMENTS // per_run))
+    norms = [
+        _mean_gradient_norms(gp.kernel_name, cache_of_runs(c, gp.runs, sl), pts[sl], size)
+        for sl in (slice(i, i + step) for i in range(0, gp.runs, step))
+    ]
+    return factor * torch.cat(norms)
+
+
+def _mean_gradient_norms(kernel: str, c: dict, pts: torch.Tensor, size: int) -> torch.Tensor:
+    """max over ``pts (Rb, Q, d_in)`` of ||grad_x mu_j(x)|| ``(Rb, m)`` from the dense posterior
+    cache ``c`` of those ``Rb`` runs (:func:`_max_mean_gradient_norm`), ``size`` points at once."""
     ls, X, alpha = c["ls"], c["X"], c["alpha"]  # (Rk, mk, 1, d|1), (Ri, 1, N, d), (R, m, N)
     scale = c["outputscale"].unsqueeze(-1).unsqueeze(-1)  # (Rk, mk, 1, 1)
     rq = None if c["rq_alpha"] is None else c["rq_alpha"].unsqueeze(-1).unsqueeze(-1)
     b = X / ls
     b_sq = b.pow(2).sum(-1).unsqueeze(-2)  # (., mk, 1, N)
     inv_l2 = 2 / ls.pow(2)
-    norms = torch.zeros(gp.runs, gp.num_outputs, dtype=pts.dtype, device=pts.device)
-    size = max(1, MEAN_GRADIENT_CHUNK_POINTS // gp.runs)
+    norms = torch.zeros(*alpha.shape[:2], dtype=pts.dtype, device=pts.device)
     for chunk in pts.split(size, dim=1):
         xq = chunk.unsqueeze(1)  # (R, 1, Q, d)
-        if gp.kernel_name == "rbf":  # kappa' = -kappa / 2 (kappa = s^2 exp(-sq / 2))
+        if kernel == "rbf":  # kappa' = -kappa / 2 (kappa = s^2 exp(-sq / 2))
             with torch.no_grad():
                 dk = kernel_matrix("rbf", xq, X, ls, c["outputscale"]).mul_(-0.5)
         else:
@@ -336,13 +350,13 @@ def _max_mean_gradient_norm(gp: MultiOutputGP, pts: torch.Tensor, factor: float)
             sq = a.pow(2).sum(-1, keepdim=True) + b_sq - 2 * a @ b.transpose(-1, -2)
             with torch.enable_grad():  # (R, mk, Q, N)
                 sq = sq.detach().requires_grad_(True)
-                k = kernel_from_sqdist(gp.kernel_name, sq, scale, rq)
+                k = kernel_from_sqdist(kernel, sq, scale, rq)
                 dk = torch.autograd.grad(k.sum(), sq)[0]
         with torch.no_grad():
             w = dk * alpha.unsqueeze(-2)  # (R, m, Q, N)
             grad = inv_l2 * (xq * w.sum(-1, keepdim=True) - w @ X)  # (R, m, Q, d)
             norms = torch.maximum(norms, grad.norm(dim=-1).amax(dim=-1))
-    return factor * norms
+    return norms
 
 
 def _log_det_regularised(gp: MultiOutputGP) -> torch.Tensor:

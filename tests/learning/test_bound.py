@@ -272,6 +272,24 @@ def test_closed_form_mean_gradient_norm_matches_autograd_and_differences(kernel,
             assert _max_mean_gradient_norm(grid, pts, 1.0) is None
 
 
+@pytest.mark.parametrize("kernel", ["rbf", "matern52"])
+@pytest.mark.parametrize("shared", [False, True])
+def test_mean_gradient_norm_in_run_blocks_equals_one_block(monkeypatch, kernel, shared):
+    """L_d's maximisation in blocks of one run (POSTERIOR_BLOCK_ELEMENTS; the point chunks of
+    MEAN_GRADIENT_CHUNK_POINTS // R unchanged) is bit-identical to one block of both runs."""
+    import ptsf_torch.learning.bound as bound_module
+
+    gp = _gp(kernel, "grid" if shared else "uniform", ard=not shared, structure="dense")
+    pts = -2 + 4 * torch.rand(2, 40, 2, generator=torch.Generator().manual_seed(3), dtype=F64)
+    N = gp.data.num_points
+    with torch.no_grad():
+        one = bound_module._max_mean_gradient_norm(gp, pts, 2.0)
+        monkeypatch.setattr(bound_module, "POSTERIOR_BLOCK_ELEMENTS", 2 * 40 * N)  # < 1 run
+        blocked = bound_module._max_mean_gradient_norm(gp, pts, 2.0)
+    assert one.shape == (2, 2) and bool((one > 0).all())
+    assert torch.equal(one, blocked)
+
+
 def test_bound_of_a_kronecker_gp_factorises_nothing_densely(monkeypatch):
     """ErrorBound.from_gp is called with autograd on (app.compose): building L_d must not turn the
     Kronecker posterior of a grid GP into a dense Cholesky (it did: ~18 s of the default
