@@ -68,8 +68,15 @@ log = logging.getLogger("ptsf_torch")
 
 #: runs per chunk of the between-samples re-check (at most; fewer with a smaller sim.batch_size):
 #: the fine record of 50 runs x 3000 steps x 10 substeps is ~0.4 GB of states and barrier
-#: values, transient (the 1000-run soak test stays below its 4 GiB peak)
-BETWEEN_SAMPLES_CHUNK = 50
+#: values, transient (the 1000-run soak test stays below its 4 GiB peak). 10, not 50: the
+#: plant's (runs, T, ...) temporaries (M, its factor and inverse: 15 MB per 50-run panda call)
+#: stay cache-sized, ~25% faster per plant call (measured); each run's arithmetic is unchanged
+BETWEEN_SAMPLES_CHUNK = 10
+
+#: runs per block of the barrier on the fine between-samples states: the forward kinematics
+#: of 2 panda runs x 750 steps x 9 substeps (13500 states, ~12 frame transforms each) fit the
+#: cache (5.2 s -> 2.9 s per 50 runs, measured); the same values as one call
+BETWEEN_SAMPLES_BARRIER_RUNS = 2
 
 #: runs per chunk of gp_quality's held-out test points (more runs: the GP, bound and d of a
 #: chunk, bit-identical per run): the posterior at 500 points per run took 1.4 GB transiently
@@ -532,8 +539,10 @@ def _between_samples_chunk(setup, d_true, t, x, u, h, fault_time) -> dict:
     s = setup.fine_substeps
     x_mid, end_error = between_samples(Plant(setup.system, d_true), x, u, setup.dt, s, setup.method)
     m = setup.system.block_dim
-    with torch.no_grad():
-        h_mid = setup.barrier(x_mid[..., :m])  # (R', T, s - 1, d_h)
+    with torch.no_grad():  # (R', T, s - 1, d_h)
+        h_mid = torch.cat(
+            [setup.barrier(b) for b in x_mid[..., :m].split(BETWEEN_SAMPLES_BARRIER_RUNS)]
+        )
     R, T, d_h = h.shape[0], h.shape[1] - 1, h.shape[-1]
     fine = torch.cat([h[:, :-1].unsqueeze(2), h_mid], dim=2).reshape(R, T * s, d_h)
     fine = torch.cat([fine, h[:, -1:]], dim=1)

@@ -320,3 +320,40 @@ def test_uniform_check_in_run_chunks_bit_identical(monkeypatch):
     one = check()
     monkeypatch.setattr(coverage, "RUN_CHUNK", 3)  # chunks of 3, 3 and 1 runs
     assert check() == one
+
+
+def test_between_samples_chunks_and_barrier_blocks_equal_one_batch(monkeypatch):
+    """The between-samples re-check in chunks of runs (BETWEEN_SAMPLES_CHUNK) with the barrier
+    in blocks of runs (BETWEEN_SAMPLES_BARRIER_RUNS) gives bit-identical per-run facts to one
+    chunk of all 12 runs with one barrier call."""
+    from ptsf_torch.app.compose import build_setup
+
+    setup, specs = build_setup(_cfg())
+    ro = experiment.run_controllers(setup, {"oracle": specs["oracle"]})["oracle"]
+    with torch.no_grad():
+        h = setup.barrier(ro.x[..., : setup.system.block_dim])
+    results = []
+    for chunk, block in ((12, 12), (5, 2), (1, 1)):
+        monkeypatch.setattr(experiment, "BETWEEN_SAMPLES_CHUNK", chunk)
+        monkeypatch.setattr(experiment, "BETWEEN_SAMPLES_BARRIER_RUNS", block)
+        results.append(experiment._between_samples(setup, ro, h))
+    for other in results[1:]:
+        _assert_identical(results[0], other)
+    assert results[0]["runs"] == 12 and bool((results[0]["end_error"] > 0).all())
+
+
+def _assert_identical(a, b) -> None:
+    """Nested dicts / lists of tensors and numbers: equal, tensors bit for bit (NaN == NaN)."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for key in a:
+            _assert_identical(a[key], b[key])
+    elif isinstance(a, list | tuple):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            _assert_identical(x, y)
+    elif torch.is_tensor(a):
+        assert a.dtype == b.dtype and torch.equal(a.nan_to_num(7.0), b.nan_to_num(7.0))
+        assert torch.equal(a.isnan(), b.isnan()) if a.is_floating_point() else True
+    else:
+        assert a == b
