@@ -31,6 +31,7 @@ __all__ = [
     "check_kernel",
     "make_gpytorch_kernel",
     "kernel_matrix",
+    "kernel_of_scaled",
     "kernel_from_sqdist",
     "lipschitz_constant",
 ]
@@ -120,15 +121,25 @@ def kernel_matrix(
     """k(x1, x2) ``(..., Q, N)`` for ``x1 (..., Q, d)``, ``x2 (..., N, d)``,
     ``lengthscale (..., 1, d or 1)``, ``outputscale (...)``, ``rq_alpha (...)``."""
     check_kernel(name)
-    a = x1 / lengthscale
-    b = x2 / lengthscale
+    return kernel_of_scaled(name, x1 / lengthscale, x2 / lengthscale, outputscale, rq_alpha)
+
+
+def kernel_of_scaled(
+    name: str,
+    a: torch.Tensor,
+    b: torch.Tensor,
+    outputscale: torch.Tensor,
+    rq_alpha: torch.Tensor | None = None,
+    b_sqnorm: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """:func:`kernel_matrix` ``(..., Q, N)`` from the scaled inputs ``a = x1 / l (..., Q, d)``,
+    ``b = x2 / l (..., N, d)`` and optionally ``b_sqnorm = b.pow(2).sum(-1) (..., N)``
+    computed once (e.g. the posterior cache's training inputs): the same operations as
+    kernel_matrix, bit-identical."""
+    b_sq = b.pow(2).sum(-1) if b_sqnorm is None else b_sqnorm
     if name == "rbf" and not _needs_graph(a, b, outputscale):
-        return _rbf_in_place(a, b, outputscale)
-    sq = (
-        a.pow(2).sum(-1, keepdim=True)
-        + b.pow(2).sum(-1).unsqueeze(-2)
-        - 2 * a @ b.transpose(-1, -2)
-    )
+        return _rbf_in_place(a, b, b_sq, outputscale)
+    sq = a.pow(2).sum(-1, keepdim=True) + b_sq.unsqueeze(-2) - 2 * a @ b.transpose(-1, -2)
     return kernel_from_sqdist(
         name,
         sq,
@@ -141,14 +152,16 @@ def _needs_graph(*tensors: torch.Tensor) -> bool:
     return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
-def _rbf_in_place(a: torch.Tensor, b: torch.Tensor, outputscale: torch.Tensor) -> torch.Tensor:
+def _rbf_in_place(
+    a: torch.Tensor, b: torch.Tensor, b_sq: torch.Tensor, outputscale: torch.Tensor
+) -> torch.Tensor:
     """The rbf branch of :func:`kernel_matrix` without an autograd graph, bit-identical to it
     (the same IEEE operations in the same order: ((|a|^2 + |b|^2) - 2 a b^T) clamped at 0,
     times -1/2, exp, times s^2) but in two (..., Q, N) buffers instead of eight: the kernel
     rows of the uniform check and the error bound (R = 100 runs x 7 outputs x 512 points x N)
-    are memory-bound."""
+    are memory-bound. ``b_sq = |b|^2 (..., N)``."""
     cross = a @ b.transpose(-1, -2)
-    sq = a.pow(2).sum(-1, keepdim=True) + b.pow(2).sum(-1).unsqueeze(-2)
+    sq = a.pow(2).sum(-1, keepdim=True) + b_sq.unsqueeze(-2)
     if sq.shape != cross.shape:  # broadcast the norms to the full (..., Q, N) block
         sq = sq.expand(cross.shape).clone()
     sq.sub_(cross.mul_(2))

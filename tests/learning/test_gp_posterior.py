@@ -340,3 +340,23 @@ def test_shared_factor_is_never_blocked(monkeypatch):
     with torch.no_grad():
         c = gp.posterior_cache()
         assert c["shared"] and gp_module._runs_per_block(c, 3, 25) == 3
+
+
+@pytest.mark.parametrize("kernel", ["rbf", "rq", "matern32"])
+def test_cached_scaled_training_inputs_give_identical_posterior(kernel):
+    """Per-run factors built without autograd cache b = X / l and |b|^2 (_cache_scaled_inputs);
+    the posterior from them is bit-identical to recomputing them per call (kernel_matrix), and
+    a cache built under autograd (fine-tuning) does not hold them."""
+    _, gp = _gp("uniform", kernel)
+    xq = _queries(q=11)
+    with torch.no_grad():
+        c = gp.posterior_cache()
+        assert not c["shared"] and c["X_over_ls"].shape == (3, 2, 36, 2)  # (R, m, N, d)
+        mean, var = gp.posterior(xq)
+        b, b_sq = c.pop("X_over_ls"), c.pop("X_over_ls_sqnorm")  # the same (valid) cache
+        assert gp.posterior_cache() is c
+        m_ref, v_ref = gp.posterior(xq)
+    assert torch.equal(mean, m_ref) and torch.equal(var, v_ref)
+    assert torch.equal(b_sq, b.pow(2).sum(-1))
+    gp.invalidate()
+    assert "X_over_ls" not in gp.posterior_cache()  # grad mode on: not cached
