@@ -35,6 +35,7 @@ from ptsf_torch.control.models import ModelContext, build_model
 from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.io import _atomic
 from ptsf_torch.core.memory import peak_rss_gib
+from ptsf_torch.dynamics.robots.payload import plant_for
 from ptsf_torch.dynamics.systems import ControlAffineSystem, Plant
 from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.coverage import WorstRatio, bound_ratio, uniform_check
@@ -537,7 +538,8 @@ def _between_samples(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> di
 def _between_samples_chunk(setup, d_true, t, x, u, h, fault_time) -> dict:
     """:func:`_between_samples` of one chunk of runs ``x (R', T+1, n)``, ``h (R', T+1, d_h)``."""
     s = setup.fine_substeps
-    x_mid, end_error = between_samples(Plant(setup.system, d_true), x, u, setup.dt, s, setup.method)
+    plant = plant_for(setup.system, d_true)  # the fused panda plant where it applies
+    x_mid, end_error = between_samples(plant, x, u, setup.dt, s, setup.method)
     m = setup.system.block_dim
     with torch.no_grad():  # (R', T, s - 1, d_h)
         h_mid = torch.cat(

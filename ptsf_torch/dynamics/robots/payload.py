@@ -28,7 +28,7 @@ from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.settings import DEFAULT_DTYPE
 from ptsf_torch.dynamics.uncertainty import as_offset
 
-__all__ = ["PayloadFrictionUncertainty"]
+__all__ = ["PayloadFrictionUncertainty", "PayloadPlant", "plant_for"]
 
 
 def _per_joint(name: str, value, m: int) -> np.ndarray:
@@ -101,20 +101,23 @@ class PayloadFrictionUncertainty:
     def nominal(self) -> PayloadFrictionUncertainty:
         return self._copy(None)
 
+    def friction(self, dq: np.ndarray) -> np.ndarray:
+        """Friction torques ``(B, m)``: F_v dq + F_c tanh(dq / v_c)."""
+        return self.viscous * dq + self.coulomb * np.tanh(dq / self.coulomb_velocity)
+
     def torques(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Unmodelled joint torques ``(B, m)``: -G_p(q) - F_v dq - F_c tanh(dq / v_c)."""
-        pin, pool_p, _ = self._pools
+        pin, pool_p, *_ = self._pools
         Q = np.asfortranarray(q.T)
         Z = np.zeros_like(Q, order="F")
         Gp = np.zeros_like(Q, order="F")
         pin.rneaInParallel(1, pool_p, Q, Z, Z, Gp)
-        fric = self.viscous * dq + self.coulomb * np.tanh(dq / self.coulomb_velocity)
-        return -Gp.T - fric
+        return -Gp.T - self.friction(dq)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """``d(x) (..., m)`` for states ``x (..., 2m)`` (runs leading when offsets are set)."""
         check_last_dim("x", x, self.state_dim)
-        pin, _, pool0 = self._pools
+        pin, _, pool0, _ = self._pools
         m = self.m
         flat = x.detach().reshape(-1, 2 * m).to("cpu", torch.float64).numpy()
         q, dq = flat[:, :m], flat[:, m:]
@@ -123,7 +126,10 @@ class PayloadFrictionUncertainty:
         acc = np.zeros_like(Q, order="F")
         pin.abaInParallel(1, pool0, Q, np.zeros_like(Q, order="F"), tau, acc)
         d = torch.from_numpy(np.ascontiguousarray(acc.T)).to(x.device, x.dtype)
-        d = d.reshape(*x.shape[:-1], m)
+        return self.add_offset(d.reshape(*x.shape[:-1], m))
+
+    def add_offset(self, d: torch.Tensor) -> torch.Tensor:
+        """``d (R or 1, ..., m)`` plus the per-run offset (broadcast over the inner dims)."""
         if self.offset is not None:
             off = self.offset.to(d)
             if off.ndim == 2 and d.ndim > 2:
@@ -133,7 +139,8 @@ class PayloadFrictionUncertainty:
 
 
 def _payload_pools(engine, link: str, mass: float, com: Sequence[float]):
-    """(pinocchio, pool of a model holding only the payload, gravity-free nominal pool)."""
+    """(pinocchio, pool of a model holding only the payload, gravity-free nominal pool, pool of
+    the nominal model plus the payload: its RNEA at dq = ddq = 0 is G(q) + G_p(q))."""
     pin = engine.pin
     model = engine.model
     if not model.existFrame(link):
@@ -146,4 +153,70 @@ def _payload_pools(engine, link: str, mass: float, com: Sequence[float]):
     lever = np.asarray(com, dtype=float)
     body = pin.Inertia(mass, lever, np.zeros((3, 3)))
     only.appendBodyToJoint(frame.parentJoint, body, frame.placement)
-    return pin, pin.ModelPool(only, 1), engine.pool0
+    loaded = model.copy()
+    loaded.appendBodyToJoint(frame.parentJoint, body, frame.placement)
+    return pin, pin.ModelPool(only, 1), engine.pool0, pin.ModelPool(loaded, 1)
+
+
+class PayloadPlant:
+    """The true plant ``x' = F(x, u)`` of ``robot`` with ``d`` (a PayloadFrictionUncertainty of
+    it) in one pass: with tau_f = F_v dq + F_c tanh(dq / v_c),
+
+        x2' = M^-1 (u - C - (G + G_p) - tau_f) + offset
+
+    the same function as ``dynamics.systems.Plant(robot, d)`` (f + g u + d with f = M^-1 (-C - G),
+    g = M^-1, d = M^-1 (-G_p - tau_f) + offset), evaluated with G + G_p from one RNEA of the arm
+    carrying the payload (gravity torques add over bodies), and M^-1 applied once by a Cholesky
+    solve instead of the explicit inverse and d's ABA: 2 RNEA + CRBA per state instead of 4 RNEA +
+    CRBA + ABA. Equal to Plant to round-off (~1e-15 relative, tests); values only (no graph),
+    NaN where M is not positive definite (as ``Manipulator.f_and_g``). For many evaluations
+    without a graph: the between-samples re-check (``plant_for``)."""
+
+    def __init__(self, robot, d: PayloadFrictionUncertainty) -> None:
+        self.robot, self.d, self.m = robot, d, robot.dof
+
+    def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``x' (..., 2m)`` for ``x (..., 2m)`` and ``u (..., m)`` (broadcast to x's batch)."""
+        check_last_dim("x", x, 2 * self.m)
+        check_last_dim("u", u, self.m)
+        m, engine = self.m, self.robot.engine
+        pin, _, pool0, pool_loaded = self.d._pools  # built from d.robot (plant_for: same arm)
+        flat = x.detach().reshape(-1, 2 * m).to("cpu", torch.float64).numpy()
+        q, dq = flat[:, :m], flat[:, m:]
+        Q, V = np.asfortranarray(q.T), np.asfortranarray(dq.T)
+        Z = np.zeros_like(Q, order="F")
+        C, G = np.zeros_like(Q, order="F"), np.zeros_like(Q, order="F")
+        pin.rneaInParallel(1, pool0, Q, V, Z, C)
+        pin.rneaInParallel(1, pool_loaded, Q, Z, Z, G)  # G + G_p
+        rest = torch.from_numpy(C.T + G.T + self.d.friction(dq))  # C + G + G_p + tau_f
+        M = torch.from_numpy(engine.mass_matrices(q))
+        uf = u.detach().expand(*x.shape[:-1], m).reshape(-1, m).to("cpu", torch.float64)
+        L, info = torch.linalg.cholesky_ex(M)
+        acc = torch.cholesky_solve((uf - rest).unsqueeze(-1), L).squeeze(-1)
+        if bool((info != 0).any()):
+            acc = torch.where((info != 0).unsqueeze(-1), torch.full_like(acc, float("nan")), acc)
+        acc = self.d.add_offset(acc.to(x.device, x.dtype).reshape(*x.shape[:-1], m))
+        return torch.cat([x[..., m:], acc], dim=-1)
+
+
+def plant_for(system, uncertainty):
+    """The fused :class:`PayloadPlant` for a Pinocchio arm with its PayloadFrictionUncertainty
+    (serial joint order), else ``dynamics.systems.Plant(system, uncertainty)``."""
+    from ptsf_torch.dynamics.systems import Plant
+
+    fused = isinstance(uncertainty, PayloadFrictionUncertainty) and _same_arm(
+        uncertainty.robot, system
+    )
+    return PayloadPlant(system, uncertainty) if fused else Plant(system, uncertainty)
+
+
+def _same_arm(a, b) -> bool:
+    """``a`` and ``b`` are one Pinocchio arm, or two built from the same URDF text and gravity
+    (e.g. the config's ``robot: ${robot}`` instantiated twice), in Pinocchio's joint order."""
+    if a is not b and not (
+        type(a) is type(b)
+        and getattr(a, "urdf_xml", None) == getattr(b, "urdf_xml", 0)
+        and torch.equal(a.gravity_vector, b.gravity_vector)
+    ):
+        return False
+    return getattr(b, "engine", None) is not None and getattr(b, "_order", 0) is None

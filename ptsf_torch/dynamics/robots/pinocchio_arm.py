@@ -103,13 +103,18 @@ class _Engine:
         G, C = np.zeros((m, B), order="F"), np.zeros((m, B), order="F")
         pin.rneaInParallel(1, self.pool, Q, Z, Z, G)
         pin.rneaInParallel(1, self.pool0, Q, V, Z, C)
+        return self.mass_matrices(q), np.ascontiguousarray(C.T), np.ascontiguousarray(G.T)
+
+    def mass_matrices(self, q: np.ndarray) -> np.ndarray:
+        """``M (B, m, m)`` at ``q (B, m)`` (CRBA)."""
+        B, m = q.shape
         M = np.empty((B, m, m))
         # no batched CRBA in Pinocchio's Python API (module docstring); the loop's attribute
         # look-ups and q[b] indexing hoisted out (~15% of the loop at R = 100, measured)
-        crba, model, data = pin.crba, self.model, self.data
+        crba, model, data = self.pin.crba, self.model, self.data
         for b, qb in enumerate(q):
             M[b] = crba(model, data, qb)
-        return M, np.ascontiguousarray(C.T), np.ascontiguousarray(G.T)
+        return M
 
     def vjp(self, q, v, gM, gC, gG) -> tuple[np.ndarray, np.ndarray]:
         """``(dL/dq, dL/dv) (B, m)`` for output cotangents ``gM (B, m, m), gC, gG (B, m)``."""
