@@ -24,7 +24,7 @@ import torch
 from ptsf_torch.core.checks import check_last_dim
 from ptsf_torch.core.exceptions import ValueRangeError, expected
 
-__all__ = ["ControlAffineSystem", "Plant", "IntegratorChain"]
+__all__ = ["ControlAffineSystem", "Plant", "plant_for", "IntegratorChain"]
 
 Uncertainty = Callable[[torch.Tensor], torch.Tensor]
 
@@ -91,6 +91,16 @@ class Plant:
     def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         d = None if self.uncertainty is None else self.uncertainty(x)
         return self.system.dynamics(x, u, d)
+
+
+def plant_for(system: ControlAffineSystem, uncertainty) -> Callable:
+    """The true plant of ``system`` with ``uncertainty`` for many gradient-free evaluations (the
+    between-samples re-check): the uncertainty's own fused plant where it offers one
+    (``uncertainty.fused_plant(system)``, e.g. robots.payload's; the same function to round-off),
+    else :class:`Plant`. A plug-in hook, so that this module imports no robot code."""
+    make = getattr(uncertainty, "fused_plant", None)
+    fused = make(system) if make is not None else None
+    return fused if fused is not None else Plant(system, uncertainty)
 
 
 class IntegratorChain(ControlAffineSystem):

@@ -182,7 +182,8 @@ def window_reduction(
     Returns ``runs`` (R), ``barriers`` (d_h), ``faulted (R,)``, ``min_h_after (R, d_h)`` (each
     run's minimum after the first window's end) and ``windows``: per window None (it starts
     after the horizon) or a dict of ``tolerant (R, d_h)``, ``safe0``, ``strict``,
-    ``safe0_strict (R,)``, ``failing`` {assumption: ``(R,)``} and ``min_h (R, d_h)``. Every
+    ``safe0_strict (R,)``, ``failing`` {assumption: ``(R,)``}, ``min_h (R, d_h)`` and
+    ``complete (R,)`` (not faulted before the window's last checked sample). Every
     tensor has the runs as leading dim: :func:`concat_reductions` joins consecutive batches."""
     R = h.shape[0]
     if fault_time is None:
@@ -208,6 +209,9 @@ def window_reduction(
                 "safe0_strict": safe0_strict,
                 "failing": _assumptions(w, R, h.device, checks or {}),
                 "min_h": h[:, w.start : w.end + 1].amin(1),
+                "complete": torch.ones(R, dtype=torch.bool, device=h.device)
+                if lost is None
+                else ~lost,
             }
         )
     first_end = schedule.windows[0][0] + schedule.windows[0][1]
@@ -395,7 +399,7 @@ def summarise_windows(red: dict, t: torch.Tensor, schedule: WindowSchedule) -> d
             notes.append(f"window {k + 1} starts after the horizon")
             continue
         w = window_indices(t, *schedule.windows[k])
-        values, note = _window_metrics(wr, w, ~faulted, d_h)
+        values, note = _window_metrics(wr, w, wr["complete"], d_h)
         for key, value in values.items():
             out[key].append(value)
         if note is not None:
@@ -403,8 +407,8 @@ def summarise_windows(red: dict, t: torch.Tensor, schedule: WindowSchedule) -> d
     if bool(faulted.any()):
         notes.append(
             f"{int(faulted.sum())} run(s) faulted (non-finite input or state, frozen): not "
-            "satisfied in every window not completed before the fault; excluded from min_h, "
-            "tracking_rmse and max_abs_u"
+            "satisfied in every window not completed before the fault and excluded from its "
+            "min_h_per_window; excluded from min_h, tracking_rmse and max_abs_u"
         )
     return {
         **out,

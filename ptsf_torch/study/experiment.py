@@ -36,8 +36,7 @@ from ptsf_torch.control.models import ModelContext, build_model
 from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.io import _atomic
 from ptsf_torch.core.memory import peak_rss_gib
-from ptsf_torch.dynamics.robots.payload import plant_for
-from ptsf_torch.dynamics.systems import ControlAffineSystem, Plant
+from ptsf_torch.dynamics.systems import ControlAffineSystem, Plant, plant_for
 from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.coverage import WorstRatio, bound_ratio, uniform_check
 from ptsf_torch.learning.data import InputMap

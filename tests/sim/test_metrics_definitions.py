@@ -250,14 +250,18 @@ def test_definition1_strict_is_half_open_tolerant_closed():
 
 
 def test_fault_before_a_window_end_loses_that_window_only():
-    """A run faulted at t = 1.5 (W1's last checked sample) is lost in W1 too; at 1.75 only in W2."""
+    """A run faulted at t = 1.5 (W1's last checked sample) is lost in W1 too; at 1.75 only in W2:
+    W1's min h is then that run's (it completed W1), W2's has no run left."""
     h = torch.ones(2, N, 1, dtype=D)
     ft = torch.tensor([1.5, 1.75], dtype=D)
     m = ptsf_metrics(h, _t(), WindowSchedule([(0.5, 1.0), (1.5, 0.5)], 0.0), TOL, ft)
     assert m["ptsf_rate"] == [1 / 2, 0.0]
     assert m["ptsf_rate_strict"] == [1 / 2, 0.0]
     assert m["violation_rate_per_barrier"] == [[1 / 2], [1.0]]
-    assert m["min_h_per_window"] == [[None], [None]]  # every run faulted
+    assert m["min_h_per_window"] == [[1.0], [None]]  # run 1 completed W1; W2 lost both
+    h[1, 4, 0] = -0.25  # run 1 unsafe inside W1 (t = 1.0), before its fault: W1's min h shows it
+    m = ptsf_metrics(h, _t(), WindowSchedule([(0.5, 1.0), (1.5, 0.5)], 0.0), TOL, ft)
+    assert m["min_h_per_window"] == [[-0.25], [None]]
     assert m["min_h"] == [None]
 
 

@@ -28,7 +28,7 @@ from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.settings import DEFAULT_DTYPE
 from ptsf_torch.dynamics.uncertainty import as_offset
 
-__all__ = ["PayloadFrictionUncertainty", "PayloadPlant", "plant_for"]
+__all__ = ["PayloadFrictionUncertainty", "PayloadPlant"]
 
 
 def _per_joint(name: str, value, m: int) -> np.ndarray:
@@ -101,6 +101,11 @@ class PayloadFrictionUncertainty:
     def nominal(self) -> PayloadFrictionUncertainty:
         return self._copy(None)
 
+    def fused_plant(self, system) -> PayloadPlant | None:
+        """:class:`PayloadPlant` of ``system`` with this d if ``system`` is this d's Pinocchio arm
+        (serial joint order), else None (``dynamics.systems.plant_for``)."""
+        return PayloadPlant(system, self) if _same_arm(self.robot, system) else None
+
     def friction(self, dq: np.ndarray) -> np.ndarray:
         """Friction torques ``(B, m)``: F_v dq + F_c tanh(dq / v_c)."""
         return self.viscous * dq + self.coulomb * np.tanh(dq / self.coulomb_velocity)
@@ -170,7 +175,8 @@ class PayloadPlant:
     solve instead of the explicit inverse and d's ABA: 2 RNEA + CRBA per state instead of 4 RNEA +
     CRBA + ABA. Equal to Plant to round-off (~1e-15 relative, tests); values only (no graph),
     NaN where M is not positive definite (as ``Manipulator.f_and_g``). For many evaluations
-    without a graph: the between-samples re-check (``plant_for``)."""
+    without a graph: the between-samples re-check (``dynamics.systems.plant_for`` via
+    :meth:`PayloadFrictionUncertainty.fused_plant`)."""
 
     def __init__(self, robot, d: PayloadFrictionUncertainty) -> None:
         self.robot, self.d, self.m = robot, d, robot.dof
@@ -197,17 +203,6 @@ class PayloadPlant:
             acc = torch.where((info != 0).unsqueeze(-1), torch.full_like(acc, float("nan")), acc)
         acc = self.d.add_offset(acc.to(x.device, x.dtype).reshape(*x.shape[:-1], m))
         return torch.cat([x[..., m:], acc], dim=-1)
-
-
-def plant_for(system, uncertainty):
-    """The fused :class:`PayloadPlant` for a Pinocchio arm with its PayloadFrictionUncertainty
-    (serial joint order), else ``dynamics.systems.Plant(system, uncertainty)``."""
-    from ptsf_torch.dynamics.systems import Plant
-
-    fused = isinstance(uncertainty, PayloadFrictionUncertainty) and _same_arm(
-        uncertainty.robot, system
-    )
-    return PayloadPlant(system, uncertainty) if fused else Plant(system, uncertainty)
 
 
 def _same_arm(a, b) -> bool:

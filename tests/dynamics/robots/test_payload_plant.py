@@ -14,9 +14,8 @@ from ptsf_torch.dynamics.robots import urdf_robot  # noqa: E402
 from ptsf_torch.dynamics.robots.payload import (  # noqa: E402
     PayloadFrictionUncertainty,
     PayloadPlant,
-    plant_for,
 )
-from ptsf_torch.dynamics.systems import Plant  # noqa: E402
+from ptsf_torch.dynamics.systems import Plant, plant_for  # noqa: E402
 from ptsf_torch.dynamics.uncertainty import SinusoidalUncertainty  # noqa: E402
 from ptsf_torch.testing.robot_contract import random_states, rel_err  # noqa: E402
 
