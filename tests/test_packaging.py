@@ -145,3 +145,19 @@ def test_importing_the_package_does_not_import_cvxpy():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "True"]
+
+
+def test_the_train_command_imports_no_robot_library_before_a_robot_needs_it():
+    """`python -m ptsf_torch.train --help` (and a two-link study) import neither
+    pytorch-kinematics, Pinocchio nor pybullet (issue 19: --help <= 3 s; a module-level import of
+    robots.payload once added ~0.9 s); a URDF robot config loads them when it is built."""
+    import subprocess
+    import sys
+
+    names = ("pytorch_kinematics", "pinocchio", "pybullet")
+    code = (
+        "import sys, ptsf_torch.app.train, ptsf_torch.study.experiment; "
+        f"print([n for n in {names!r} if n in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
