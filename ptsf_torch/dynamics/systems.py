@@ -93,14 +93,19 @@ class Plant:
         return self.system.dynamics(x, u, d)
 
 
-def plant_for(system: ControlAffineSystem, uncertainty) -> Callable:
-    """The true plant of ``system`` with ``uncertainty`` for many gradient-free evaluations (the
-    between-samples re-check): the uncertainty's own fused plant where it offers one
-    (``uncertainty.fused_plant(system)``, e.g. robots.payload's; the same function to round-off),
-    else :class:`Plant`. A plug-in hook, so that this module imports no robot code."""
-    make = getattr(uncertainty, "fused_plant", None)
-    fused = make(system) if make is not None else None
-    return fused if fused is not None else Plant(system, uncertainty)
+def plant_for(system: ControlAffineSystem, uncertainty, *, exact: bool = False) -> Callable:
+    """The true plant of ``system`` with ``uncertainty`` for many gradient-free evaluations: a
+    fused plant where the uncertainty or the system offers one (``uncertainty.fused_plant(system,
+    exact=...)``, then ``system.fused_plant(uncertainty, exact=...)``; e.g. robots.payload's,
+    equal to round-off, and robots.two_link_plant's, bit-identical), else :class:`Plant`.
+    ``exact``: only a plant bit-identical to :class:`Plant` (the closed-loop rollouts). A
+    plug-in hook, so that this module imports no robot code."""
+    for owner, other in ((uncertainty, system), (system, uncertainty)):
+        make = getattr(owner, "fused_plant", None)
+        fused = make(other, exact=exact) if make is not None else None
+        if fused is not None:
+            return fused
+    return Plant(system, uncertainty)
 
 
 class IntegratorChain(ControlAffineSystem):

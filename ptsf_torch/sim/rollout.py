@@ -114,11 +114,13 @@ def integrator_step(
     method: str = "rk4",
 ) -> torch.Tensor:
     """One step of ``x' = dynamics(x, u)`` with ``u`` held constant; ``x (..., mn)``;
-    ``method`` a key of :data:`INTEGRATORS`."""
+    ``method`` a key of :data:`INTEGRATORS`. A plant with a ``<method>_step(x, u, dt)`` (e.g.
+    robots.two_link_plant's scripted RK4, the same operations) takes the step itself."""
     step = INTEGRATORS.get(method)
     if step is None:
         raise ConfigError(expected("method", f"one of {sorted(INTEGRATORS)}", method))
-    return step(dynamics, x, u, dt)
+    fused = getattr(dynamics, f"{method}_step", None)  # a plant's own (scripted) step
+    return fused(x, u, dt) if fused is not None else step(dynamics, x, u, dt)
 
 
 def _check_sampling_period(controller, dt: float) -> None:

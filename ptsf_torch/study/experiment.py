@@ -171,6 +171,16 @@ class MonteCarloSetup:
             cap=self.cap,
         )
 
+    def plant(self, d_true=None, *, exact: bool) -> Callable:
+        """The true plant (``d_true``: this study's or a chunk's) for gradient-free simulation:
+        with ``fused_step`` a fused one where the robot or d offers it
+        (dynamics.systems.plant_for; ``exact``: bit-identical to Plant only, for the
+        closed-loop rollouts), else :class:`Plant`."""
+        d_true = self.d_true if d_true is None else d_true
+        if not self.fused_step:
+            return Plant(self.system, d_true)
+        return plant_for(self.system, d_true, exact=exact)
+
     def simulated_controller(self, spec: ControllerSpec):
         """:meth:`controller` as the study's (gradient-free) rollouts run it: fused where
         ``fused_step`` is set and control.fused can hold the filter."""
@@ -230,7 +240,7 @@ def run_controllers(
     for name, spec in specs.items():
         start = time.perf_counter()
         out[name] = rollout(
-            Plant(setup.system, setup.d_true),
+            setup.plant(exact=True),
             setup.simulated_controller(spec),
             setup.x0,
             setup.horizon,
@@ -313,7 +323,7 @@ class BatchedRollouts(Mapping):
         run indices of the whole study."""
         start = time.perf_counter()
         ro = rollout(
-            Plant(part.system, part.d_true),
+            part.plant(exact=True),
             part.simulated_controller(self.specs[name]),
             part.x0,
             part.horizon,
@@ -556,7 +566,7 @@ def _between_samples(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> di
 def _between_samples_chunk(setup, d_true, t, x, u, h, fault_time) -> dict:
     """:func:`_between_samples` of one chunk of runs ``x (R', T+1, n)``, ``h (R', T+1, d_h)``."""
     s = setup.fine_substeps
-    plant = plant_for(setup.system, d_true)  # the fused panda plant where it applies
+    plant = setup.plant(d_true, exact=False)  # e.g. the fused panda plant (round-off)
     x_mid, end_error = between_samples(plant, x, u, setup.dt, s, setup.method)
     m = setup.system.block_dim
     with torch.no_grad():  # (R', T, s - 1, d_h)

@@ -101,10 +101,11 @@ class PayloadFrictionUncertainty:
     def nominal(self) -> PayloadFrictionUncertainty:
         return self._copy(None)
 
-    def fused_plant(self, system) -> PayloadPlant | None:
+    def fused_plant(self, system, *, exact: bool = False) -> PayloadPlant | None:
         """:class:`PayloadPlant` of ``system`` with this d if ``system`` is this d's Pinocchio arm
-        (serial joint order), else None (``dynamics.systems.plant_for``)."""
-        return PayloadPlant(system, self) if _same_arm(self.robot, system) else None
+        (serial joint order), else None; None for ``exact`` too: it equals ``Plant`` to round-off
+        only (``dynamics.systems.plant_for``)."""
+        return PayloadPlant(system, self) if not exact and _same_arm(self.robot, system) else None
 
     def friction(self, dq: np.ndarray) -> np.ndarray:
         """Friction torques ``(B, m)``: F_v dq + F_c tanh(dq / v_c)."""
