@@ -31,8 +31,11 @@ sim:
   batch_size: null   # simulate the runs in chunks of this many (bounded memory); null: one batch
   on_fault: raise    # raise | isolate: a run turning non-finite stops the study, or is frozen and reported
   fused_step: true   # filters the fused step can hold (control/fused.py: two-link, Kronecker GP, no
-                     # model or the oracle's d) run their in-window steps as one TorchScript call:
-                     # the same u and diagnostics bit for bit, faster rollouts; false: the Python step
+                     # model or the oracle's d) run their in-window steps as one TorchScript call,
+                     # and the plant too where the robot or d offers one (dynamics.systems.plant_for:
+                     # the two-link arm with a sinusoidal d; the panda's payload plant in the
+                     # between-samples re-check): the same states, u and diagnostics bit for bit
+                     # (the panda re-check to ~1e-13), faster; false: the Python step and Plant
 
 initial_state:
   randomize: true    # q(0) ~ U[q_d(0) - spread, q_d(0)], zero velocity; false: x(0) = [q_d(0), 0]
