@@ -21,6 +21,7 @@ from ptsf_torch.core.checks import as_vector, check_last_dim, check_positive
 from ptsf_torch.core.exceptions import ValueRangeError, expected
 from ptsf_torch.core.settings import DEFAULT_DTYPE
 from ptsf_torch.dynamics.robots.base import Manipulator
+from ptsf_torch.dynamics.robots.two_link_terms import state_derivative
 
 __all__ = ["TwoLinkArm"]
 
@@ -118,24 +119,11 @@ class TwoLinkArm(Manipulator):
 
         the same function as ``f + g u + d`` of :meth:`f_and_g` in about half the tensor
         operations (the simulator evaluates it four times per RK4 step and 40 times per step in
-        the between-samples re-check; equal to round-off, tests/dynamics)."""
+        the between-samples re-check; equal to round-off, tests/dynamics). The operations are
+        robots.two_link_terms.state_derivative, shared with the TorchScript plant."""
         check_last_dim("x", x, 4)
         check_last_dim("u", u, 2)
-        a1, a2, a3, g1, g2 = self._constants()
-        q1, q2, dq1, dq2 = x.unbind(-1)
-        u1, u2 = u.unbind(-1)
-        c2 = torch.cos(q2)
-        m11, m12 = a1 + 2 * a2 * c2, a3 + a2 * c2
-        h = a2 * torch.sin(q2)
-        gc12 = g2 * torch.cos(q1 + q2)
-        v1 = u1 + h * dq2 * (2 * dq1 + dq2) - g1 * torch.cos(q1) - gc12
-        v2 = u2 - h * dq1 * dq1 - gc12
-        acc = torch.stack([a3 * v1 - m12 * v2, m11 * v2 - m12 * v1], -1) / (
-            m11 * a3 - m12 * m12
-        ).unsqueeze(-1)
-        if d is not None:
-            acc = acc + d
-        return torch.cat([x[..., 2:], acc], dim=-1)
+        return state_derivative(x, u, list(self._constants()), d)
 
     def fused_plant(self, uncertainty, *, exact: bool = False):
         """The TorchScript plant of this arm with a two-joint SinusoidalUncertainty

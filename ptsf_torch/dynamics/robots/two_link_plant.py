@@ -18,6 +18,7 @@ from __future__ import annotations
 import torch
 
 from ptsf_torch.core.checks import check_last_dim
+from ptsf_torch.dynamics.robots.two_link_terms import state_derivative
 from ptsf_torch.dynamics.uncertainty import SinusoidalUncertainty
 
 __all__ = ["TwoLinkSinusoidalPlant"]
@@ -34,7 +35,6 @@ def _derivative(
     k: list[float],
 ) -> torch.Tensor:
     """x' ``(..., 4)``; ``k`` = TwoLinkArm._constants() (a1, a2, a3, g1, g2)."""
-    a1, a2, a3, g1, g2 = k[0], k[1], k[2], k[3], k[4]
     q = x[..., :2]  # SinusoidalUncertainty.__call__
     d = torch.sin(q) @ S.to(q).T + torch.cos(q) @ C.to(q).T + c.to(q)
     if offset is not None:
@@ -43,19 +43,7 @@ def _derivative(
             shape = [off.shape[0]] + [1] * (d.dim() - 2) + [off.shape[1]]
             off = off.reshape(shape)
         d = d + off
-    q1, q2, dq1, dq2 = x.unbind(-1)  # TwoLinkArm.dynamics
-    u1, u2 = u.unbind(-1)
-    c2 = torch.cos(q2)
-    m11, m12 = a1 + 2 * a2 * c2, a3 + a2 * c2
-    h = a2 * torch.sin(q2)
-    gc12 = g2 * torch.cos(q1 + q2)
-    v1 = u1 + h * dq2 * (2 * dq1 + dq2) - g1 * torch.cos(q1) - gc12
-    v2 = u2 - h * dq1 * dq1 - gc12
-    acc = torch.stack([a3 * v1 - m12 * v2, m11 * v2 - m12 * v1], -1) / (
-        m11 * a3 - m12 * m12
-    ).unsqueeze(-1)
-    acc = acc + d
-    return torch.cat([x[..., 2:], acc], dim=-1)
+    return state_derivative(x, u, k, d)  # TwoLinkArm.dynamics (compiled with this function)
 
 
 @torch.jit.script
