@@ -135,7 +135,8 @@ class TwoLinkArm(Manipulator):
 
         if type(self) is not TwoLinkArm or type(uncertainty) is not SinusoidalUncertainty:
             return None
-        return TwoLinkSinusoidalPlant(self, uncertainty) if uncertainty.m == 2 else None
+        same = uncertainty.m == 2 and uncertainty.state_dim in (None, 4)  # else Plant's error
+        return TwoLinkSinusoidalPlant(self, uncertainty) if same else None
 
     def coriolis_matrix(self, q: torch.Tensor, dq: torch.Tensor) -> torch.Tensor:
         """Christoffel-form C_matrix ``(..., 2, 2)`` with C_matrix dq = C and dM/dt - 2 C_matrix

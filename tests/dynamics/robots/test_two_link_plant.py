@@ -67,6 +67,8 @@ def test_plant_for_falls_back_to_plant_where_it_is_not_that_function():
     assert type(plant_for(TwoLinkArm(), lambda x: x[..., :2])) is Plant  # another d
     assert type(plant_for(IntegratorChain(2, 2), d)) is Plant  # another system
     assert TwoLinkArm().fused_plant(d, exact=True) is not None  # bit-identical: exact too
+    joint_only = SinusoidalUncertainty(S, C, c, state_dim=2)  # Plant would refuse x (..., 4)
+    assert type(plant_for(TwoLinkArm(), joint_only)) is Plant
 
 
 def test_scripted_plant_names_bad_shapes():
