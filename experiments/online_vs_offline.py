@@ -31,14 +31,12 @@ from hydra import compose, initialize_config_dir
 
 from ptsf_torch.app.compose import build_setup
 from ptsf_torch.app.config import config_dir
-from ptsf_torch.control.controllers import GPModel, SafetyFilterController, ZeroModel
+from ptsf_torch.control.controllers import GPModel, ZeroModel
 from ptsf_torch.core.seeding import seeded
 from ptsf_torch.dynamics.systems import Plant
 from ptsf_torch.learning import ErrorBound, MultiOutputGP, TrainingData, make_dataset
 from ptsf_torch.learning.coverage import uniform_check
 from ptsf_torch.learning.online import OnlineGPModel
-from ptsf_torch.safety import BarrierChain, SafetyQP
-from ptsf_torch.safety.sampled_data import SampledDataMargin
 from ptsf_torch.sim.metrics import rollout_summary
 from ptsf_torch.sim.rollout import rollout
 
@@ -75,25 +73,6 @@ def _gp(setup, cfg, box, seed_stream):
         gp, cfg.bound.delta, cfg.bound.tau, cfg.bound.safety_factor, generator=seeded(cfg.seed, 4)
     )
     return gp, bound
-
-
-def _filter(setup, model):
-    chain = BarrierChain(
-        setup.barrier,
-        order=setup.system.order,
-        dof=setup.system.block_dim,
-        schedule=setup.schedule,
-        gains=setup.gains,
-        dt=setup.dt,
-        cap=setup.cap,
-    )
-    qp = SafetyQP(
-        num_inputs=setup.system.block_dim, num_constraints=setup.barrier.dim, **setup.qp_kwargs
-    )
-    margin = SampledDataMargin(**setup.sampled_data) if setup.sampled_data else None
-    return SafetyFilterController(
-        setup.system, nominal=setup.nominal, chain=chain, qp=qp, model=model, margin=margin
-    )
 
 
 def _eta_stats(eta: torch.Tensor, t: torch.Tensor, windows) -> dict:
@@ -167,7 +146,7 @@ def main() -> None:
     summary["bound"]["uniform_coverage"] = check["coverage"]
     summary["bound"]["worst_ratio"] = check["worst"]
     for name, model in models.items():
-        ctrl = _filter(setup, model)
+        ctrl = setup.filter(model)  # the study's chain (with its kappa), QP, margin
         start = time.perf_counter()
         ro = rollout(plant, ctrl, setup.x0, setup.horizon, setup.dt, setup.method)
         elapsed = time.perf_counter() - start

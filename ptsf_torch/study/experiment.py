@@ -200,7 +200,11 @@ class MonteCarloSetup:
             bound=self.bound,
             input_map=self.input_map,
         )
-        model = build_model(spec.model, context, online=spec.online)
+        return self.filter(build_model(spec.model, context, online=spec.online))
+
+    def filter(self, model) -> SafetyFilterController:
+        """This study's safety filter (chain, QP, sampled-data margin) around ``model`` (a
+        control.models model of d, e.g. one built outside the MODELS registry)."""
         chain = self.chain()
         qp = SafetyQP(
             num_inputs=self.system.block_dim,
