@@ -6,6 +6,7 @@ import sys
 
 import pytest
 import torch
+from control_helpers import TINY
 from hydra import compose, initialize_config_dir
 
 from ptsf_torch.app.compose import build_setup, train_gp
@@ -16,17 +17,6 @@ from ptsf_torch.control.models import OracleModel
 from ptsf_torch.core.exceptions import ConfigError
 from ptsf_torch.dynamics.systems import Plant
 from ptsf_torch.sim.rollout import rollout
-
-# the default two_link experiment, small: 2 runs over both windows ([0, 1) and [1, 4))
-TINY = [
-    "+experiment=two_link",
-    "runs=2",
-    "sim.horizon=1.03",
-    "output.figures=false",
-    "bound.test_points=50",
-    "data.num_points=100",
-    "progress=false",
-]
 
 
 def _setup(*overrides):

@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from control_helpers import TINY
 from hydra import compose, initialize_config_dir
 
 from ptsf_torch.app.compose import build_setup, train_gp
@@ -10,16 +11,6 @@ from ptsf_torch.control.fused import FusedFilterController, fuse
 from ptsf_torch.control.models import OracleModel
 from ptsf_torch.dynamics.systems import Plant
 from ptsf_torch.sim.rollout import rollout
-
-TINY = [
-    "+experiment=two_link",
-    "runs=2",
-    "sim.horizon=1.03",
-    "output.figures=false",
-    "bound.test_points=50",
-    "data.num_points=100",
-    "progress=false",
-]
 
 
 @pytest.mark.parametrize("gains", ["feasible", "theorem1"])
