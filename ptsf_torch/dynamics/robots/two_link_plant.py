@@ -6,8 +6,8 @@ RK4 step and the between-samples re-check evaluate it 4 and 40 times per control
 with the operations of ``dynamics.systems.Plant(TwoLinkArm, SinusoidalUncertainty)`` in the same
 order (``TwoLinkArm.dynamics``, ``SinusoidalUncertainty.__call__``, ``sim.rollout.rk4_step``), so
 its states are bit-identical (tests/dynamics/robots/test_two_link_plant.py); one scripted call
-instead of ~35 eager operations per evaluation and ~150 per RK4 step (measured at R = 100: RK4
-step 483 -> 287-317 us; (10, 3000, 4) states 7.1 -> 5.7 ms). Built by
+per RK4 step instead of four eager evaluations (measured at R = 100: RK4 step 483 -> 287-317 us;
+one evaluation on (10, 3000, 4) states 7.1 -> 5.7 ms). Built by
 ``TwoLinkArm.fused_plant`` for ``dynamics.systems.plant_for`` (studies with ``sim.fused_step``).
 
 Shapes: ``x (..., 4)``, ``u (..., 2)``; a per-run offset ``(R, 2)`` needs the runs leading.
