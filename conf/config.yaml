@@ -36,6 +36,9 @@ sim:
                      # the two-link arm with a sinusoidal d; the panda's payload plant in the
                      # between-samples re-check): the same states, u and diagnostics bit for bit
                      # (the panda re-check to ~1e-13), faster; false: the Python step and Plant
+  workers: null      # processes simulating the controllers at once (forked, study/parallel.py): null
+                     # one per core over `threads` (2 here), 1: one after another; the same results
+                     # bit for bit. Not with sim.batch_size (streamed batches run in this process)
 
 initial_state:
   randomize: true    # q(0) ~ U[q_d(0) - spread, q_d(0)], zero velocity; false: x(0) = [q_d(0), 0]

@@ -161,3 +161,22 @@ def test_the_train_command_imports_no_robot_library_before_a_robot_needs_it():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_building_a_two_link_study_imports_no_robot_library_nor_dynamo():
+    """Composing, validating and building the default two-link study (its config names
+    ptsf_torch.dynamics.robots.two_link.TwoLinkArm, which imports the robots package) loads
+    neither pytorch-kinematics (~0.7 s with matplotlib, now lazy in dynamics.robots) nor
+    torch._dynamo (~1.3 s: the order-2 chain takes dh/dt from LinearBarrier.rate, no jvp)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from ptsf_torch.app.config import compose_config; "
+        "from ptsf_torch.app.compose import build_setup; "
+        "build_setup(compose_config(['+experiment=two_link', 'progress=false'])); "
+        "print([n for n in ('pytorch_kinematics', 'torch._dynamo', 'matplotlib') "
+        "if n in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout + out.stderr

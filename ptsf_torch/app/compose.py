@@ -174,6 +174,7 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict[str, ControllerS
         sampled_data=plain(OmegaConf.select(cfg, "safety.sampled_data", default=None)),
         fine_substeps=OmegaConf.select(cfg, "metrics.fine_substeps", default=10),
         fused_step=OmegaConf.select(cfg, "sim.fused_step", default=False),
+        workers=OmegaConf.select(cfg, "sim.workers", default=1),
     )
     return setup, specs
 

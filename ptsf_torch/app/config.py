@@ -126,6 +126,7 @@ RANGES: dict[str, _Range] = {
     "sim.dt": _POS,
     "sim.horizon": _POS,
     "sim.batch_size": _Range(lo=1, integer=True, nullable=True),
+    "sim.workers": _Range(lo=1, integer=True, nullable=True),
     "initial_state.spread": _NONNEG,
     "data.num_points": _Range(lo=1, integer=True),
     "data.noise_std": _Range(lo=0, listable=True),

@@ -15,9 +15,18 @@ from contextlib import contextmanager
 
 from tqdm.auto import tqdm
 
-__all__ = ["job_label", "job_scope", "progress"]
+__all__ = ["job_label", "job_scope", "progress", "set_bar_line"]
 
 _LABEL: contextvars.ContextVar[str] = contextvars.ContextVar("ptsf_job_label", default="")
+#: the terminal line of this process's bars (a worker process of study.parallel: its own line)
+_LINE: int | None = None
+
+
+def set_bar_line(line: int | None) -> None:
+    """Draw this process's progress bars on terminal line ``line`` (tqdm's ``position``; None:
+    tqdm's choice), so that the bars of parallel worker processes do not overwrite each other."""
+    global _LINE
+    _LINE = line
 
 
 def job_label() -> str:
@@ -28,6 +37,8 @@ def job_label() -> str:
 def progress(iterable: Iterable, *, desc: str, **kwargs) -> tqdm:
     """``tqdm(iterable, desc=...)`` with the job label in front of ``desc``."""
     label = _LABEL.get()
+    if _LINE is not None:
+        kwargs.setdefault("position", _LINE)
     return tqdm(iterable, desc=f"[{label}] {desc}" if label else desc, **kwargs)
 
 

@@ -64,12 +64,12 @@ class Barrier(ABC):
         return len(self.names)
 
     def __init_subclass__(cls, **kwargs) -> None:
-        """Every subclass's ``__call__``, ``jacobian`` and ``curvature`` check their input's
+        """Every subclass's ``__call__``, ``jacobian``, ``curvature``, ``terms`` and ``rate`` check their input's
         last dimension first: a full state ``x (..., m*n)`` passed for the positions ``x_1
         (..., m)`` is a ShapeError naming the fix, not a bare broadcasting RuntimeError (or a
         silently wrong shape) from deep inside h."""
         super().__init_subclass__(**kwargs)
-        for name in ("__call__", "jacobian", "curvature", "terms"):
+        for name in ("__call__", "jacobian", "curvature", "terms", "rate"):
             method = cls.__dict__.get(name)
             if method is not None and not getattr(method, "_checks_input", False):
                 setattr(cls, name, _checking_input(method))
@@ -89,6 +89,16 @@ class Barrier(ABC):
     @abstractmethod
     def __call__(self, x1: torch.Tensor) -> torch.Tensor:
         """h(x_1) ``(..., d_h)``."""
+
+    #: :meth:`rate` is a closed form equal to forward-mode differentiation of ``__call__`` bit
+    #: for bit: the chain's order-2 window start then needs no torch.func.jvp (whose first use
+    #: imports torch._dynamo, ~1.3 s measured)
+    closed_form_rate: bool = False
+
+    def rate(self, x1: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(h, dh/dt = (dh/dx_1) v) ``(..., d_h)`` each along x_1' = ``v (..., m)`` (torch.func.jvp
+        default; subclasses with ``closed_form_rate`` override it)."""
+        return torch.func.jvp(self.__call__, (x1,), (v,))
 
     def jacobian(self, x1: torch.Tensor) -> torch.Tensor:
         """dh/dx_1 ``(..., d_h, m)`` (autograd default; override when analytic)."""
@@ -181,6 +191,13 @@ class LinearBarrier(Barrier):
 
     def __call__(self, x1):
         return x1 @ self.normals.to(x1).T + self.offsets.to(x1)
+
+    closed_form_rate = True
+
+    def rate(self, x1, v):
+        """(N x_1 + o, v N^T): what forward-mode differentiation of ``__call__`` gives, bit for
+        bit (tested)."""
+        return self(x1), v @ self.normals.to(v).T
 
     def jacobian(self, x1):
         return self.normals.to(x1).expand(*x1.shape[:-1], *self.normals.shape)

@@ -86,7 +86,9 @@ class BarrierChain:
         # for a 2-row linear barrier at n = 3 versus ~8 ms with nested reverse-mode products
         # (same values); forward mode is kept where it nests at most once.
         self._jvp = jvp if barrier.functorch and order <= 2 else _autograd_jvp
-        if self._jvp is jvp:
+        # an order-2 window start takes (h, dh/dt) from the barrier's closed form (Barrier.rate)
+        self._closed_rate = order == 2 and barrier.closed_form_rate
+        if self._jvp is jvp and not self._closed_rate:
             # torch.func.jvp's first use loads its decompositions and torch._dynamo (~1-2 s,
             # measured): at construction, not in the first control step
             import torch._decomp.decompositions_for_jvp  # noqa: F401
@@ -158,8 +160,10 @@ class BarrierChain:
         violated = torch.zeros_like(like, dtype=torch.bool)
         with torch.no_grad():
             for i in range(self.n - 1):
-                fn = self.links(i + 1)[i]
-                h, dh = self.time_derivative(fn, tt, x)
+                if self._closed_rate:  # the same values as the jvp below, bit for bit
+                    h, dh = self.barrier.rate(x[..., : self.m], x[..., self.m :])
+                else:
+                    h, dh = self.time_derivative(self.links(i + 1)[i], tt, x)
                 c, bad = self.policy.choose(i, h, dh, self.kappa / self.dt)
                 self.gains.append(c)
                 violated |= bad

@@ -77,6 +77,9 @@ class Rollout:
     u: torch.Tensor
     info: dict[str, torch.Tensor] = field(default_factory=dict)
     faults: list[Fault] = field(default_factory=list)
+    #: quantities derived from the record where it was simulated (a study's worker process:
+    #: the barrier values and the between-samples facts, study.experiment); not saved
+    derived: dict[str, object] = field(default_factory=dict)
 
     @property
     def runs(self) -> int:

@@ -55,6 +55,7 @@ from ptsf_torch.sim.metrics import (
     window_reduction,
 )
 from ptsf_torch.sim.rollout import Fault, Rollout, between_samples, rollout
+from ptsf_torch.study.parallel import map_forked, worker_count
 
 __all__ = [
     "MonteCarloSetup",
@@ -131,6 +132,9 @@ class MonteCarloSetup:
     #: simulate supported filters with the fused step (control.fused: in-window steps as one
     #: TorchScript call, bit-identical u and diagnostics); False: the library's Python step
     fused_step: bool = False
+    #: processes simulating the controllers at once (study.parallel; None: one per usable core
+    #: over torch's threads); 1: one after another in this process. Bit-identical results
+    workers: int | None = 1
 
     def subset(self, index: torch.Tensor) -> MonteCarloSetup:
         """The same study restricted to the runs ``index``: x0, the per-run d (``d_true.subset``),
@@ -233,6 +237,12 @@ def run_controllers(
     arithmetic is independent of the others, so on CPU the result is bit-identical to one batch
     (tested); an online GP model (``controller.online``) draws its measurement noise per chunk,
     so its results depend on B.
+
+    Without batches the controllers are simulated by ``setup.workers`` forked processes at once
+    (study.parallel; one process: one after another), each rollout with its barrier values and
+    between-samples facts (``Rollout.derived``); the results do not depend on the number of
+    workers, bit for bit (tested). ``setup.timings``: ``rollout_<name>`` and
+    ``between_samples`` add up the processes' seconds, ``simulation_wall`` is the elapsed time.
     """
     R = setup.x0.shape[0]
     B = setup.batch_size
@@ -240,24 +250,59 @@ def run_controllers(
         raise ConfigError(expected("batch_size", "null or an integer >= 1", B))
     if B is not None and B < R:
         return BatchedRollouts(setup, specs)
-    out = {}
-    for name, spec in specs.items():
+    # filters first (the long rollouts), so that parallel workers end at about the same time
+    order = sorted(specs, key=lambda name: not specs[name].filter)
+    workers = worker_count(setup.workers, len(order), device=setup.x0.device)
+    start, out = time.perf_counter(), {}
+    for i, (ro, timings) in map_forked(functools.partial(_simulate, setup, specs), order, workers):
+        name = order[i]
+        out[name] = ro
+        for key, seconds in timings.items():
+            setup.timings[key] = setup.timings.get(key, 0.0) + seconds
+        _log_faults(name, ro.faults)
+        _log_rollout(setup, name, ro.u.shape[1])
+    setup.timings["simulation_wall"] = time.perf_counter() - start
+    if workers > 1:
+        log.info("%d controllers simulated in %d worker processes", len(order), workers)
+    return {name: out[name] for name in specs}
+
+
+def _simulate(
+    setup: MonteCarloSetup, specs: dict[str, ControllerSpec], name: str
+) -> tuple[Rollout, dict[str, float]]:
+    """Controller ``name``'s rollout of all runs, with its barrier values and (for a filter)
+    its between-samples facts in ``derived`` (computed here: in a worker process they are
+    part of its work), and the seconds each took."""
+    start = time.perf_counter()
+    ro = rollout(
+        setup.plant(exact=True),
+        setup.simulated_controller(specs[name]),
+        setup.x0,
+        setup.horizon,
+        setup.dt,
+        setup.method,
+        progress=setup.progress,
+        desc=name,
+        on_fault=setup.on_fault,
+    )
+    timings = {f"rollout_{name}": time.perf_counter() - start}
+    ro.derived["h"] = _barrier_values(setup, ro)
+    if _checks_between(setup, specs[name]):
         start = time.perf_counter()
-        out[name] = rollout(
-            setup.plant(exact=True),
-            setup.simulated_controller(spec),
-            setup.x0,
-            setup.horizon,
-            setup.dt,
-            setup.method,
-            progress=setup.progress,
-            desc=name,
-            on_fault=setup.on_fault,
-        )
-        setup.timings[f"rollout_{name}"] = time.perf_counter() - start
-        _log_faults(name, out[name].faults)
-        _log_rollout(setup, name, out[name].u.shape[1])
-    return out
+        ro.derived["between"] = _between_samples(setup, ro, ro.derived["h"])
+        timings["between_samples"] = time.perf_counter() - start
+    return ro, timings
+
+
+def _barrier_values(setup: MonteCarloSetup, ro: Rollout) -> torch.Tensor:
+    """h(x) ``(R, T+1, d_h)`` on every recorded state."""
+    with torch.no_grad():
+        return setup.barrier(ro.x[..., : setup.system.block_dim])
+
+
+def _checks_between(setup: MonteCarloSetup, spec: ControllerSpec | None) -> bool:
+    """Whether a controller's rates are re-checked between samples (a filter, fine grid on)."""
+    return setup.fine_substeps > 1 and (spec is None or spec.filter)
 
 
 def _log_faults(name: str, faults: list[Fault], offset: int = 0) -> None:
@@ -556,14 +601,12 @@ def _between_samples(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> di
     chunk = R if subset is None else min(setup.batch_size or R, BETWEEN_SAMPLES_CHUNK)
     u_all = ro.info.get("u_sub", ro.u)  # the inputs actually held (several per step near T)
     fault_time = ro.info.get("fault_time")
-    parts, start = [], time.perf_counter()
+    parts = []
     for i in range(0, R, chunk):
         idx = slice(i, min(i + chunk, R))
         d = setup.d_true if chunk >= R else subset(torch.arange(idx.start, idx.stop))
         ft = None if fault_time is None else fault_time[idx]
         parts.append(_between_samples_chunk(setup, d, ro.t, ro.x[idx], u_all[idx], h[idx], ft))
-    elapsed = time.perf_counter() - start  # all controllers and batches together
-    setup.timings["between_samples"] = setup.timings.get("between_samples", 0.0) + elapsed
     return concat_reductions(parts)
 
 
@@ -679,29 +722,48 @@ def write_results(
     metrics["windows_described"] = [
         setup.schedule.describe(k, setup.horizon) for k in range(len(setup.schedule))
     ]
+    # the figures render in worker processes (if any) while rollouts.npz is written here
+    drawn = (
+        _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animation)
+        if figures
+        else None
+    )
     if arrays is not None:
         start = time.perf_counter()
         arrays.finish()
         setup.timings["arrays"] = time.perf_counter() - start  # rollouts.npz
-        metrics["timings_s"] = dict(setup.timings)
     if figures:
-        metrics["figures"] = _all_figures(
-            setup, shown, t, out_dir, formats, plot_runs, bound_map, animation
-        )
-        metrics["timings_s"] = dict(setup.timings)
+        metrics["figures"] = drawn()
+    metrics["timings_s"] = dict(setup.timings)
     return metrics  # Study.run writes metrics.json once, complete, at the very end
 
 
-def _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animation) -> list:
-    """The run figures (:func:`_figures`) and, for a 2-D GP input, the bound-ratio map; their
-    time goes to ``setup.timings["plotting"]``."""
+def _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animation):
+    """Start rendering the run figures (:func:`_figure_tasks`) and, for a 2-D GP input, the
+    bound-ratio map, in ``setup.workers`` forked processes (study.parallel; they draw while
+    this process goes on, e.g. writing rollouts.npz); returns a function that waits for them
+    and returns the file names, in a fixed order. The time from the start to the last figure
+    goes to ``setup.timings["plotting"]``."""
+    import ptsf_torch.study.plots  # noqa: F401 (matplotlib once, before the fork)
+
     start = time.perf_counter()
     q_ref = setup.reference.derivative(t).to(setup.x0)
-    names = _figures(setup, shown, t, q_ref, out_dir, formats, plot_runs, animation=animation)
+    tasks = _figure_tasks(setup, shown, t, q_ref, out_dir, formats, plot_runs, animation=animation)
     if bound_map is not None and bound_map["points"].shape[-1] == 2:
-        names += _ratio_figure(setup, bound_map, shown, out_dir, formats, plot_runs)
-    setup.timings["plotting"] = time.perf_counter() - start
-    return names
+        tasks.append(
+            functools.partial(_ratio_figure, setup, bound_map, shown, out_dir, formats, plot_runs)
+        )
+    workers = worker_count(setup.workers, len(tasks), device=setup.x0.device)
+    pending = map_forked(lambda task: task(), tasks, workers)
+
+    def finish() -> list[str]:
+        names: list[list[str]] = [[] for _ in tasks]
+        for i, paths in pending:
+            names[i] = paths
+        setup.timings["plotting"] = time.perf_counter() - start
+        return [Path(p).name for paths in names for p in paths]
+
+    return finish
 
 
 @dataclass
@@ -766,17 +828,23 @@ def _reduce_controller(part, name, ro, offset: int, q_ref, out: _Outputs) -> dic
     None: off or not a filter) and ``trajectory`` (the error bound along the visited states;
     None: no learned model). Adds the batch's arrays and figure runs to ``out``."""
     m = part.system.block_dim
-    with torch.no_grad():
-        h = part.barrier(ro.x[..., :m])
+    h = ro.derived["h"] if "h" in ro.derived else _barrier_values(part, ro)
     traj = _trajectory_bound(part, ro) if name in out.learned else None
     bound_ok = None if traj is None else traj["bound_ok"]
-    check_between = part.fine_substeps > 1 and (out.specs is None or out.specs[name].filter)
+    between = None
+    if _checks_between(part, None if out.specs is None else out.specs[name]):
+        between = ro.derived.get("between")
+        if between is None:  # a batch of BatchedRollouts (or a rollout from elsewhere)
+            start = time.perf_counter()
+            between = _between_samples(part, ro, h)
+            elapsed = time.perf_counter() - start
+            part.timings["between_samples"] = part.timings.get("between_samples", 0.0) + elapsed
     red = {
         "runs": ro.runs,
         "summary": reduce_rollout(
             ro, h, q_ref, m, part.schedule, part.tol, bound_ok, u_bounds=_u_bounds(part)
         ),
-        "between": _between_samples(part, ro, h) if check_between else None,
+        "between": between,
         "trajectory": None if traj is None else _trajectory_reduction(traj, ro),
     }
     if out.arrays is not None:
@@ -1105,43 +1173,44 @@ def _ratio_figure(setup, bound_map, shown, out_dir, formats, plot_runs) -> list[
         paths,
         name,
     )
-    return [Path(p).name for p in plots.save_figure(fig, out_dir, "gp_bound_ratio", formats)]
+    return plots.save_figure(fig, out_dir, "gp_bound_ratio", formats)
 
 
-def _figures(
+def _figure_tasks(
     setup, shown: _FigureRuns, t, q_ref, out_dir, formats, plot_runs, *, animation: bool = False
-) -> list[str]:
-    """The run figures' file names: joint space (2-dof systems, over the configured barrier's
-    safe set), task space (robots), barriers, GP error and bound (a learned controller), control
-    inputs; with ``animation``, run 0's arm with min h(t) as GIF/MP4 (robots only)."""
+) -> list[Callable[[], list[str]]]:
+    """The run figures, each a function that draws and saves it and returns its paths: joint
+    space (2-dof systems, over the configured barrier's safe set), task space (robots),
+    barriers, GP error and bound (a learned controller), control inputs; with ``animation``,
+    run 0's arm with min h(t) as GIF/MP4 (robots only). The data are prepared here."""
     import ptsf_torch.study.plots as plots
 
     rollouts, hs, traj_gp = shown.rollouts(), shown.h(), shown.traj()
     t = t.cpu().numpy()
     names = [n for n in shown.compared if n in rollouts] or list(rollouts)
     windows = setup.schedule.windows
-    paths: list[str] = []
+    tasks: list[Callable[[], list[str]]] = []
 
-    def save(fig, key: str) -> None:
-        paths.extend(plots.save_figure(fig, out_dir, key, formats))
+    def add(key: str, draw: Callable, *args, **kwargs) -> None:
+        tasks.append(lambda: plots.save_figure(draw(*args, **kwargs), out_dir, key, formats))
 
     if setup.system.block_dim == 2:
-        save(_joint_space_figure(setup, rollouts, names, t, q_ref, plot_runs), "joint_space")
+        add("joint_space", _joint_space_figure, setup, rollouts, names, t, q_ref, plot_runs)
     if callable(getattr(setup.system, "frame_positions", None)):  # a robot: task-space picture
-        save(_task_space_figure(setup, rollouts, names, q_ref, plot_runs, len(t)), "task_space")
+        add("task_space", _task_space_figure, setup, rollouts, names, q_ref, plot_runs, len(t))
     h = {n: hs[n][:plot_runs].cpu().numpy() for n in names}
     unit = _barrier_unit(setup.barrier)
-    save(plots.barrier_figure(t, h, setup.barrier.names, windows, unit=unit), "barriers")
+    add("barriers", plots.barrier_figure, t, h, setup.barrier.names, windows, unit=unit)
     if traj_gp is not None:
         err, eta = (traj_gp[k][:plot_runs].cpu().numpy() for k in ("err", "eta"))
-        save(plots.gp_error_figure(t[:-1], err, eta, windows=windows), "gp_error_bound")
+        add("gp_error_bound", plots.gp_error_figure, t[:-1], err, eta, windows=windows)
     name = shown.learned if shown.learned in rollouts else names[-1]
     u = rollouts[name].u[:plot_runs].cpu().numpy()
     title = f"{plots.controller_styles([name])[name].label} control inputs"
-    save(plots.control_figure(t[:-1], u, title, controller=name, windows=windows), "control_inputs")
+    add("control_inputs", plots.control_figure, t[:-1], u, title, controller=name, windows=windows)
     if animation:
-        paths += _animation(setup, rollouts, hs, names, t, out_dir)
-    return [Path(p).name for p in paths]
+        tasks.append(functools.partial(_animation, setup, rollouts, hs, names, t, out_dir))
+    return tasks
 
 
 def _barrier_unit(barrier) -> str | None:

@@ -165,6 +165,21 @@ class BarrierContract:
         assert torch.equal(J, barrier.jacobian(q))
         assert torch.equal(curv, barrier.curvature(q, v))
 
+    def test_rate_is_the_directional_derivative_of_h(self):
+        """``rate(x1, v)`` = (h, (dh/dx_1) v): equal to forward-mode differentiation of
+        ``__call__`` (torch.func.jvp, what the chain uses otherwise) bit for bit where the
+        barrier declares ``closed_form_rate``, to ``tol_autograd`` against the Jacobian."""
+        barrier = self.make_barrier()
+        q = self.sample_points(barrier, batch=(5, 3), seed=8)
+        v = self._directions(barrier, batch=(5, 3), seed=108)
+        h, dh = barrier.rate(q, v)
+        ref_h, ref_dh = torch.func.jvp(barrier.__call__, (q,), (v,))
+        assert torch.equal(h, barrier(q))
+        if barrier.closed_form_rate:
+            assert torch.equal(h, ref_h) and torch.equal(dh, ref_dh)
+        Jv = (barrier.jacobian(q) @ v.unsqueeze(-1)).squeeze(-1)
+        torch.testing.assert_close(dh, Jv, rtol=self.tol_autograd, atol=self.tol_autograd)
+
     def test_chain_fast_path_matches_generic_autograd_chain(self):
         """The n = 2 constraint A u >= b from h, jacobian() and curvature() (closed form) equals
         the one the chain derives by nested autograd of __call__ alone (safety.chain)."""

@@ -217,6 +217,32 @@ def test_start_window_gains_satisfy_theorem1():
     assert chain.s_cap.shape == (6, 4) and (chain.s_cap > 0).all()
 
 
+def test_order_two_window_start_with_the_closed_form_rate_equals_the_jvp_bit_for_bit():
+    """A linear barrier's Barrier.rate replaces torch.func.jvp at order-2 window starts (no
+    torch._dynamo import): the same gains, violations and phi cap as the jvp path."""
+    gen = torch.Generator().manual_seed(4)
+    x = torch.cat(
+        [torch.rand(50, 2, generator=gen, dtype=D), torch.randn(50, 2, generator=gen, dtype=D)],
+        -1,
+    )
+    out = []
+    for closed in (True, False):
+        chain = BarrierChain(
+            paper_joint_barrier(),
+            order=2,
+            dof=2,
+            schedule=WindowSchedule([(0.0, 1.0), (1.0, 3.0)], 400),
+            gains=GainPolicy(),
+            dt=1e-3,
+        )
+        assert chain._closed_rate
+        chain._closed_rate = closed
+        chain.start_window(1, 1.0, x)
+        out.append((*chain.gains, chain.gain_violated, chain.s_cap))
+    for a, b in zip(*out):
+        assert torch.equal(a, b)
+
+
 def test_barrier_dimension_mismatch_is_rejected():
     from ptsf_torch.core.exceptions import ConfigError
 

@@ -29,7 +29,8 @@ template: |
   nominal          the nominal law: nominal=linear_feedback (kp, kd | gains) | cascaded_pd
   barrier          the safe set h(q) >= 0: barrier=paper_joint | joint_box | your _target_
   controllers      the compared controllers (controllers.NAME=null drops one)
-  sim              dt, horizon, method (rk4 | euler), batch_size (runs per batch), on_fault
+  sim              dt, horizon, method (rk4 | euler), batch_size (runs per batch), on_fault,
+                   workers (processes simulating the controllers at once; null: one per core)
   data             GP measurements: num_points, sampling (grid | uniform), noise_std, input
   kernel, gp       kernel=rbf | matern32 | matern52 | rq; gp.optimize (marginal likelihood), gp.mean
   bound            error bound: kind (lederer | rkhs), delta (1 - m delta), tau, check_resolution

@@ -1,12 +1,17 @@
 """Robot models: analytic two-link arm and URDF arms with a choice of dynamics backend
 (``autograd``: pytorch-kinematics + Lagrangian, the reference; ``pinocchio``: CRBA/RNEA from
-Pinocchio, the ``[robots]`` extra)."""
+Pinocchio, the ``[robots]`` extra).
 
-from ptsf_torch.dynamics.robots.backends import BACKENDS, backend_class, urdf_robot
+The URDF side (pytorch-kinematics, which imports matplotlib: ~0.7 s, measured) is imported on
+first use of its names, so that a two-link study (whose config names
+``ptsf_torch.dynamics.robots.two_link.TwoLinkArm``, importing this package) does not load it.
+"""
+
+import importlib
+
 from ptsf_torch.dynamics.robots.base import Manipulator
 from ptsf_torch.dynamics.robots.limits import resolve_input_limits
 from ptsf_torch.dynamics.robots.two_link import TwoLinkArm
-from ptsf_torch.dynamics.robots.urdf import URDFArm, asset_path
 
 __all__ = [
     "BACKENDS",
@@ -19,12 +24,19 @@ __all__ = [
     "urdf_robot",
 ]
 
+#: names imported on first use -> their module (the URDF stack and the optional Pinocchio backend)
+_LAZY = {
+    "BACKENDS": "backends",
+    "backend_class": "backends",
+    "urdf_robot": "backends",
+    "URDFArm": "urdf",
+    "asset_path": "urdf",
+    "PinocchioArm": "pinocchio_arm",
+}
+
 
 def __getattr__(name: str):
-    # PinocchioArm is imported on use: its module needs no pinocchio at import, but keeping the
-    # optional backend out of the package import keeps `import ptsf_torch` light
-    if name == "PinocchioArm":
-        from ptsf_torch.dynamics.robots.pinocchio_arm import PinocchioArm
-
-        return PinocchioArm
-    raise AttributeError(name)
+    if name in _LAZY:
+        module = importlib.import_module(f"{__name__}.{_LAZY[name]}")
+        return getattr(module, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
