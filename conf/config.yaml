@@ -36,7 +36,7 @@ sim:
                      # the two-link arm with a sinusoidal d; the panda's payload plant in the
                      # between-samples re-check): the same states, u and diagnostics bit for bit
                      # (the panda re-check to ~1e-13), faster; false: the Python step and Plant
-  workers: null      # processes simulating the controllers at once (forked, study/parallel.py): null
+  workers: null      # processes simulating the controllers at once (forked, core/parallel.py): null
                      # one per core over `threads` (2 here), 1: one after another; the same results
                      # bit for bit. Not with sim.batch_size (streamed batches run in this process)
 

@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 __all__ = ["job_label", "job_scope", "progress", "set_bar_line"]
 
 _LABEL: contextvars.ContextVar[str] = contextvars.ContextVar("ptsf_job_label", default="")
-#: the terminal line of this process's bars (a worker process of study.parallel: its own line)
+#: the terminal line of this process's bars (a worker process of core.parallel: its own line)
 _LINE: int | None = None
 
 

@@ -97,7 +97,8 @@ def plant_for(system: ControlAffineSystem, uncertainty, *, exact: bool = False) 
     """The true plant of ``system`` with ``uncertainty`` for many gradient-free evaluations: a
     fused plant where the uncertainty or the system offers one (``uncertainty.fused_plant(system,
     exact=...)``, then ``system.fused_plant(uncertainty, exact=...)``; e.g. robots.payload's,
-    equal to round-off, and robots.two_link_plant's, bit-identical), else :class:`Plant`.
+    equal to round-off, and robots.two_link_plant's, bit-identical with ``exact`` and with an
+    RK4 step on state rows without), else :class:`Plant`.
     ``exact``: only a plant bit-identical to :class:`Plant` (the closed-loop rollouts). A
     plug-in hook, so that this module imports no robot code."""
     for owner, other in ((uncertainty, system), (system, uncertainty)):

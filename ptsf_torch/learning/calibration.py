@@ -41,7 +41,7 @@ import torch
 
 from ptsf_torch.core.exceptions import ValueRangeError, expected
 from ptsf_torch.learning.bound import ErrorBound
-from ptsf_torch.learning.coverage import _posterior_chunks, check_points
+from ptsf_torch.learning.coverage import _chunk_plan, _posterior_chunks, check_points
 from ptsf_torch.learning.data import InputMap
 from ptsf_torch.learning.gp import MultiOutputGP
 
@@ -104,7 +104,7 @@ def run_scores(
     x, description = check_points(gp.data.box, resolution=resolution, points=points, seed=seed)
     best = torch.zeros(gp.runs, dtype=x.dtype, device=x.device)
     with torch.no_grad():
-        for start, mean, var in _posterior_chunks(gp, x, description):
+        for start, mean, var in _posterior_chunks(gp, x, _chunk_plan(x, description)):
             xi = x[start : start + mean.shape[1]].unsqueeze(0).expand(gp.runs, -1, -1)
             err = (d_true(input_map.to_state(xi)) - mean).abs()
             best = torch.maximum(best, _score(err, var, bound.gamma).amax(-1).amax(-1))

@@ -26,6 +26,7 @@ from collections.abc import Callable
 import torch
 
 from ptsf_torch.core.exceptions import ConfigError, expected
+from ptsf_torch.core.parallel import map_forked
 from ptsf_torch.core.settings import COVERAGE_CHUNK
 from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.data import InputMap
@@ -103,6 +104,13 @@ class WorstRatio:
         self.value = torch.where(better, value, self.value)
         self.index = torch.where(better, index + offset, self.index)
 
+    def fold(self, later: WorstRatio) -> None:
+        """Fold in the accumulator of later points (e.g. a worker's block of chunks): exactly
+        :meth:`update` of their chunks after this one's (a strictly larger ratio wins)."""
+        better = later.value > self.value
+        self.value = torch.where(better, later.value, self.value)
+        self.index = torch.where(better, later.index, self.index)
+
     @classmethod
     def from_maxima(cls, value: torch.Tensor, index: torch.Tensor) -> WorstRatio:
         """The accumulator of known maxima ``value (R, m)`` at points ``index (R, m)``, e.g. the
@@ -150,20 +158,26 @@ def ratio_summary(ratio: torch.Tensor, inputs: torch.Tensor | None = None) -> di
     return acc.summary(inputs)
 
 
-def _posterior_chunks(gp: MultiOutputGP, x: torch.Tensor, description: dict):
-    """(offset, mean, var) of the GP posterior at consecutive chunks of the check points ``x``.
-    A grid is walked in slabs of its first axis through :meth:`MultiOutputGP.posterior_grid`
-    (separable products on a Kronecker posterior); other sets point-wise in COVERAGE_CHUNK."""
+def _chunk_plan(x: torch.Tensor, description: dict) -> list[tuple[int, list[torch.Tensor] | None]]:
+    """The chunks of the check points ``x`` the posterior is evaluated on, in order: (offset,
+    the grid slab's axes) for a grid, walked in slabs of its first axis (separable products on
+    a Kronecker posterior, :meth:`MultiOutputGP.posterior_grid`); (offset, None) for other sets,
+    point-wise in COVERAGE_CHUNK."""
     if description["method"] == "grid":
         k, d = description["resolution"], x.shape[-1]
         axes = [x[:: k ** (d - 1 - i), i][:k] for i in range(d)]  # 'ij' order: axis i
         slab = max(1, COVERAGE_CHUNK // k ** (d - 1))
-        for i in range(0, k, slab):
-            mean, var = gp.posterior_grid([axes[0][i : i + slab], *axes[1:]])
-            yield i * k ** (d - 1), mean, var
-        return
-    for start in range(0, x.shape[0], COVERAGE_CHUNK):
-        mean, var = gp.posterior(x[start : start + COVERAGE_CHUNK].unsqueeze(0))
+        return [(i * k ** (d - 1), [axes[0][i : i + slab], *axes[1:]]) for i in range(0, k, slab)]
+    return [(start, None) for start in range(0, x.shape[0], COVERAGE_CHUNK)]
+
+
+def _posterior_chunks(gp: MultiOutputGP, x: torch.Tensor, plan):
+    """(offset, mean, var) of the GP posterior on each chunk of :func:`_chunk_plan`."""
+    for start, slab in plan:
+        if slab is not None:
+            mean, var = gp.posterior_grid(slab)
+        else:
+            mean, var = gp.posterior(x[start : start + COVERAGE_CHUNK].unsqueeze(0))
         yield start, mean, var
 
 
@@ -177,6 +191,7 @@ def uniform_check(
     points: int = 65536,
     seed: int = 0,
     keep_maps: bool = False,
+    workers: int = 1,
 ) -> dict:
     """The per-run uniform check of eq. (5) on :func:`check_points` of the GP's input box.
 
@@ -188,16 +203,18 @@ def uniform_check(
     without ``subset``, kept as float32 ``(R, Q)`` during the check).
     Evaluated in chunks of COVERAGE_CHUNK points, and for more than RUN_CHUNK runs (with a
     ``d_true.subset``) in chunks of RUN_CHUNK runs: memory is bounded for any resolution and any
-    number of runs.
+    number of runs. ``workers`` > 1: blocks of the point chunks in forked worker processes
+    (:func:`_ratios`; the same result bit for bit).
     """
     x, description = check_points(gp.data.box, resolution=resolution, points=points, seed=seed)
     # the map of the worst run: recomputed for that run alone afterwards when d_true can be
     # restricted to one run; otherwise kept for all runs while the check runs
     keep_all = keep_maps and getattr(d_true, "subset", None) is None
     if keep_all or gp.runs <= RUN_CHUNK:
-        acc, maps = _ratios(gp, bound, d_true, input_map, x, description, keep_all)
+        acc, maps = _ratios(gp, bound, d_true, input_map, x, description, keep_all, workers)
     else:
-        acc, maps = _ratios_in_run_chunks(gp, bound, d_true, input_map, x, description), None
+        sub = (gp, bound, d_true, input_map, x, description)
+        acc, maps = _ratios_in_run_chunks(*sub, workers), None
     out = acc.summary(x.unsqueeze(0))
     out["check"] = description
     if keep_maps:
@@ -220,7 +237,9 @@ def uniform_check(
     return out
 
 
-def _ratios_in_run_chunks(gp, bound, d_true, input_map, x, description) -> WorstRatio:
+def _ratios_in_run_chunks(
+    gp, bound, d_true, input_map, x, description, workers: int = 1
+) -> WorstRatio:
     """:func:`_ratios` (no maps) of consecutive chunks of RUN_CHUNK runs (the GP, bound and d
     restricted to the chunk: bit-identical per run), joined: the posterior's intermediates per
     check-point chunk are the run chunk's, not ``(R, chunk, m)`` of all R runs."""
@@ -228,20 +247,41 @@ def _ratios_in_run_chunks(gp, bound, d_true, input_map, x, description) -> Worst
     for i in range(0, gp.runs, RUN_CHUNK):
         idx = torch.arange(i, min(i + RUN_CHUNK, gp.runs))
         sub = (gp.subset(idx), bound.subset(idx), d_true.subset(idx))
-        acc, _ = _ratios(*sub, input_map, x, description, False)
+        acc, _ = _ratios(*sub, input_map, x, description, False, workers)
         values.append(acc.value)
         indices.append(acc.index)
     return WorstRatio.from_maxima(torch.cat(values), torch.cat(indices))
 
 
-def _ratios(gp, bound, d_true, input_map, x, description, keep_maps):
+def _ratios(gp, bound, d_true, input_map, x, description, keep_maps, workers: int = 1):
     """(WorstRatio over the check points ``x``, the per-run ratio maps (max over outputs,
-    float32 ``(R, Q)``) if ``keep_maps`` else None)."""
+    float32 ``(R, Q)``) if ``keep_maps`` else None). With ``workers`` > 1 (no maps) consecutive
+    blocks of the chunks are checked by forked processes (core.parallel.map_forked) and their
+    maxima folded in point order: every chunk's arithmetic is the sequential loop's and a later
+    block wins only a strictly larger ratio, so the result is the same bit for bit."""
+    plan = _chunk_plan(x, description)
+    if workers <= 1 or keep_maps or len(plan) < 2:
+        return _fold(gp, bound, d_true, input_map, x, plan, keep_maps)
+    size = -(-len(plan) // workers)
+    blocks = [plan[i : i + size] for i in range(0, len(plan), size)]
+    parts = dict(
+        map_forked(
+            lambda block: _fold(gp, bound, d_true, input_map, x, block, False)[0], blocks, workers
+        )
+    )
+    acc = parts[0]
+    for i in range(1, len(blocks)):
+        acc.fold(parts[i])
+    return acc, None
+
+
+def _fold(gp, bound, d_true, input_map, x, plan, keep_maps):
+    """:func:`_ratios` of the chunks ``plan``, one after another."""
     R, m = gp.runs, gp.num_outputs
     acc = WorstRatio(R, m, x.dtype, x.device)
     maps = torch.empty(R, x.shape[0], dtype=torch.float32, device=x.device) if keep_maps else None
     with torch.no_grad():
-        for start, mean, var in _posterior_chunks(gp, x, description):
+        for start, mean, var in _posterior_chunks(gp, x, plan):
             xi = x[start : start + mean.shape[1]].unsqueeze(0).expand(R, -1, -1)
             err = (d_true(input_map.to_state(xi)) - mean).abs()
             ratio = bound_ratio(err, bound.eta(var.sqrt()))

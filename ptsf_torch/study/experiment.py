@@ -36,6 +36,7 @@ from ptsf_torch.control.models import ModelContext, build_model
 from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.io import _atomic
 from ptsf_torch.core.memory import peak_rss_gib
+from ptsf_torch.core.parallel import map_forked, worker_count
 from ptsf_torch.dynamics.systems import ControlAffineSystem, Plant, plant_for
 from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.coverage import WorstRatio, bound_ratio, uniform_check
@@ -55,7 +56,6 @@ from ptsf_torch.sim.metrics import (
     window_reduction,
 )
 from ptsf_torch.sim.rollout import Fault, Rollout, between_samples, rollout
-from ptsf_torch.study.parallel import map_forked, worker_count
 
 __all__ = [
     "MonteCarloSetup",
@@ -132,7 +132,7 @@ class MonteCarloSetup:
     #: simulate supported filters with the fused step (control.fused: in-window steps as one
     #: TorchScript call, bit-identical u and diagnostics); False: the library's Python step
     fused_step: bool = False
-    #: processes simulating the controllers at once (study.parallel; None: one per usable core
+    #: processes simulating the controllers at once (core.parallel; None: one per usable core
     #: over torch's threads); 1: one after another in this process. Bit-identical results
     workers: int | None = 1
 
@@ -239,9 +239,9 @@ def run_controllers(
     so its results depend on B.
 
     Without batches the controllers are simulated by ``setup.workers`` forked processes at once
-    (study.parallel; one process: one after another), each rollout with its barrier values and
-    between-samples facts (``Rollout.derived``); the results do not depend on the number of
-    workers, bit for bit (tested). ``setup.timings``: ``rollout_<name>`` and
+    (core.parallel; one process: one after another), a worker's rollout with its barrier
+    values and between-samples facts (``Rollout.derived``); the results do not depend on the
+    number of workers, bit for bit (tested). ``setup.timings``: ``rollout_<name>`` and
     ``between_samples`` add up the processes' seconds, ``simulation_wall`` is the elapsed time.
     """
     R = setup.x0.shape[0]
@@ -254,7 +254,8 @@ def run_controllers(
     order = sorted(specs, key=lambda name: not specs[name].filter)
     workers = worker_count(setup.workers, len(order), device=setup.x0.device)
     start, out = time.perf_counter(), {}
-    for i, (ro, timings) in map_forked(functools.partial(_simulate, setup, specs), order, workers):
+    simulate = functools.partial(_simulate, setup, specs, derive=workers > 1)
+    for i, (ro, timings) in map_forked(simulate, order, workers):
         name = order[i]
         out[name] = ro
         for key, seconds in timings.items():
@@ -268,11 +269,12 @@ def run_controllers(
 
 
 def _simulate(
-    setup: MonteCarloSetup, specs: dict[str, ControllerSpec], name: str
+    setup: MonteCarloSetup, specs: dict[str, ControllerSpec], name: str, *, derive: bool
 ) -> tuple[Rollout, dict[str, float]]:
-    """Controller ``name``'s rollout of all runs, with its barrier values and (for a filter)
-    its between-samples facts in ``derived`` (computed here: in a worker process they are
-    part of its work), and the seconds each took."""
+    """Controller ``name``'s rollout of all runs and the seconds it took. With ``derive`` (in a
+    worker process) also its barrier values and (for a filter) its between-samples facts in
+    ``derived``, as part of the worker's work; without, write_results computes them one
+    controller at a time, so that one process holds one barrier record at a time."""
     start = time.perf_counter()
     ro = rollout(
         setup.plant(exact=True),
@@ -286,6 +288,8 @@ def _simulate(
         on_fault=setup.on_fault,
     )
     timings = {f"rollout_{name}": time.perf_counter() - start}
+    if not derive:
+        return ro, timings
     ro.derived["h"] = _barrier_values(setup, ro)
     if _checks_between(setup, specs[name]):
         start = time.perf_counter()
@@ -425,6 +429,7 @@ def gp_quality(
     check_points: int = 65536,
     check_seed: int = 0,
     keep_map: bool = False,
+    workers: int = 1,
 ) -> dict[str, object]:
     """The GP's quality and its error bound, checked against the true d.
 
@@ -437,7 +442,8 @@ def gp_quality(
       its run, output and input; ``uniform_ratio_per_run`` the worst ratio of each run.
 
     With ``keep_map`` the worst run's ratio map is returned under ``"uniform_map"`` (tensors, not
-    JSON: the caller takes it out for the figure).
+    JSON: the caller takes it out for the figure). ``workers``: forked processes for the uniform
+    check (learning.coverage.uniform_check; the same result).
     """
     uniform = uniform_check(
         gp,
@@ -448,6 +454,7 @@ def gp_quality(
         points=check_points,
         seed=check_seed,
         keep_maps=keep_map,
+        workers=workers,
     )
     required = 1 - gp.num_outputs * bound.delta
     report = {
@@ -740,7 +747,7 @@ def write_results(
 
 def _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animation):
     """Start rendering the run figures (:func:`_figure_tasks`) and, for a 2-D GP input, the
-    bound-ratio map, in ``setup.workers`` forked processes (study.parallel; they draw while
+    bound-ratio map, in ``setup.workers`` forked processes (core.parallel; they draw while
     this process goes on, e.g. writing rollouts.npz); returns a function that waits for them
     and returns the file names, in a fixed order. The time from the start to the last figure
     goes to ``setup.timings["plotting"]``."""
@@ -828,7 +835,9 @@ def _reduce_controller(part, name, ro, offset: int, q_ref, out: _Outputs) -> dic
     None: off or not a filter) and ``trajectory`` (the error bound along the visited states;
     None: no learned model). Adds the batch's arrays and figure runs to ``out``."""
     m = part.system.block_dim
-    h = ro.derived["h"] if "h" in ro.derived else _barrier_values(part, ro)
+    h = ro.derived.pop("h", None)  # from a worker process (then dropped here)
+    if h is None:
+        h = _barrier_values(part, ro)
     traj = _trajectory_bound(part, ro) if name in out.learned else None
     bound_ok = None if traj is None else traj["bound_ok"]
     between = None

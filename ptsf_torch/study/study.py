@@ -20,6 +20,7 @@ from ptsf_torch.control.controllers import ControllerSpec
 from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.io import atomic_write_json
 from ptsf_torch.core.memory import peak_rss_gib
+from ptsf_torch.core.parallel import worker_count
 from ptsf_torch.core.seeding import seeded
 from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.gp import MultiOutputGP
@@ -177,6 +178,7 @@ class Study:
             check_points=q.check_points,
             check_seed=q.seed,
             keep_map=bool(self.output.figures or self.output.save_arrays),
+            workers=worker_count(self.setup.workers, learned.gp.runs, device=self.setup.x0.device),
         )
         bound_map = report.pop("uniform_map", None)
         self.setup.timings["bound_check"] = time.perf_counter() - start

@@ -198,3 +198,21 @@ def test_uniform_check_on_a_grid_equals_a_direct_evaluation():
     torch.testing.assert_close(
         mapped["ratio"].double(), ratio[worst].amax(-1), rtol=1e-6, atol=1e-9
     )
+
+
+@pytest.mark.parametrize("workers", [2, 3])
+@pytest.mark.parametrize("prior_mean", ["zero", "constant"])
+def test_the_check_in_worker_processes_equals_one_process_bit_for_bit(workers, prior_mean):
+    """workers > 1: blocks of the point chunks checked by forked processes (core.parallel),
+    folded in point order: per-run ratios, coverage and the worst point unchanged, bit for bit
+    (a dense GP whose factorisation all runs share: splitting the runs instead would change
+    its triangular solves' round-off, 5e-14 relative, measured)."""
+    runs = 7
+    d = PriorSamples(runs, 4, offset=2.0)
+    gp, bound, imap = _fit(d, runs, prior_mean=prior_mean)
+    pts = dict(resolution=301, points=5000)
+    for method in ({"resolution": 5001}, {"resolution": 301}):  # 10 point chunks and 1
+        one = uniform_check(gp, bound, d, imap, **{**pts, **method})
+        many = uniform_check(gp, bound, d, imap, workers=workers, **{**pts, **method})
+        assert torch.equal(one["per_run"], many["per_run"])
+        assert one["coverage"] == many["coverage"] and one["worst"] == many["worst"]

@@ -127,16 +127,16 @@ class TwoLinkArm(Manipulator):
 
     def fused_plant(self, uncertainty, *, exact: bool = False):
         """The TorchScript plant of this arm with a two-joint SinusoidalUncertainty
-        (robots.two_link_plant: bit-identical to ``Plant(self, uncertainty)``, so also for
-        ``exact``), or None: another d, or a subclass (it may change the dynamics)
-        (``dynamics.systems.plant_for``)."""
+        (robots.two_link_plant: bit-identical to ``Plant(self, uncertainty)``; without
+        ``exact`` its RK4 step on state rows, round-off as the BLAS gives it), or None: another
+        d, or a subclass (it may change the dynamics) (``dynamics.systems.plant_for``)."""
         from ptsf_torch.dynamics.robots.two_link_plant import TwoLinkSinusoidalPlant
         from ptsf_torch.dynamics.uncertainty import SinusoidalUncertainty
 
         if type(self) is not TwoLinkArm or type(uncertainty) is not SinusoidalUncertainty:
             return None
         same = uncertainty.m == 2 and uncertainty.state_dim in (None, 4)  # else Plant's error
-        return TwoLinkSinusoidalPlant(self, uncertainty) if same else None
+        return TwoLinkSinusoidalPlant(self, uncertainty, rows=not exact) if same else None
 
     def coriolis_matrix(self, q: torch.Tensor, dq: torch.Tensor) -> torch.Tensor:
         """Christoffel-form C_matrix ``(..., 2, 2)`` with C_matrix dq = C and dM/dt - 2 C_matrix

@@ -78,3 +78,40 @@ def test_scripted_plant_names_bad_shapes():
         fused(x[..., :3], u)
     with pytest.raises(ShapeError, match="u"):
         fused.rk4_step(x, u[..., :1], 1e-3)
+
+
+def _blas_is_fma() -> bool:
+    """Whether this machine's BLAS computes a length-2 product as a * b then a fused
+    multiply-add, as _acceleration_rows writes it (then the row layout is bit-identical)."""
+    gen = torch.Generator().manual_seed(9)
+    a, b = (
+        torch.randn(4096, 2, generator=gen, dtype=F64),
+        torch.randn(2, 2, generator=gen, dtype=F64),
+    )
+    rows = torch.addcmul(a[:, 0] * b[0, 0], a[:, 1], b[0, 1])
+    return torch.equal((a @ b.T)[:, 0], rows)
+
+
+@pytest.mark.parametrize("offset", [None, "shared", "per_run"])
+@pytest.mark.parametrize("batch", [(5,), (5, 7), (3, 3000)])
+def test_the_row_layout_rk4_step_equals_the_exact_one(offset, batch):
+    """TwoLinkSinusoidalPlant(rows=True) (plant_for without ``exact``: the between-samples
+    re-check) takes the RK4 step on contiguous state rows: the same operations, so equal to the
+    exact step to round-off, and bit for bit where the BLAS product is a * b + fma (this
+    machine)."""
+    gen = torch.Generator().manual_seed(5)
+    off = {
+        None: None,
+        "shared": torch.randn(2, generator=gen, dtype=F64),
+        "per_run": torch.randn(batch[0], 2, generator=gen, dtype=F64),
+    }[offset]
+    arm = TwoLinkArm(masses=[1.3, 0.7], lengths=[0.9, 1.2])
+    d = _d(off)
+    rows, exact = plant_for(arm, d, exact=False), plant_for(arm, d, exact=True)
+    assert rows.rows and not exact.rows
+    x, u = _states(*batch, seed=6)
+    got, ref = rows.rk4_step(x, u, 1e-4), exact.rk4_step(x, u, 1e-4)
+    assert torch.equal(ref, rk4_step(Plant(arm, d), x, u, 1e-4))
+    torch.testing.assert_close(got, ref, rtol=1e-14, atol=1e-12)
+    if _blas_is_fma():
+        assert torch.equal(got, ref)

@@ -1,13 +1,13 @@
-"""Independent simulations in forked worker processes (``sim.workers``).
+"""Independent work in forked worker processes (``sim.workers``): a study's controllers
+(study.experiment), its figures, and the uniform bound check's chunks of runs (learning.coverage).
 
-The controllers of a study are independent given the study (same runs, same x0, same GP), and
-each rollout is a loop of small tensor operations on one core: torch's intra-op threads gain
+Each rollout is a loop of small tensor operations on one core: torch's intra-op threads gain
 nothing there (conf/config.yaml ``threads``), threads over controllers are held back by the GIL
 (measured 0.88x), but separate processes use every core. :func:`map_forked` runs ``fn(item)``
 for every item in processes forked from this one: the workers inherit the study (GP, data,
-compiled plants) instead of receiving it pickled, and only the results (tensors, through
-torch.multiprocessing's shared memory) travel back. Each task's arithmetic is the one it has in
-this process, so the results are bit-identical to running the items one after another (tested).
+compiled plants) instead of receiving it pickled, and only the results travel back. Each task's
+arithmetic is the one it has in this process, so the results are bit-identical to running the
+items one after another (tested).
 
 Forking needs the ``fork`` start method (Linux, macOS; not Windows) and a CPU study (a CUDA
 context does not survive a fork): :func:`worker_count` returns 1 otherwise, and the items run
@@ -61,8 +61,23 @@ def _init_worker(threads: int, workers: int) -> None:
     """A worker's torch threads (its share of the parent's; OpenMP pools do not survive a fork)
     and its own terminal line for progress bars."""
     torch.set_num_threads(threads)
+    _fresh_bar_lock()
     identity = multiprocessing.current_process()._identity
     set_bar_line((identity[-1] - 1) % workers if identity else None)
+
+
+def _fresh_bar_lock() -> None:
+    """A new tqdm write lock in a worker: the parent's could have been held by another of its
+    threads (tqdm's monitor) at the fork, and only the forking thread survives it. (No lock
+    shared between processes: tqdm would make one with multiprocessing's default context, which
+    fixes the parent's start method; the workers' bars have their own lines instead.)"""
+    import threading
+
+    from tqdm import tqdm
+    from tqdm.std import TqdmDefaultWriteLock
+
+    TqdmDefaultWriteLock.th_lock = threading.RLock()
+    tqdm.set_lock(TqdmDefaultWriteLock())
 
 
 def _call(index: int) -> tuple[int, bytes]:
@@ -119,9 +134,6 @@ def map_forked(fn: Callable, items: Sequence, workers: int) -> ForkedMap:
     if workers <= 1 or len(items) <= 1:
         return ForkedMap((i, fn(item)) for i, item in enumerate(items))
     global _TASK
-    from tqdm import tqdm
-
-    tqdm.get_lock()  # one lock for the workers' progress bars, made before the fork
     _TASK = lambda i: fn(items[i])  # noqa: E731 (a closure the fork inherits)
     workers = max(1, min(workers, len(items)))
     threads = max(1, torch.get_num_threads() // workers)

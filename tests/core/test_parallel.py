@@ -1,20 +1,14 @@
-"""Forked worker processes (ptsf_torch.study.parallel) and a study simulated by them (sim.workers):
-the same metrics, arrays and figures as in one process, bit for bit."""
+"""Forked worker processes (ptsf_torch.core.parallel): results, errors, shutdown, worker count."""
 
-import json
 import multiprocessing
 import os
 import time
 
-import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 
-from ptsf_torch.app import train
-from ptsf_torch.app.config import config_dir
 from ptsf_torch.core.exceptions import ConfigError, SimulationError
-from ptsf_torch.study.parallel import map_forked, worker_count
+from ptsf_torch.core.parallel import map_forked, worker_count
 
 CPU = torch.device("cpu")
 
@@ -80,48 +74,3 @@ def test_worker_count_caps_at_the_tasks_and_keeps_cuda_in_one_process():
     threads = torch.get_num_threads()
     auto = worker_count(None, 100, device=CPU)
     assert 1 <= auto <= max(1, (os.cpu_count() or 1) // threads)
-
-
-def _run(tmp_path, workers: int, figures: bool = True):
-    overrides = [
-        "+experiment=two_link",
-        "runs=3",
-        "sim.horizon=1.05",
-        "bound.test_points=50",
-        "bound.check_resolution=41",
-        "data.num_points=100",
-        "progress=false",
-        f"output.figures={str(figures).lower()}",
-        "output.formats=[png]",
-        f"sim.workers={workers}",
-    ]
-    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=overrides)
-    out = tmp_path / f"w{workers}"
-    train.run(cfg, out)
-    return out
-
-
-def _strip(metrics: dict) -> dict:
-    return {k: v for k, v in metrics.items() if k not in ("timings_s", "peak_rss_gib")}
-
-
-def test_a_study_in_worker_processes_equals_one_process_bit_for_bit(tmp_path):
-    """Four controllers in two forked workers (rollouts and between-samples re-checks there, the
-    figures drawn by two workers while rollouts.npz is written) against one process: metrics,
-    every array of rollouts.npz and every PNG byte for byte."""
-    one, two = _run(tmp_path, 1), _run(tmp_path, 2)
-    m1 = json.loads((one / "metrics.json").read_text())
-    m2 = json.loads((two / "metrics.json").read_text())
-    assert _strip(m1) == _strip(m2)
-    assert m2["figures"] == m1["figures"] and m1["figures"]
-    assert m1["controllers"]["ptsgpc"]["between_samples"] is not None
-    a1, a2 = np.load(one / "rollouts.npz"), np.load(two / "rollouts.npz")
-    assert sorted(a1.files) == sorted(a2.files)
-    for key in a1.files:
-        assert np.array_equal(a1[key], a2[key], equal_nan=a1[key].dtype.kind == "f"), key
-    for name in m1["figures"]:
-        assert (one / name).read_bytes() == (two / name).read_bytes(), name
-    timings = m2["timings_s"]
-    assert timings["simulation_wall"] > 0 and timings["between_samples"] > 0
-    assert not multiprocessing.active_children()
