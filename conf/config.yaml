@@ -38,7 +38,8 @@ sim:
                      # (the panda re-check to ~1e-13), faster; false: the Python step and Plant
   workers: null      # processes simulating the controllers at once (forked, core/parallel.py): null
                      # one per core over `threads` (2 here), 1: one after another; the same results
-                     # bit for bit. Not with sim.batch_size (streamed batches run in this process)
+                     # bit for bit; each worker's rollouts are copied back here. Not with
+                     # sim.batch_size (its streamed batches run in this process, bounded memory)
 
 initial_state:
   randomize: true    # q(0) ~ U[q_d(0) - spread, q_d(0)], zero velocity; false: x(0) = [q_d(0), 0]

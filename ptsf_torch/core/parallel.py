@@ -1,5 +1,6 @@
 """Independent work in forked worker processes (``sim.workers``): a study's controllers
-(study.experiment), its figures, and the uniform bound check's chunks of runs (learning.coverage).
+(study.experiment), its figures, and blocks of the uniform bound check's points
+(learning.coverage).
 
 Each rollout is a loop of small tensor operations on one core: torch's intra-op threads gain
 nothing there (conf/config.yaml ``threads``), threads over controllers are held back by the GIL
@@ -9,9 +10,11 @@ compiled plants) instead of receiving it pickled, and only the results travel ba
 arithmetic is the one it has in this process, so the results are bit-identical to running the
 items one after another (tested).
 
-Forking needs the ``fork`` start method (Linux, macOS; not Windows) and a CPU study (a CUDA
-context does not survive a fork): :func:`worker_count` returns 1 otherwise, and the items run
-here, in order.
+Forking needs the ``fork`` start method (Linux, macOS; not Windows), a CPU study (a CUDA
+context does not survive a fork) and a process that may have children (not a daemonic worker,
+e.g. of a multiprocessing pool): :func:`worker_count` returns 1 otherwise, and the items run
+here, in order. Each worker's results are copied back to this process: a study too large for
+that uses ``sim.batch_size``, whose batches are simulated here, one after another.
 """
 
 from __future__ import annotations
@@ -50,7 +53,8 @@ def worker_count(requested: int | None, tasks: int, *, device: torch.device) -> 
         isinstance(requested, int) and not isinstance(requested, bool) and requested >= 1
     ):
         raise ConfigError(expected("workers", "null or an integer >= 1", requested))
-    if device.type != "cpu" or FORK_METHOD not in multiprocessing.get_all_start_methods():
+    can_fork = FORK_METHOD in multiprocessing.get_all_start_methods()
+    if device.type != "cpu" or not can_fork or multiprocessing.current_process().daemon:
         return 1
     if requested is None:
         requested = usable_cores() // max(1, torch.get_num_threads())

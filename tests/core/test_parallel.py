@@ -74,3 +74,15 @@ def test_worker_count_caps_at_the_tasks_and_keeps_cuda_in_one_process():
     threads = torch.get_num_threads()
     auto = worker_count(None, 100, device=CPU)
     assert 1 <= auto <= max(1, (os.cpu_count() or 1) // threads)
+
+
+def _workers_inside_a_daemon(_):
+    return worker_count(4, 4, device=CPU)
+
+
+def test_a_daemonic_worker_gets_one_worker_not_an_error():
+    """A pool's workers are daemonic and may not have children: a study run inside one (e.g. a
+    sweep launcher's worker) runs its items in that process."""
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        assert pool.map(_workers_inside_a_daemon, [0]) == [1]
+    assert worker_count(4, 4, device=CPU) == 4  # here, in the main process
