@@ -64,10 +64,10 @@ class Barrier(ABC):
         return len(self.names)
 
     def __init_subclass__(cls, **kwargs) -> None:
-        """Every subclass's ``__call__``, ``jacobian``, ``curvature``, ``terms`` and ``rate`` check their input's
-        last dimension first: a full state ``x (..., m*n)`` passed for the positions ``x_1
-        (..., m)`` is a ShapeError naming the fix, not a bare broadcasting RuntimeError (or a
-        silently wrong shape) from deep inside h."""
+        """Every subclass's ``__call__``, ``jacobian``, ``curvature``, ``terms`` and ``rate``
+        check their input's last dimension first: a full state ``x (..., m*n)`` passed for the
+        positions ``x_1 (..., m)`` is a ShapeError naming the fix, not a bare broadcasting
+        RuntimeError (or a silently wrong shape) from deep inside h."""
         super().__init_subclass__(**kwargs)
         for name in ("__call__", "jacobian", "curvature", "terms", "rate"):
             method = cls.__dict__.get(name)
@@ -96,9 +96,12 @@ class Barrier(ABC):
     closed_form_rate: bool = False
 
     def rate(self, x1: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(h, dh/dt = (dh/dx_1) v) ``(..., d_h)`` each along x_1' = ``v (..., m)`` (torch.func.jvp
-        default; subclasses with ``closed_form_rate`` override it)."""
-        return torch.func.jvp(self.__call__, (x1,), (v,))
+        """(h, dh/dt = (dh/dx_1) v) ``(..., d_h)`` each along x_1' = ``v (..., m)``: forward mode
+        (torch.func.jvp) for a ``functorch`` barrier, nested reverse mode otherwise; subclasses
+        with ``closed_form_rate`` override it."""
+        if self.functorch:
+            return torch.func.jvp(self.__call__, (x1,), (v,))
+        return autograd_jvp(self.__call__, (x1,), (v,))
 
     def jacobian(self, x1: torch.Tensor) -> torch.Tensor:
         """dh/dx_1 ``(..., d_h, m)`` (autograd default; override when analytic)."""
