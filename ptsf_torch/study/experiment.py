@@ -292,9 +292,9 @@ def _simulate(
         return ro, timings
     ro.derived["h"] = _barrier_values(setup, ro)
     if _checks_between(setup, specs[name]):
-        start = time.perf_counter()
-        ro.derived["between"] = _between_samples(setup, ro, ro.derived["h"])
-        timings["between_samples"] = time.perf_counter() - start
+        ro.derived["between"], timings["between_samples"] = _timed_between(
+            setup, ro, ro.derived["h"]
+        )
     return ro, timings
 
 
@@ -597,6 +597,12 @@ def _trajectory_report(red: dict, t: torch.Tensor) -> dict[str, object]:
     }
 
 
+def _timed_between(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> tuple[dict, float]:
+    """:func:`_between_samples` and the seconds it took."""
+    start = time.perf_counter()
+    return _between_samples(setup, ro, h), time.perf_counter() - start
+
+
 def _between_samples(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> dict:
     """Per-run facts of the PTSf rates re-checked on a ``setup.fine_substeps`` times finer time
     grid of the same held inputs (simulate.between_samples): does h >= 0 hold between the
@@ -723,26 +729,30 @@ def write_results(
         if arrays is not None:
             for key, value in _gp_arrays(gp_report, bound_map).items():
                 arrays.add(key, value, per_run=False, tail=True)
-    metrics["timings_s"] = dict(setup.timings)
     metrics["barrier_names"] = setup.barrier.names
     metrics["windows"] = setup.schedule.windows
     metrics["windows_described"] = [
         setup.schedule.describe(k, setup.horizon) for k in range(len(setup.schedule))
     ]
-    # the figures render in worker processes (if any) while rollouts.npz is written here
-    drawn = (
-        _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animation)
-        if figures
-        else None
-    )
+    drawn = _write_files(setup, arrays, shown, t, out_dir, formats, plot_runs, bound_map, animation)
+    if figures:
+        metrics["figures"] = drawn
+    metrics["timings_s"] = dict(setup.timings)
+    return metrics  # Study.run writes metrics.json once, complete, at the very end
+
+
+def _write_files(setup, arrays, shown, t, out_dir, formats, plot_runs, bound_map, animation):
+    """Write rollouts.npz (``arrays``; None: none) and the figures (``shown``; None: none),
+    the figures rendering in worker processes (if any) while rollouts.npz is written here;
+    returns the figure file names (None without figures)."""
+    drawn = None
+    if shown is not None:
+        drawn = _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animation)
     if arrays is not None:
         start = time.perf_counter()
         arrays.finish()
         setup.timings["arrays"] = time.perf_counter() - start  # rollouts.npz
-    if figures:
-        metrics["figures"] = drawn()
-    metrics["timings_s"] = dict(setup.timings)
-    return metrics  # Study.run writes metrics.json once, complete, at the very end
+    return None if drawn is None else drawn()
 
 
 def _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animation):
@@ -844,10 +854,8 @@ def _reduce_controller(part, name, ro, offset: int, q_ref, out: _Outputs) -> dic
     if _checks_between(part, None if out.specs is None else out.specs[name]):
         between = ro.derived.get("between")
         if between is None:  # a batch of BatchedRollouts (or a rollout from elsewhere)
-            start = time.perf_counter()
-            between = _between_samples(part, ro, h)
-            elapsed = time.perf_counter() - start
-            part.timings["between_samples"] = part.timings.get("between_samples", 0.0) + elapsed
+            between, seconds = _timed_between(part, ro, h)
+            part.timings["between_samples"] = part.timings.get("between_samples", 0.0) + seconds
     red = {
         "runs": ro.runs,
         "summary": reduce_rollout(
