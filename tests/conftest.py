@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -24,3 +26,31 @@ def _single_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+#: modules whose tests compare results across batch shapes, processes, code paths or with stored
+#: golden values: marked ``reproducibility``, which CI runs a second time under another CPU code
+#: path (docs/reproducibility.md)
+REPRODUCIBILITY_MODULES = (
+    "app/test_golden_metrics.py",
+    "app/test_reproducibility.py",
+    "study/test_streaming.py",
+    "study/test_parallel_study.py",
+    "learning/test_gp_posterior.py",
+    "learning/test_coverage.py",
+    "dynamics/robots/test_two_link_plant.py",
+    "control/test_fused.py",
+    "control/test_export.py",
+    "core/test_parallel.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    root = Path(__file__).parent
+    marked = {root / m for m in REPRODUCIBILITY_MODULES}
+    missing = sorted(str(m) for m in marked if not m.is_file())
+    if missing:
+        raise pytest.UsageError(f"REPRODUCIBILITY_MODULES names missing files: {missing}")
+    for item in items:
+        if Path(item.fspath) in marked:
+            item.add_marker(pytest.mark.reproducibility)

@@ -97,8 +97,10 @@ def _query_blocks(op, rows: torch.Tensor) -> torch.Tensor:
 #: kernel-row elements (runs x outputs x queries x training points) per block of runs of the
 #: dense posterior with one factor per run: the (R, m, Q, N) rows of the uniform check (100 runs
 #: x 7 outputs x 512 points x 200 for the panda: 0.57 GB per temporary, written to fresh pages)
-#: stay ~16 MB, cache-sized (2.8x faster there, measured); each run's arithmetic is unchanged
-#: (the products and triangular solves are batched over runs, one problem per run)
+#: stay ~16 MB, cache-sized (2.8x faster there); each run's operations are unchanged (the
+#: products and triangular solves are batched over runs, one problem per run), but a BLAS may
+#: pick another kernel for another batch size: blocks agree with one batch to round-off, and bit
+#: for bit only where the BLAS does not (docs/reproducibility.md)
 POSTERIOR_BLOCK_ELEMENTS = 2**21
 
 #: largest cached scaled training-input tensor X / l ``(R, mk, N, d)`` (elements; 64 MB)

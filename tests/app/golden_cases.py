@@ -76,12 +76,116 @@ def compute(case: str, out_dir: Path) -> dict:
     return results(run(cfg, out_dir))
 
 
+#: CPU code paths under which ``--spread`` re-computes every case: ATen's kernel dispatch and
+#: MKL's code path are chosen at run time from the CPU, so each variant stands in for another
+#: machine (an AMD vs an Intel CPU, AVX-512 vs AVX2 vs none). ``native`` is this machine's own.
+VARIANTS: dict[str, dict[str, str]] = {
+    "native": {},
+    "aten-default": {"ATEN_CPU_CAPABILITY": "default"},
+    "mkl-compatible": {"MKL_CBWR": "COMPATIBLE"},
+    "aten-default+mkl-compatible": {"ATEN_CPU_CAPABILITY": "default", "MKL_CBWR": "COMPATIBLE"},
+}
+
+#: where ``--spread`` writes the measured sensitivity (read by test_golden_metrics)
+SPREAD_FILE = GOLDEN_DIR / "spread.json"
+
+
+def _leaves(tree, path: str = "") -> dict[str, object]:
+    """Every scalar of a results tree by its dotted path (``.a.b[0]``)."""
+    if isinstance(tree, dict):
+        return {p: v for k, sub in tree.items() for p, v in _leaves(sub, f"{path}.{k}").items()}
+    if isinstance(tree, list):
+        return {p: v for i, sub in enumerate(tree) for p, v in _leaves(sub, f"{path}[{i}]").items()}
+    return {path: tree}
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _dump(cases: list[str], out: Path) -> None:
+    """Compute ``cases`` in this process (its environment picks the CPU code path) into ``out``."""
+    import tempfile
+
+    results_by_case = {}
+    for case in cases:
+        with tempfile.TemporaryDirectory() as tmp:
+            results_by_case[case] = json.loads(json.dumps(compute(case, Path(tmp))))
+        print(case, "computed", flush=True)
+    out.write_text(json.dumps(results_by_case))
+
+
+def _spread(cases: list[str]) -> dict:
+    """Every case under every VARIANTS entry (one subprocess each, since the variables act at
+    import), compared leaf by leaf with the stored golden file: for each leaf that moved, the
+    largest change over the variants (numbers: absolute; anything else: the values seen)."""
+    import os
+    import subprocess
+    import tempfile
+
+    runs = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, env in VARIANTS.items():
+            out = Path(tmp) / f"{name}.json"
+            cmd = [sys.executable, __file__, "--dump", str(out), *cases]
+            subprocess.run(cmd, check=True, env={**os.environ, **env})
+            runs[name] = json.loads(out.read_text())
+    return _compare(runs, cases)
+
+
+def _compare(runs: dict[str, dict], cases: list[str]) -> dict:
+    """The spread report of ``runs`` (variant -> case -> results) against the stored files."""
+    import platform
+
+    moved: dict[str, dict] = {}
+    for case in cases:
+        stored = _leaves(json.loads((GOLDEN_DIR / f"{case}.json").read_text()))
+        for name, by_case in runs.items():
+            for path, value in _leaves(by_case[case]).items():
+                ref = stored.get(path)
+                if value == ref or (value != value and ref != ref):  # equal, or both NaN
+                    continue
+                entry = moved.setdefault(case, {}).setdefault(path, {"stored": ref, "seen": {}})
+                entry["seen"][name] = value
+                if _is_number(value) and _is_number(ref):
+                    change = abs(value - ref)
+                    entry["max_abs_change"] = max(entry.get("max_abs_change", 0.0), change)
+    return {
+        "machine": platform.processor() or platform.machine(),
+        "cpu": _cpu_model(),
+        "variants": VARIANTS,
+        "cases": sorted(cases),
+        "moved": moved,
+    }
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown"
+
+
 if __name__ == "__main__":
     import tempfile
 
-    GOLDEN_DIR.mkdir(parents=True, exist_ok=True)
-    for case in sys.argv[1:] or CASES:
-        with tempfile.TemporaryDirectory() as tmp:
-            res = compute(case, Path(tmp))
-        (GOLDEN_DIR / f"{case}.json").write_text(json.dumps(res, indent=1, sort_keys=True) + "\n")
-        print(case, "written")
+    args = sys.argv[1:]
+    if args[:1] == ["--dump"]:
+        _dump(args[2:] or list(CASES), Path(args[1]))
+    elif args[:1] == ["--spread"]:
+        report = _spread(args[1:] or list(CASES))
+        SPREAD_FILE.write_text(json.dumps(report, indent=1, sort_keys=True) + "\n")
+        print(f"{SPREAD_FILE} written ({sum(map(len, report['moved'].values()))} leaves moved)")
+    else:
+        GOLDEN_DIR.mkdir(parents=True, exist_ok=True)
+        for case in args or CASES:
+            with tempfile.TemporaryDirectory() as tmp:
+                res = compute(case, Path(tmp))
+            text = json.dumps(res, indent=1, sort_keys=True) + "\n"
+            (GOLDEN_DIR / f"{case}.json").write_text(text)
+            print(case, "written")

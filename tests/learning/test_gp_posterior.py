@@ -20,6 +20,10 @@ from ptsf_torch.learning import (
 )
 
 LS, SIGNAL, NOISE, ALPHA = 0.6, 1.3, 0.2, 1.7
+#: equal "to round-off" across batch shapes: 1e-12 relative is ~4,500 ulps of float64, far above
+#: the few ulps a BLAS kernel change moves a 36-point posterior (6e-15 measured on an AMD EPYC);
+#: the formula itself is checked against an independent reference (``_reference``)
+ROUNDOFF_RTOL = 1e-12
 LAYOUTS = ("grid", "uniform")
 
 
@@ -302,9 +306,11 @@ def test_kronecker_grid_path_equals_dense_cholesky(runs, ard):
 @pytest.mark.parametrize("kernel", ["rbf", "rq"])
 def test_posterior_in_run_blocks_equals_one_batch(monkeypatch, kernel, mode):
     """Per-run inputs and per-(run, output) lengthscales (one factor per run): the posterior in
-    blocks of runs (POSTERIOR_BLOCK_ELEMENTS) is bit-identical to one batch over all runs, for
-    mean and variance (values and memory layout), with and without the variance, for blocks of
-    1 and 2 of 3 runs."""
+    blocks of runs (POSTERIOR_BLOCK_ELEMENTS) equals one batch over all runs to round-off, for
+    mean and variance, with the same memory layout, with and without the variance, for blocks of
+    1 and 2 of 3 runs. Not bit for bit: each run's operations are the same, but MKL's batched
+    products pick their kernel by batch size (on an AMD EPYC the variance moved by 6e-15
+    relative, a few ulps; on the Intel machine the golden files came from, not at all)."""
     import ptsf_torch.learning.gp as gp_module
 
     data, gp = _gp("uniform", kernel, mode=mode)
@@ -321,11 +327,13 @@ def test_posterior_in_run_blocks_equals_one_batch(monkeypatch, kernel, mode):
             monkeypatch.setattr(gp_module, "POSTERIOR_BLOCK_ELEMENTS", runs * 2 * 25 * N)
             assert gp_module._runs_per_block(gp.posterior_cache(), 3, 25) == runs
             m_b, v_b = gp.posterior(xq)
-            assert torch.equal(m_b, mean) and torch.equal(v_b, var)
+            torch.testing.assert_close(m_b, mean, rtol=ROUNDOFF_RTOL, atol=0)
+            torch.testing.assert_close(v_b, var, rtol=ROUNDOFF_RTOL, atol=0)
             # the same memory layout too (reductions over it then add in the same order)
             assert m_b.stride() == mean.stride() and v_b.stride() == var.stride()
             m_b, v_none = gp.posterior(xq, return_var=False)
-            assert torch.equal(m_b, mean_only) and v_none is None and none is None
+            torch.testing.assert_close(m_b, mean_only, rtol=ROUNDOFF_RTOL, atol=0)
+            assert v_none is None and none is None
     ref_mean, ref_var = _reference(data, kernel, xq, ls, SIGNAL**2, NOISE**2)
     torch.testing.assert_close(mean, ref_mean, rtol=0, atol=1e-8)
     torch.testing.assert_close(var, ref_var, rtol=0, atol=1e-8)
