@@ -162,8 +162,9 @@ def _changes(recorded: dict, job: dict) -> list[str]:
 
 
 def is_finished(cfg, out_dir: Path, job: dict) -> bool:
-    """True (and a log line) if skip_finished is on and out_dir holds a complete metrics.json of
-    this config and provenance; otherwise a log line says what changed."""
+    """True (and a log line) if skip_finished is on and out_dir holds a complete metrics.json
+    (``"complete": true``) of this config and provenance; otherwise a log line says what
+    changed."""
     from ptsf_torch.core.exceptions import ConfigError
 
     skip = cfg.get("skip_finished", True)
@@ -177,7 +178,7 @@ def is_finished(cfg, out_dir: Path, job: dict) -> bool:
         recorded = saved.get("job") or {}
     except (OSError, ValueError, AttributeError):
         return False
-    changes = _changes(recorded, job) if saved.get("complete", "job" in saved) else ["incomplete"]
+    changes = _changes(recorded, job) if saved.get("complete") is True else ["incomplete"]
     if changes:
         log.info("skip_finished: re-running %s (changed: %s)", out_dir, "; ".join(changes))
         return False

@@ -7,7 +7,8 @@ by ``ptsf_torch.app.train.main``); a job folder with neither, or a job of the sw
 
 - ``job`` (folder relative to the sweep dir, or the job number of a job that never started),
   ``status`` (``finished`` | ``failed`` | ``missing`` | ``incomplete``: a metrics.json without
-  the ``complete`` marker written last), ``error`` (``Type: message`` of a failed job);
+  ``"complete": true``, the marker written last, or one that is not valid JSON; its metrics are
+  not read), ``error`` (``Type: message`` of a failed job);
 - one column per swept key (override keys that take several values, or that the sweep declared
   as a sweep), value parsed as int / float / string;
 - per controller ``<name>.ptsf_rate_w<k>``, ``<name>.ptsf_rate_strict_w<k>`` and
@@ -39,8 +40,8 @@ import yaml
 __all__ = ["collect", "swept_keys", "columns", "compact_table", "write_report", "main"]
 
 FINISHED, FAILED, MISSING = "finished", "failed", "missing"
-#: a metrics.json without the ``complete`` marker that ptsf_torch.app.train writes last (or, from
-#: older versions, the job record): an interrupted write, not a finished job
+#: a metrics.json without ``"complete": true``, the marker that ptsf_torch.study writes last: an
+#: interrupted or foreign write, not a finished job
 INCOMPLETE = "incomplete"
 META = ("overrides", "filtered_controllers")  # row keys that are no table column
 DEFAULT_METRIC = "ptsf_rate_last"
@@ -140,11 +141,11 @@ def _read_job(root: Path, job_dir: Path) -> dict:
     if isinstance(error, dict):  # error.json always belongs to the latest attempt
         row["status"] = FAILED
         row["error"] = f"{error.get('error_type', 'Error')}: {error.get('message', '')}"
-    elif isinstance(metrics, dict) and "controllers" in metrics:
-        complete = metrics.get("complete") is True or "job" in metrics
-        row["status"] = FINISHED if complete else INCOMPLETE
-        if complete:
-            row.update(_metric_columns(metrics))
+    elif isinstance(metrics, dict) and metrics.get("complete") is True:
+        row["status"] = FINISHED
+        row.update(_metric_columns(metrics))
+    elif (job_dir / "metrics.json").is_file():
+        row["status"] = INCOMPLETE
     row["filtered_controllers"] = _filtered(job_dir, metrics if isinstance(metrics, dict) else None)
     return row
 
@@ -233,12 +234,38 @@ def _fmt(value) -> str:
     return str(value)
 
 
+#: first characters that make a spreadsheet read a CSV cell as a formula (OWASP, CSV injection)
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def _csv_cell(value):
+    """``value`` as a CSV cell that a spreadsheet cannot run: a text cell starting with one of
+    _FORMULA_START (an override value like ``=HYPERLINK(...)``, a key, an error message) gets a
+    leading single quote; numbers stay numbers (-0.5 is written as -0.5), None is empty."""
+    if value is None:
+        return ""
+    if isinstance(value, (bool, int, float)):
+        return value
+    text = str(value)
+    if text.startswith(_FORMULA_START) and not _is_number(text):
+        return "'" + text
+    return text
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _write_csv(path: Path, rows: list[dict], cols: list[str]) -> None:
     with path.open("w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow(cols)
+        writer.writerow([_csv_cell(c) for c in cols])
         for row in rows:
-            writer.writerow(["" if row.get(c) is None else row.get(c) for c in cols])
+            writer.writerow([_csv_cell(row.get(c)) for c in cols])
 
 
 def _md_cell(value) -> str:
@@ -397,11 +424,16 @@ def compact_table(rows: list[dict], kind: str = "ptsf_rate_strict") -> str:
         for c in ctrls:
             found = [re.fullmatch(rf"{re.escape(c)}\.{kind}_w(\d+)", k) for k in r]
             rates = [r[m.group(0)] for m in sorted(filter(None, found), key=lambda m: int(m[1]))]
-            cells.append("/".join(f"{v:.2f}" for v in rates) if rates else "")
+            cells.append("/".join(map(_rate, rates)))
         body.append(cells)
     widths = [max(len(x) for x in col) for col in zip(head, *body)]
     fmt = lambda cells: "  ".join(x.rjust(w) for x, w in zip(cells, widths))  # noqa: E731
     return "\n".join([fmt(head), "  ".join("-" * w for w in widths), *map(fmt, body)])
+
+
+def _rate(value) -> str:
+    """A rate of the console table; ``n/a`` for a window without a rate (beyond the horizon)."""
+    return "n/a" if value is None else f"{value:.2f}"
 
 
 def _keys_of(rows: list[dict]) -> set[str]:

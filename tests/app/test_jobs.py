@@ -156,11 +156,18 @@ def test_skip_finished_sees_code_and_library_changes(compose_cfg, tmp_path, capl
     assert "torch 1.0.0 -> " in caplog.text
 
 
-def test_skip_finished_ignores_an_incomplete_record(compose_cfg, tmp_path):
+@pytest.mark.parametrize("marker", [{}, {"complete": False}, {"complete": "true"}])
+def test_skip_finished_ignores_an_incomplete_record(compose_cfg, tmp_path, caplog, marker):
+    """Only ``"complete": true`` is finished; before, a record with the job but without the
+    marker was skipped as finished."""
     cfg = compose_cfg(TINY)
     job = jobs.job_record(cfg, TINY)
-    (tmp_path / "metrics.json").write_text(json.dumps({"controllers": {}, "job": job}))
-    assert jobs.is_finished(cfg, tmp_path, job)  # older versions wrote `job` last
+    _finished(tmp_path, job)
+    assert jobs.is_finished(cfg, tmp_path, job)
+    (tmp_path / "metrics.json").write_text(json.dumps({"controllers": {}, "job": job, **marker}))
+    with caplog.at_level(logging.INFO, logger="ptsf_torch"):
+        assert not jobs.is_finished(cfg, tmp_path, job)
+    assert "changed: incomplete" in caplog.text
     (tmp_path / "metrics.json").write_text(json.dumps({"controllers": {}}))
     assert not jobs.is_finished(cfg, tmp_path, job)
 
