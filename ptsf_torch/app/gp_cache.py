@@ -3,9 +3,16 @@ the same data and hyperparameter configuration skips the marginal-likelihood fit
 
 **Key.** SHA-256 of the training data (inputs, targets, noise std and box: their dtype, shape and
 bytes, so the data seed, ``runs``, ``num_points``, sampling, noise and the per-run d all enter)
-and of a JSON description of everything else the trained model depends on (the kernel config,
-the ``gp`` config without ``cache_dir``, the device, and the versions of ptsf_torch, torch and
-gpytorch). Any change gives another key, i.e. a miss; nothing is ever invalidated in place.
+and of a JSON description of everything else the trained model depends on: the kernel config,
+the ``gp`` config without ``cache_dir``, the device, and the code that trains it (:func:`key_provenance`:
+the version of ptsf_torch, ``jobs.code_hash()`` and the versions of torch, gpytorch and
+linear_operator). Any change gives another key, i.e. a miss; nothing is ever invalidated in place.
+
+The code hash is the one of the whole package (every ``.py`` file and packaged config, the hash
+``skip_finished`` compares), not of the modules that train the GP: those are learning/, parts of
+core/ and app/ (compose's fit, this key, the config schema) and change with their imports, so a
+hand-kept list could miss one and reuse a stale model, while a superfluous module only costs one
+retraining after an edit. The hash is computed once per process (it is the run's provenance too).
 
 **Files.** ``<cache_dir>/<key>.pt``: ``MultiOutputGP.state()`` plus ``cache_key`` and
 ``fit_losses``, sealed with an integrity hash (ptsf_torch.core.integrity) and written atomically
@@ -31,12 +38,13 @@ from pathlib import Path
 
 import torch
 
+from ptsf_torch.app import jobs
 from ptsf_torch.core.exceptions import NonFiniteError, expected
 from ptsf_torch.core.integrity import load_state, seal
 from ptsf_torch.learning.data import TrainingData
 from ptsf_torch.learning.gp import MultiOutputGP
 
-__all__ = ["gp_cache_key", "cache_path", "load_cached_gp", "save_cached_gp"]
+__all__ = ["gp_cache_key", "key_provenance", "cache_path", "load_cached_gp", "save_cached_gp"]
 
 log = logging.getLogger("ptsf_torch")
 
@@ -46,22 +54,29 @@ _DATA_FIELDS = ("inputs", "targets", "noise_std", "box")
 _PROBE_POINTS = 4
 
 
-def gp_cache_key(data: TrainingData, config: dict) -> str:
-    """Hex key of ``data`` and the JSON-serialisable ``config`` (see the module docstring)."""
+def key_provenance() -> dict[str, str]:
+    """What besides data and config decides the trained GP: the package version, the hash of its
+    code (``jobs.code_hash``: the whole package) and the versions of torch, gpytorch and
+    linear_operator (the numerics of the fit)."""
     import gpytorch
+    import linear_operator
 
     from ptsf_torch._version import __version__
 
-    h = hashlib.sha256()
-    meta = {
-        "format": CACHE_FORMAT,
-        "config": config,
-        "versions": {
-            "ptsf_torch": __version__,
-            "torch": torch.__version__,
-            "gpytorch": gpytorch.__version__,
-        },
+    return {
+        "ptsf_torch": __version__,
+        "code_hash": jobs.code_hash(),
+        "torch": str(torch.__version__),
+        "gpytorch": gpytorch.__version__,
+        "linear_operator": linear_operator.__version__,
     }
+
+
+def gp_cache_key(data: TrainingData, config: dict) -> str:
+    """Hex key of ``data``, the JSON-serialisable ``config`` and :func:`key_provenance` (see the
+    module docstring)."""
+    h = hashlib.sha256()
+    meta = {"format": CACHE_FORMAT, "config": config, "versions": key_provenance()}
     h.update(json.dumps(meta, sort_keys=True, default=str).encode())
     for name in _DATA_FIELDS:
         t = getattr(data, name).detach().cpu().contiguous()

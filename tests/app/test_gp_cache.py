@@ -118,6 +118,56 @@ def test_changed_key_misses(shared_cache, count_fits, override):
     assert again.cache_info == {"hit": True, "key": base_key, "path": again.cache_info["path"]}
 
 
+def test_changed_code_hash_misses(tmp_path, count_fits, monkeypatch):
+    """A fix to the code (another jobs.code_hash) trains afresh; before, the key held only the
+    package version, so the stale model of the old code was reused."""
+    from ptsf_torch.app import jobs
+
+    cache = tmp_path / "cache"
+    base, _ = _train(cache)
+    assert count_fits["n"] == 1 and base.cache_info["hit"] is False
+    monkeypatch.setattr(jobs, "code_hash", lambda: "0123456789abcdef")
+    fixed, _ = _train(cache)
+    assert count_fits["n"] == 2 and fixed.cache_info["hit"] is False
+    assert fixed.cache_info["key"] != base.cache_info["key"]
+    again, _ = _train(cache)  # the new code's entry
+    assert count_fits["n"] == 2 and again.cache_info == {**fixed.cache_info, "hit": True}
+    monkeypatch.undo()
+    old, _ = _train(cache)  # the old code's entry is still there, under its own key
+    assert count_fits["n"] == 2 and old.cache_info == {**base.cache_info, "hit": True}
+
+
+@pytest.mark.parametrize(
+    ("module", "attribute"),
+    [
+        ("ptsf_torch.app.jobs", "code_hash"),
+        ("torch", "__version__"),
+        ("gpytorch", "__version__"),
+        ("linear_operator", "__version__"),
+        ("ptsf_torch._version", "__version__"),
+    ],
+)
+def test_key_holds_the_code_and_library_versions(monkeypatch, module, attribute):
+    import importlib
+    from types import SimpleNamespace
+
+    from ptsf_torch.app.gp_cache import gp_cache_key
+
+    data = SimpleNamespace(
+        inputs=torch.zeros(1, 3, 2),
+        targets=torch.ones(1, 3, 1),
+        noise_std=torch.ones(1),
+        box=torch.zeros(2, 2),
+    )
+    config = {"kernel": {"kind": "rbf"}, "gp": {"lr": 0.05}, "device": "cpu"}
+    key = gp_cache_key(data, config)
+    assert key == gp_cache_key(data, config)
+    target = importlib.import_module(module)
+    other = (lambda: "f" * 16) if attribute == "code_hash" else "0.0.1"
+    monkeypatch.setattr(target, attribute, other)
+    assert gp_cache_key(data, config) != key
+
+
 def test_unrelated_settings_share_the_entry(tmp_path):
     """Simulation / output settings do not change the trained GP: same key."""
     cache = tmp_path / "cache"
