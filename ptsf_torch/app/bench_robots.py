@@ -131,11 +131,12 @@ def study_report(run_dir) -> dict:
     import json
     from pathlib import Path
 
+    from ptsf_torch.app.runs import load_arrays
     from ptsf_torch.sim.metrics import input_saturation
 
     run_dir = Path(run_dir)
     metrics = json.loads((run_dir / "metrics.json").read_text())
-    arrays = np.load(run_dir / "rollouts.npz")
+    arrays = load_arrays(run_dir / "rollouts.npz")
     lo, hi = _study_bounds(run_dir)
     out = {"wall_s": metrics.get("timings_s", {}).get("total"), "u_min": lo, "u_max": hi}
     names = metrics.get("barrier_names") or metrics.get("barrier", {}).get("names")

@@ -20,6 +20,8 @@ with ``weights_only=True``; the config is YAML.
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,17 +40,60 @@ _SHARED_KEYS = ("t", "q_ref", "_skipped")
 
 def load_arrays(path: str | Path) -> dict[str, np.ndarray]:
     """rollouts.npz as a dict, with the arrays skipped as all zero / False restored
-    (``_skipped``: ``"key;dtype;shape"`` entries, experiment._Arrays)."""
+    (``_skipped``: ``"key;dtype;shape"`` entries, experiment._Arrays). A file that is not an
+    npz archive of numeric arrays (an object array, which would need pickle; a truncated or
+    corrupted archive) is an ArtifactError naming the file and the array."""
     path = Path(path)
     if not path.is_file():
         raise ArtifactError(expected("rollouts.npz", "an existing file", str(path)))
-    with np.load(path, allow_pickle=False) as data:
-        arrays = {k: data[k] for k in data.files}
+    arrays = _read_npz(path)
     for entry in arrays.pop("_skipped", np.asarray([], dtype=np.str_)).tolist():
+        key, zeros = _skipped_entry(entry, path)
+        arrays[key] = zeros
+    return arrays
+
+
+def _npz_error(path: Path, got: str) -> ArtifactError:
+    return ArtifactError(f"{path.name}: expected an npz archive of numeric arrays (got {got})")
+
+
+def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    """Every array of the npz archive ``path``, read without pickle (``allow_pickle=False``):
+    numpy's errors for an object array or a damaged archive become ArtifactErrors."""
+    damaged = (OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error)
+    try:
+        data = np.load(path, allow_pickle=False)
+    except damaged as err:
+        if "pickled" in str(err):  # numpy's advice (load it with pickle) is not ours to give
+            raise _npz_error(path, f"{path}, a pickle, not loaded") from None
+        raise _npz_error(path, f"{path}, unreadable: {type(err).__name__}: {err}") from None
+    if not isinstance(data, np.lib.npyio.NpzFile):  # a plain .npy file
+        raise _npz_error(path, f"{path}, a single .npy array")
+    arrays = {}
+    with data:
+        for key in data.files:
+            try:
+                arrays[key] = data[key]
+            except ValueError as err:
+                if "allow_pickle" not in str(err):
+                    raise _npz_error(path, f"array {key!r} in {path}, unreadable: {err}") from None
+                raise _npz_error(path, f"an object array {key!r} in {path}") from None
+            except damaged as err:
+                why = f"{type(err).__name__}: {err}"
+                raise _npz_error(path, f"array {key!r} in {path}, unreadable: {why}") from None
+    return arrays
+
+
+def _skipped_entry(entry: str, path: Path) -> tuple[str, np.ndarray]:
+    """``"key;dtype;shape"`` of ``_skipped`` as (key, its all-zero array)."""
+    try:
         key, dtype, shape = entry.split(";")
         dims = tuple(int(s) for s in shape.split(",")) if shape else ()
-        arrays[key] = np.zeros(dims, dtype=np.dtype(dtype))
-    return arrays
+        return key, np.zeros(dims, dtype=np.dtype(dtype))
+    except (ValueError, TypeError) as err:
+        raise ArtifactError(
+            expected(f"_skipped in {path}", "entries 'key;dtype;shape'", f"{entry} ({err})")
+        ) from None
 
 
 @dataclass

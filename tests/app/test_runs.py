@@ -155,6 +155,65 @@ def test_bad_folders_are_named(tmp_path):
         load_arrays(tmp_path / "rollouts.npz")
 
 
+def _crafted_npz(path, damage: str) -> None:
+    """A rollouts.npz that is no npz archive of numeric arrays, as ``damage`` says."""
+    import pickle
+
+    t = np.linspace(0.0, 1.0, 64)
+    if damage == "object_array":  # np.savez pickles it; loading it would run pickle
+        np.savez(path, t=t, x=np.array([{"a": 1}, None], dtype=object))
+    elif damage == "pickle":
+        path.write_bytes(pickle.dumps({"t": t}))
+    elif damage == "npy":
+        with path.open("wb") as fh:
+            np.save(fh, t)
+    elif damage == "skipped":
+        np.savez(path, t=t, _skipped=np.asarray(["a/zero;<f8;3,x"]))
+    else:
+        np.savez(path, t=t)
+        raw = bytearray(path.read_bytes())
+        if damage == "truncated":
+            raw = raw[: len(raw) // 2]
+        elif damage == "empty":
+            raw = bytearray()
+        else:  # a flipped bit in the array's bytes: the member's CRC no longer matches
+            at = bytes(raw).find(t.tobytes())
+            raw[at + 100] ^= 0x10
+        path.write_bytes(bytes(raw))
+
+
+@pytest.mark.parametrize(
+    ("damage", "got"),
+    [
+        ("object_array", "an object array 'x' in {path}"),
+        ("truncated", "{path}, unreadable: BadZipFile"),
+        ("empty", "{path}, unreadable: EOFError"),
+        ("flipped_bit", "array 't' in {path}, unreadable: BadZipFile: Bad CRC-32"),
+        ("pickle", "{path}, a pickle, not loaded"),
+        ("npy", "{path}, a single .npy array"),
+        ("skipped", "_skipped in {path}: expected entries 'key;dtype;shape'"),
+    ],
+)
+def test_a_crafted_or_damaged_npz_is_an_artifact_error(tmp_path, damage, got):
+    """Before: numpy's own errors ("Object arrays cannot be loaded when allow_pickle=False",
+    BadZipFile, EOFError) without the file; now an ArtifactError naming file and array, also
+    from the other reader of rollouts.npz (bench_robots.study_report)."""
+    import re
+
+    from ptsf_torch.app.bench_robots import study_report
+
+    path = tmp_path / "rollouts.npz"
+    _crafted_npz(path, damage)
+    if damage != "skipped":
+        got = f"rollouts.npz: expected an npz archive of numeric arrays (got {got}"
+    message = re.escape(got.format(path=path))
+    with pytest.raises(ArtifactError, match=message):
+        load_arrays(path)
+    (tmp_path / "metrics.json").write_text(json.dumps({"controllers": {}, "complete": True}))
+    with pytest.raises(ArtifactError, match=message):
+        study_report(tmp_path)
+
+
 def test_unknown_controller_name(finished):
     with pytest.raises(ConfigError, match=r"one of \['nominal'"):
         load_run(finished["float64"]).rollout("ptsgp")
