@@ -69,7 +69,7 @@ gp:
   learn_noise: false
   noise_std: null    # null: the known data noise std
   variance_mode: exact   # exact | cached
-  cache_dir: null    # e.g. ~/.cache/ptsf_torch/gp: reuse a GP trained on the same data and config
+  cache_dir: null    # e.g. ~/.cache/ptsf_torch/gp: the GP of the same data, config and code
   mean:              # prior mean m(x) of each GP (learning/means.py)
     kind: constant   # zero (the paper; Lemma 1 then needs d itself to be a GP(0, k) sample, which
                      # fails for the paper's d with its constant 30 + offset: uniform coverage 0.11)
