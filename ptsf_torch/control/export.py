@@ -1,4 +1,4 @@
-"""A deployable PTSGPC / PTSC filter: one self-contained TorchScript program (issue 19, item 3).
+"""A deployable PTSGPC / PTSC filter: one self-contained TorchScript program.
 
 :func:`export_controller` turns a trained :class:`~ptsf_torch.control.controllers.SafetyFilterController`
 into an :class:`ExportedController` (a ``torch.nn.Module``), compiles it with
@@ -27,7 +27,38 @@ artefact. A host that wants those gains computes them itself (e.g. with
 ``ptsf_torch.safety.feasibility.feasible_gains``, or offline) and passes them at the window
 start: ``start_window(k, t, x, c1)`` (c1 ``(R, d_h)``), then keeps calling ``forward``; without
 it the exported controller uses the theorem1 gains, which equal the feasible policy's wherever
-that policy did not need to raise them (see ``window_gains``).
+that policy did not need to raise them (see ``window_gains``). After the last window ends
+(t >= t0 + T_pre of the last window) the artefact, like the library, stays in the last window
+with phi frozen at its cap: the constraint of the capped chain keeps being enforced.
+
+**Runs.** A GP (and the oracle's per-run offset) holds one posterior per Monte Carlo run, so
+the artefact of an R-run study filters exactly R robots, row r with run r's GP (``runs``; an
+``x`` with another number of rows is refused). ``export_controller(..., run=r)`` exports run r
+alone: a one-robot artefact (``runs = 1``). Without per-run data (PTSC, an oracle with a shared
+offset) any number of rows is accepted (``any_runs``).
+
+**Inputs (forward, the guarded entry point).**
+
+- Wrong form: ``x`` not a float64 CPU tensor of shape ``(R, 4)`` with the artefact's R raises a
+  ``ValueError`` inside the scripted code, phrased ``"x: expected ... (got (3, 4) float32 on
+  cpu)"``; after ``torch.jit.load`` Python sees a ``torch.jit.Error`` whose last line is
+  ``builtins.ValueError: x: expected ...`` (C++: ``c10::Error`` with the same text). The same
+  for ``start_window``'s ``k``, ``x`` and ``c1`` and for ``nominal`` and ``window_step``.
+- Non-finite t: every row ``failed``, the fallback u, and the controller state (window, gains,
+  margin history) is left untouched.
+- Non-finite x in a row, or a non-finite computed u (e.g. overflow) for finite inputs: that row
+  is ``failed`` and gets the fallback u. A row whose state is non-finite at a window's first
+  step has no gains yet: it is failed until its first finite state in that window, where its
+  c_1 is chosen by the theorem1 rule from that state (phi then already grown: c_1 phi(s) >=
+  c_1). Rows with finite inputs are computed exactly as without the checks.
+- Fallback: ``u_fallback`` = 0 clipped to the input bounds (zero torque where 0 is allowed),
+  ``slack`` NaN and ``infeasible`` True for a failed row (the library's failed QP returns u =
+  NaN; a deployed controller returns a finite input and the flag, the host decides). ``u`` is
+  finite wherever ``failed`` is False.
+
+``window_step`` is the raw in-window step the fused library controller calls (control.fused):
+the library's convention, failed rows with u = NaN (non-finite x flagged by the QP), no
+fallback and no check of t.
 
 Use from Python (``torch.jit.load`` reads TorchScript code and tensors, it does not unpickle
 arbitrary Python objects)::
@@ -39,7 +70,8 @@ arbitrary Python objects)::
 and from C++ (libtorch) the same calls: ``torch::jit::load``, ``module.run_method("reset")``,
 ``module.forward({t, x})`` (README snippet).
 
-Shapes: ``x (R, 4)`` (q, dq), R the number of runs the controller was built for.
+Shapes: ``x (R, 4)`` (q, dq), R the number of runs the controller was built for (or any R where
+``any_runs``).
 """
 
 from __future__ import annotations
@@ -50,7 +82,7 @@ from pathlib import Path
 
 import torch
 
-from ptsf_torch.core.exceptions import ConfigError, expected
+from ptsf_torch.core.exceptions import ConfigError, ValueRangeError, expected
 from ptsf_torch.safety.qp_enumerate import EnumeratedQP
 
 __all__ = ["ExportedController", "export_controller", "load_controller", "warm_up"]
@@ -68,12 +100,44 @@ def _dphi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
     return torch.reciprocal((T - s) ** 3) * (2 * T**2) + 2 * alpha * s
 
 
+def _dtype_name(x: torch.Tensor) -> str:
+    """``"float64"`` etc. for an error message (``str(x.dtype)`` is a number in TorchScript)."""
+    if x.dtype == torch.float64:
+        return "float64"
+    if x.dtype == torch.float32:
+        return "float32"
+    if x.dtype == torch.float16:
+        return "float16"
+    if x.dtype == torch.bfloat16:
+        return "bfloat16"
+    if x.dtype == torch.int64:
+        return "int64"
+    if x.dtype == torch.int32:
+        return "int32"
+    if x.dtype == torch.bool:
+        return "bool"
+    return "dtype " + str(x.dtype)
+
+
+def _describe(x: torch.Tensor) -> str:
+    """``"(3, 4) float32 on cpu"``: what a refused tensor argument was."""
+    dims = "(" + ", ".join([str(d) for d in x.shape]) + ")"
+    return dims + " " + _dtype_name(x) + " on " + x.device.type
+
+
+def _matches(x: torch.Tensor, rows: int, cols: int) -> bool:
+    """``x`` is a float64 CPU tensor of shape ``(rows, cols)`` (``rows < 0``: any >= 1)."""
+    if x.dim() != 2 or x.dtype != torch.float64 or x.device.type != "cpu":
+        return False
+    return x.shape[1] == cols and (x.shape[0] == rows if rows >= 0 else x.shape[0] >= 1)
+
+
 class ExportedController(torch.nn.Module):
     """The filter step of a SafetyFilterController as one scriptable module (module docstring).
     Build it with :func:`export_controller`; its state (window, gains, phi cap, margin history)
     is reset by :meth:`reset`."""
 
-    def __init__(self, controller) -> None:
+    def __init__(self, controller, *, run: int | None = None) -> None:
         super().__init__()
         _check_supported(controller)
         dt = torch.float64
@@ -116,19 +180,46 @@ class ExportedController(torch.nn.Module):
             slack_weight=qp.slack_weight,
         )
         self.m, self.dh = int(qp.m), int(qp.k)
-        R = int(self.d_offset.shape[0]) if self.d_offset.ndim == 2 else 1
-        R = max(R, int(self.alpha_gp.shape[0]))  # the runs a per-run buffer holds (else 1)
-        self.runs = R
+        self.register_buffer(
+            "u_fallback", torch.zeros(self.m, dtype=dt).clamp(self.qp.lo, self.qp.hi)
+        )
+        self._select_run(run)
+        R = self.runs
         zeros = torch.zeros(R, self.dh, dtype=dt)
         self.window = -1
         self.margin_window = -1
         self.has_last = False
+        self.has_pending = False
+        self.register_buffer("pending", torch.zeros(R, dtype=torch.bool))
         self.register_buffer("c1", zeros.clone())
         self.register_buffer("c2", zeros.clone())
         self.register_buffer("s_cap", zeros.clone())
         self.register_buffer("A_last", torch.zeros(R, self.dh, self.m, dtype=dt))
         self.register_buffer("b_last", zeros.clone())
         self.register_buffer("u_last", torch.zeros(R, self.m, dtype=dt))
+
+    def _per_run(self) -> list[str]:
+        """The buffers with a leading run axis: the GP's alpha, prior mean and bound, or the
+        oracle's per-run offset (none for PTSC)."""
+        if self.has_gp:
+            return ["alpha_gp", "prior", "gamma"] + (["scale"] if self.has_scale else [])
+        if self.has_offset and self.d_offset.ndim == 2 and self.d_offset.shape[0] > 1:
+            return ["d_offset"]
+        return []
+
+    def _select_run(self, run: int | None) -> None:
+        """``runs`` (the rows ``x`` must have) and ``any_runs``; with ``run`` the per-run
+        buffers keep that run alone (a one-robot artefact, module docstring "Runs")."""
+        names = self._per_run()
+        self.any_runs = not names
+        self.runs = 1 if not names else int(getattr(self, names[0]).shape[0])
+        if run is None or not names:
+            return
+        if isinstance(run, bool) or not (isinstance(run, int) and 0 <= run < self.runs):
+            raise ValueRangeError(expected("run", f"a run index in [0, {self.runs})", run))
+        for name in names:
+            setattr(self, name, getattr(self, name)[run : run + 1].clone())
+        self.runs = 1
 
     def _oracle_buffers(self, model) -> None:
         """The exact d of an OracleModel (a SinusoidalUncertainty: sin(q) S^T + cos(q) C^T + c +
@@ -188,6 +279,26 @@ class ExportedController(torch.nn.Module):
         self.window = -1
         self.margin_window = -1
         self.has_last = False
+        self.has_pending = False
+
+    def _check_state(self, name: str, x: torch.Tensor) -> None:
+        """Refuse an ``x`` that is not a float64 CPU ``(R, 2 m)`` tensor with the artefact's R
+        (a ValueError from inside the scripted code, module docstring "Inputs")."""
+        n = 2 * self.m
+        if not _matches(x, -1 if self.any_runs else self.runs, n):
+            rows = "(R, " + str(n) + ") with any R >= 1"
+            hint = ""
+            if not self.any_runs:
+                rows = "(R, n) = (" + str(self.runs) + ", " + str(n) + ")"
+                hint = "; one robot of a study: export_controller(..., run=r)"
+            form = "a float64 cpu tensor of shape " + rows
+            raise ValueError(name + ": expected " + form + " (got " + _describe(x) + ")" + hint)
+
+    def _check_rows(self, name: str, v: torch.Tensor, x: torch.Tensor, cols: int) -> None:
+        """Refuse a per-row argument ``v`` that is not float64 CPU ``(R, cols)`` with x's R."""
+        if not _matches(v, x.shape[0], cols):
+            form = "a float64 cpu tensor of shape (" + str(x.shape[0]) + ", " + str(cols) + ")"
+            raise ValueError(name + ": expected " + form + " (got " + _describe(v) + ")")
 
     @torch.jit.export
     def index(self, t: float) -> int:
@@ -201,6 +312,11 @@ class ExportedController(torch.nn.Module):
     @torch.jit.export
     def nominal(self, t: float, x: torch.Tensor) -> torch.Tensor:
         """u_nom ``(R, m)`` = sum_i K_i (q_d^(i-1)(t) - x_i) (reference.LinearFeedbackController)."""
+        self._check_state("x", x)
+        return self._nominal(t, x)
+
+    def _nominal(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`nominal` without the check of ``x``."""
         tt = torch.full(
             [], t, dtype=x.dtype
         )  # (torch.tensor(float) in TorchScript rounds to float32)
@@ -296,13 +412,46 @@ class ExportedController(torch.nn.Module):
     @torch.jit.export
     def start_window(self, k: int, t: float, x: torch.Tensor, c1: torch.Tensor | None = None):
         """Enter window ``k`` at time ``t``: c_1 from Theorem 1's rule or the host's ``c1
-        (R, d_h)``, c_2 = c_last, and the phi cap s_cap by bisection (safety.chain)."""
+        (R, d_h)``, c_2 = c_last, and the phi cap s_cap by bisection (safety.chain). Rows
+        with a non-finite state get c_1 = NaN (failed) until :meth:`_engage` gives them gains
+        (only for the rule's gains; the host's ``c1`` is used as given)."""
+        if k < 0 or k >= len(self.Ts):
+            form = "a window index in [0, " + str(len(self.Ts)) + ")"
+            raise ValueError("k: expected " + form + " (got " + str(k) + ")")
+        self._check_state("x", x)
+        if c1 is not None:
+            self._check_rows("c1", c1, x, self.dh)
         self.window = k
-        gain = self.window_gains(x) if c1 is None else c1.to(x.dtype)
+        if c1 is None:
+            gain = self.window_gains(x)
+            pending = ~(torch.isfinite(x).all(-1) & torch.isfinite(gain).all(-1))
+            self.has_pending = bool(pending.any())
+            if self.has_pending:
+                gain = torch.where(pending.unsqueeze(-1), torch.full_like(gain, math.nan), gain)
+            self.pending = pending
+        else:
+            self.has_pending = False
+            gain = c1
         self.c1 = gain
         self.c2 = self.c_last.expand_as(gain).clone()
+        self._phi_cap()
+
+    def _engage(self, x: torch.Tensor) -> None:
+        """Rows still without gains in this window (non-finite state at its start) whose state
+        is now finite: c_1 by the theorem1 rule from this state, and their phi cap."""
+        ready = self.pending & torch.isfinite(x).all(-1)
+        if bool(ready.any()):
+            gain = self.window_gains(x)
+            self.c1 = torch.where(ready.unsqueeze(-1), gain, self.c1)
+            self._phi_cap()
+            self.pending = self.pending & ~ready
+            self.has_pending = bool(self.pending.any())
+
+    def _phi_cap(self) -> None:
+        """s_cap ``(R, d_h)`` of the current window for the gains c1, c2 (elementwise: a row's
+        cap depends on its gains only)."""
         c_max = torch.stack([self.c1, self.c2]).amax(0)
-        T = self.Ts[k]
+        T = self.Ts[self.window]
         lo = torch.zeros_like(c_max)
         hi = torch.full_like(c_max, T)
         for _ in range(80):
@@ -354,17 +503,40 @@ class ExportedController(torch.nn.Module):
         self, t: float, x: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """One control step: ``u (R, m)``, ``slack (R, d_h)``, ``infeasible (R,)``,
-        ``failed (R,)`` for the state ``x (R, 2 m)`` at time ``t`` (seconds)."""
-        u_nom = self.nominal(t, x)
+        ``failed (R,)`` for the state ``x (R, 2 m)`` at time ``t`` (seconds). A wrong form
+        of ``x`` raises; non-finite t or x and a non-finite u are failed rows with the
+        fallback u (module docstring "Inputs")."""
+        self._check_state("x", x)
         R = x.shape[0]
+        if not math.isfinite(t):  # no window, no state change: every row failed
+            failed = torch.ones(R, dtype=torch.bool)
+            u = self.u_fallback.expand(R, self.m).clone()
+            return u, torch.full([R, self.dh], math.nan, dtype=x.dtype), failed, failed
+        u_nom = self._nominal(t, x)
         k = self.index(t)
         if k < 0:
             no = torch.zeros(R, dtype=torch.bool)
-            return u_nom, torch.zeros(R, self.dh, dtype=x.dtype), no, no
-        if k != self.window:
-            self.start_window(k, t, x, None)
-        u, slack, infeasible, failed, _, _ = self.window_step(t, x, u_nom)
-        return u, slack, infeasible, failed
+            u, slack, infeasible, failed = u_nom, torch.zeros(R, self.dh, dtype=x.dtype), no, no
+        else:
+            if k != self.window:
+                self.start_window(k, t, x, None)
+            elif self.has_pending:
+                self._engage(x)
+            u, slack, infeasible, failed, _, _ = self._window_step(t, x, u_nom)
+        return self._fallback(x, u, slack, infeasible, failed)
+
+    def _fallback(
+        self, x: torch.Tensor, u: torch.Tensor, slack, infeasible, failed
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Flag the rows with a non-finite x or u as failed and give every failed row
+        ``u_fallback``, slack NaN and infeasible True; other rows pass unchanged."""
+        failed = failed | ~(torch.isfinite(x).all(-1) & torch.isfinite(u).all(-1))
+        if not bool(failed.any()):
+            return u, slack, infeasible, failed
+        rows = failed.unsqueeze(-1)
+        u = torch.where(rows, self.u_fallback.expand_as(u), u)
+        slack = torch.where(rows, torch.full_like(slack, math.nan), slack)
+        return u, slack, infeasible | failed, failed
 
     @torch.jit.export
     def window_step(
@@ -372,7 +544,18 @@ class ExportedController(torch.nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The step inside the current window (after :meth:`start_window`): dynamics, GP,
         chain, margin and QP; no branch on tensor values but the QP's relaxed-solve gate.
-        ``(u, slack, infeasible, failed, h_1 (R, d_h), eta (R, m))``."""
+        ``(u, slack, infeasible, failed, h_1 (R, d_h), eta (R, m))``; the library's convention
+        for failed rows (u NaN, no fallback: module docstring)."""
+        self._check_state("x", x)
+        self._check_rows("u_nom", u_nom, x, self.m)
+        if self.window < 0:
+            raise ValueError("window_step: expected a window started by start_window (got none)")
+        return self._window_step(t, x, u_nom)
+
+    def _window_step(
+        self, t: float, x: torch.Tensor, u_nom: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`window_step` without the argument checks."""
         f, g = self.f_and_g(x)
         mu, eta = self.model(x)
         A, b, h1 = self.constraint(t, x, f, g, mu, eta)
@@ -438,13 +621,14 @@ def _check_supported(controller) -> None:
             raise ConfigError(expected(name, f"{what} (export_controller)", "something else"))
 
 
-def export_controller(controller, path: str | Path) -> Path:
+def export_controller(controller, path: str | Path, *, run: int | None = None) -> Path:
     """Script ``controller`` (an :class:`ExportedController` of it) and save it to ``path`` with
-    ``torch.jit.save``; returns the path. Raises ConfigError for a controller the artefact
-    cannot hold (module docstring)."""
+    ``torch.jit.save``; returns the path. ``run``: export that run's GP alone, a one-robot
+    artefact (``runs = 1``; module docstring "Runs"). Raises ConfigError for a controller the
+    artefact cannot hold (module docstring), ValueRangeError for a ``run`` outside the study."""
     with warnings.catch_warnings():  # TorchScript is deprecated in torch 2.13 (README)
         warnings.simplefilter("ignore", DeprecationWarning)
-        module = torch.jit.script(ExportedController(controller))
+        module = torch.jit.script(ExportedController(controller, run=run))
         path = Path(path)
         torch.jit.save(module, str(path))
     return path
