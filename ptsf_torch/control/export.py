@@ -35,14 +35,15 @@ with phi frozen at its cap: the constraint of the capped chain keeps being enfor
 the artefact of an R-run study filters exactly R robots, row r with run r's GP (``runs``; an
 ``x`` with another number of rows is refused). ``export_controller(..., run=r)`` exports run r
 alone: a one-robot artefact (``runs = 1``). Without per-run data (PTSC, an oracle with a shared
-offset) any number of rows is accepted (``any_runs``).
+offset) any number of rows is accepted (``any_runs``), the same from a window start until
+:meth:`reset` (the window's gains are per row).
 
 **Inputs (forward, the guarded entry point).**
 
 - Wrong form: ``x`` not a float64 CPU tensor of shape ``(R, 4)`` with the artefact's R raises a
   ``ValueError`` inside the scripted code, phrased ``"x: expected ... (got (3, 4) float32 on
   cpu)"``; after ``torch.jit.load`` Python sees a ``torch.jit.Error`` whose last line is
-  ``builtins.ValueError: x: expected ...`` (C++: ``c10::Error`` with the same text). The same
+  ``builtins.ValueError: x: expected ...`` (C++: an exception with the same text). The same
   for ``start_window``'s ``k``, ``x`` and ``c1`` and for ``nominal`` and ``window_step``.
 - Non-finite t: every row ``failed``, the fallback u, and the controller state (window, gains,
   margin history) is left untouched.
@@ -50,7 +51,9 @@ offset) any number of rows is accepted (``any_runs``).
   is ``failed`` and gets the fallback u. A row whose state is non-finite at a window's first
   step has no gains yet: it is failed until its first finite state in that window, where its
   c_1 is chosen by the theorem1 rule from that state (phi then already grown: c_1 phi(s) >=
-  c_1). Rows with finite inputs are computed exactly as without the checks.
+  c_1). Rows with finite inputs are computed exactly as without the checks. With the
+  sampled-data margin's drift term on, the step after a failed step of a row is failed
+  too (the margin's history is the failed step's constraint, as in the library).
 - Fallback: ``u_fallback`` = 0 clipped to the input bounds (zero torque where 0 is allowed),
   ``slack`` NaN and ``infeasible`` True for a failed row (the library's failed QP returns u =
   NaN; a deployed controller returns a finite input and the flag, the host decides). ``u`` is
@@ -283,12 +286,17 @@ class ExportedController(torch.nn.Module):
 
     def _check_state(self, name: str, x: torch.Tensor) -> None:
         """Refuse an ``x`` that is not a float64 CPU ``(R, 2 m)`` tensor with the artefact's R
-        (a ValueError from inside the scripted code, module docstring "Inputs")."""
+        (``any_runs``: any R, fixed from a window start until :meth:`reset`); a ValueError from
+        inside the scripted code (module docstring "Inputs")."""
         n = 2 * self.m
-        if not _matches(x, -1 if self.any_runs else self.runs, n):
+        R = self.runs if not self.any_runs else (self.c1.shape[0] if self.window >= 0 else -1)
+        if not _matches(x, R, n):
             rows = "(R, " + str(n) + ") with any R >= 1"
             hint = ""
-            if not self.any_runs:
+            if self.any_runs and R >= 0:
+                rows = "(R, " + str(n) + ") with the R of the current window, " + str(R)
+                hint = "; reset() to change R"
+            elif not self.any_runs:
                 rows = "(R, n) = (" + str(self.runs) + ", " + str(n) + ")"
                 hint = "; one robot of a study: export_controller(..., run=r)"
             form = "a float64 cpu tensor of shape " + rows
@@ -651,13 +659,18 @@ def load_controller(path: str | Path, *, warmup: bool = True) -> torch.jit.Scrip
 
 
 def warm_up(module) -> None:
-    """Three steps at the first and at the last window's start on a zero and a unit state of
-    the module's shape (``R = module.runs``), through ``forward`` and through the methods a host
-    calls directly (``start_window`` with given gains, ``nominal``, ``window_step``; the
-    profiling executor optimises each entry point separately), then :meth:`reset`."""
+    """Three steps at the first and at the last window's start on a zero, a unit and a NaN
+    state of the module's shape (``R = module.runs``; the NaN one also with t = NaN: the
+    fallback paths), through ``forward`` and through the methods a host calls directly
+    (``start_window`` with given gains, ``nominal``, ``window_step``; the profiling executor
+    optimises each entry point separately), then :meth:`reset`."""
     x = torch.zeros(module.runs, 2 * module.m, dtype=torch.float64)
     gains = torch.ones(module.runs, module.dh, dtype=torch.float64)
     for k, t0 in enumerate(module.t0s):
+        module.reset()
+        for i in range(3):
+            module(t0 + i * 1e-3, x + math.nan if i == 0 else x)
+        module(math.nan, x)
         for state in (x, x + 1.0):
             module.reset()
             for i in range(3):

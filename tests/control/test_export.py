@@ -328,7 +328,8 @@ def test_one_run_of_a_study_exports_as_a_one_robot_artefact(default_setup, tmp_p
 
 
 def test_artefact_without_per_run_data_accepts_any_number_of_robots(default_setup):
-    """PTSC holds no per-run data: one artefact serves R = 1 and R = 3 robots alike."""
+    """PTSC holds no per-run data: one artefact serves R = 1 and R = 3 robots alike (R fixed
+    from a window start until reset)."""
     cfg, setup, specs = default_setup
     module = torch.jit.script(ExportedController(setup.controller(specs["ptsc"])))
     assert module.any_runs
@@ -338,6 +339,12 @@ def test_artefact_without_per_run_data_accepts_any_number_of_robots(default_setu
     module.reset()
     u3 = module(0.0, x.expand(3, 4).clone())[0]
     assert torch.equal(u3, u1.expand(3, 2))
+    _refused(
+        lambda: module(0.001, x),
+        "x: expected a float64 cpu tensor of shape (R, 4) with the R of the current window, 3"
+        " (got (1, 4) float64 on cpu); reset() to change R",
+    )
+    module.reset()
     _refused(
         lambda: module(0.0, torch.zeros(0, 4, dtype=torch.float64)),
         "x: expected a float64 cpu tensor of shape (R, 4) with any R >= 1 (got (0, 4) float64 on cpu)",
