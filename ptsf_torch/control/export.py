@@ -538,7 +538,7 @@ class ExportedController(torch.nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Flag the rows with a non-finite x or u as failed and give every failed row
         ``u_fallback``, slack NaN and infeasible True; other rows pass unchanged."""
-        failed = failed | ~(torch.isfinite(x).all(-1) & torch.isfinite(u).all(-1))
+        failed = failed | ~torch.isfinite(torch.cat([x, u], -1)).all(-1)  # one reduction
         if not bool(failed.any()):
             return u, slack, infeasible, failed
         rows = failed.unsqueeze(-1)
