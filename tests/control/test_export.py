@@ -238,6 +238,18 @@ def test_non_finite_state_is_flagged_with_the_fallback(loaded, case):
             assert bool(torch.isfinite(u).all())
 
 
+def test_fallback_input_is_zero_clipped_to_the_input_bounds():
+    """With input bounds that exclude 0 for joint 2 the fallback is the nearest bound."""
+    cfg, setup, specs = _setup("qp.u_min=[-50,5]", "qp.u_max=[50,60]")
+    module = torch.jit.script(ExportedController(setup.controller(specs["ptsc"])))
+    bad = setup.x0.clone()
+    bad[0, 1] = math.nan
+    module.reset()
+    u, _, _, failed = module(0.5, bad)
+    assert failed.tolist() == [True, False]
+    assert module.u_fallback.tolist() == [0.0, 5.0] and u[0].tolist() == [0.0, 5.0]
+
+
 def test_non_finite_time_fails_every_row_and_keeps_the_state(loaded):
     """t = NaN, +inf, -inf: every row failed with the fallback, and the window, gains and
     margin history are untouched (the next finite step is that of a controller that never saw
