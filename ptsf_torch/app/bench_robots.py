@@ -168,12 +168,15 @@ def study_report(run_dir) -> dict:
 
 def _study_bounds(run_dir):
     """The study's QP input bounds from its Hydra record (robot.torque_limits=urdf: the URDF's
-    effort limits, resolved as compose.build_setup does)."""
+    effort limits, resolved as compose.build_setup does); the record is data from the folder,
+    so its robot node's targets pass app.targets' allow-list before it is built."""
     from hydra.utils import instantiate
 
+    from ptsf_torch.app.targets import check_targets
     from ptsf_torch.dynamics.robots import resolve_input_limits
 
     cfg = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
+    check_targets(cfg.robot, source=f"run folder {run_dir} (.hydra/config.yaml)", prefix="robot")
     robot = instantiate(cfg.robot)
     u_min, u_max = (OmegaConf.to_container(cfg.qp)[k] for k in ("u_min", "u_max"))
     return resolve_input_limits(robot, u_min=u_min, u_max=u_max)

@@ -2,7 +2,9 @@
 
 The only place where config keys become constructor arguments (``hydra.utils.instantiate`` on
 ``_target_`` nodes, structured values by hand). Everything is validated here, before any
-expensive work; a library error is re-raised with the config key it came from.
+expensive work; a library error is re-raised with the config key it came from. The config is
+the caller's own (composed in this process); a config read back from a folder passes
+:func:`ptsf_torch.app.targets.check_targets` first (app.runs.load_run does).
 
     study = build(cfg)            # cheap: builds and checks, trains nothing
     results = study.run(out_dir)  # GP, rollouts, metrics.json, figures

@@ -318,11 +318,21 @@ except ImportError:  # pragma: no cover
     _Callback = object
 
 
+def _sweep_dir(config) -> Path | None:
+    from omegaconf import OmegaConf
+
+    path = OmegaConf.select(config, "hydra.sweep.dir", default=None)
+    return None if path is None else Path(str(path))
+
+
 class RunFolderLockCallback(_Callback):
     """Hydra callback (conf/config.yaml ``hydra.callbacks``): the run folder's lock from before
-    Hydra writes into it (``on_run_start``) to the end of the run; each multirun job's folder
-    from its start to its end (Hydra has then written the job's .hydra/ already; train.main's
-    own lock stops the job before it writes anything else)."""
+    Hydra writes into it (``on_run_start``) to the end of the run; a sweep's folder
+    (``hydra.sweep.dir``) from ``on_multirun_start``, which Hydra 1.3 calls before the sweeper
+    writes multirun.yaml and before any job's .hydra/, to the end of the sweep, so a second
+    sweep into a running one stops with nothing written; each multirun job's folder from its
+    start to its end (a subfolder, its own lock file: a job in a launcher's worker process
+    takes it while the sweep's parent holds the sweep folder's)."""
 
     def __init__(self) -> None:
         self._locks: list[RunFolderLock] = []
@@ -346,6 +356,18 @@ class RunFolderLockCallback(_Callback):
             raise SystemExit(f"Error: {err}") from None
 
     def on_run_end(self, config, **kwargs) -> None:
+        self._drop()
+
+    def on_multirun_start(self, config, **kwargs) -> None:
+        # as on_run_start: leave before the sweeper rewrites the running sweep's multirun.yaml
+        try:
+            self._take(_sweep_dir(config))
+        except RunFolderBusy as err:
+            raise SystemExit(
+                f"Error: {str(err).replace('hydra.run.dir', 'hydra.sweep.dir')}"
+            ) from None
+
+    def on_multirun_end(self, config, **kwargs) -> None:
         self._drop()
 
     def on_job_start(self, config, **kwargs) -> None:

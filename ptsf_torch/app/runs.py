@@ -13,13 +13,30 @@ and the saved GP, so a collaborator can re-simulate or deploy it without re-trai
     >>> ctrl = run.controller("ptsgpc")       # SafetyFilterController with the trained GP
     >>> u, info = ctrl(ro.t[0], ro.x[:, 0])   # u (R, m): the first input of every run again
 
-Nothing here executes code from the folder: npz arrays load with ``allow_pickle=False``, the GP
-with ``weights_only=True``; the config is YAML.
+A run folder is data, never code, and :func:`load_run` trusts none of it blindly:
+
+- **The config** is the one metrics.json records (``job.config``, the resolved config of the
+  job; the keys that do not change results, jobs.NOT_RESULT_KEYS, from the packaged defaults).
+  Hydra's ``.hydra/config.yaml``, where present, must agree with it key for key (resolved, the
+  same keys left out): a disagreement means the file was edited after the run, or a second
+  sweep into the same folder rewrote it, so the folder is refused (ArtifactError naming the
+  differing keys) rather than crediting the results to the wrong settings.
+- **Every ``_target_``** of that config is checked against the allow-list of
+  :mod:`ptsf_torch.app.targets` (ptsf_torch's own classes and functions, and those registered
+  with :func:`allow_target`) before anything is imported or built.
+- **gp.pt** must have the SHA-256 that metrics.json records under ``artifacts`` (checked before
+  the file is unpickled, with ``weights_only=True``, and its seal verified), and the loaded
+  GP's training data the recorded ``artifacts.training_data`` hash: a gp.pt copied from another
+  run, or edited and resealed, is refused. A folder written before ptsf_torch recorded these
+  hashes (no ``artifacts`` key) loads with an :class:`UnverifiedRunWarning`.
+
+npz arrays load with ``allow_pickle=False``.
 """
 
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,10 +44,17 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from ptsf_torch.app.targets import allow_target, check_targets
 from ptsf_torch.core.exceptions import ArtifactError, ConfigError, expected
 from ptsf_torch.sim.rollout import Rollout
 
-__all__ = ["Run", "load_arrays", "load_run"]
+__all__ = ["Run", "UnverifiedRunWarning", "allow_target", "load_arrays", "load_run"]
+
+
+class UnverifiedRunWarning(UserWarning):
+    """A run folder without the artifact hashes in metrics.json (written before ptsf_torch
+    recorded them): its gp.pt was loaded without checking that it belongs to the run."""
+
 
 #: the arrays of rollouts.npz that are not per-controller records
 _SHARED_KEYS = ("t", "q_ref", "_skipped")
@@ -93,15 +117,20 @@ class Run:
 
     def setup(self):
         """The study's MonteCarloSetup rebuilt from the config, with the saved GP and its error
-        bound (the bound is recomputed from the GP and the seed: the same numbers)."""
+        bound (the bound is recomputed from the GP and the seed: the same numbers). The
+        config's targets are checked again (``config`` is a public field) and gp.pt against
+        its recorded hash before it is read."""
         if self._setup is None:
             from ptsf_torch.app.compose import build_setup, error_bound
             from ptsf_torch.learning.gp import MultiOutputGP
 
+            check_targets(self.config, source=f"run folder {self.path}")
             setup, specs = build_setup(self.config)
             gp_path = self.path / "gp.pt"
             if any(s.model == "gp" for s in specs.values()):
+                _check_gp_file(gp_path, self.metrics)
                 setup.gp = MultiOutputGP.load(gp_path, device=setup.x0.device)
+                _check_training_data(gp_path, setup.gp, self.metrics)
                 setup.bound = error_bound(self.config, setup.gp)
             self._setup, self._specs = setup, specs
         return self._setup
@@ -118,8 +147,36 @@ class Run:
 
 
 def load_run(path: str | Path) -> Run:
-    """The finished run in folder ``path`` (metrics.json with ``complete: true``)."""
+    """The finished run in folder ``path`` (metrics.json with ``complete: true``), checked as
+    the module docstring says before anything is built: the config from ``job.config``, which
+    ``.hydra/config.yaml`` (if present) must match, only allowed ``_target_`` in it, and gp.pt
+    with its recorded SHA-256 (no ``artifacts`` record: an :class:`UnverifiedRunWarning`).
+
+    Raises:
+        ArtifactError: no or unfinished metrics.json, no ``job.config``, a ``.hydra/config.yaml``
+            that disagrees with it (naming the keys), or a gp.pt with another hash.
+        TargetNotAllowed: a ``_target_`` outside the allow-list (its config path and target).
+    """
     path = Path(path)
+    metrics = _read_metrics(path)
+    config = _run_config(path, metrics)
+    _check_hydra_record(path, metrics)
+    check_targets(config, source=f"run folder {path}")
+    if (path / "gp.pt").is_file():
+        if "artifacts" not in metrics:
+            warnings.warn(
+                f"{path}/metrics.json records no artifact hashes (a run folder written before "
+                "ptsf_torch recorded them): its gp.pt loads without a check that it belongs "
+                "to this run",
+                UnverifiedRunWarning,
+                stacklevel=2,
+            )
+        _check_gp_file(path / "gp.pt", metrics)
+    return Run(path, metrics, config)
+
+
+def _read_metrics(path: Path) -> dict:
+    """metrics.json of a finished run (``complete: true``)."""
     metrics_path = path / "metrics.json"
     if not metrics_path.is_file():
         raise ArtifactError(
@@ -131,29 +188,35 @@ def load_run(path: str | Path) -> Run:
         raise ArtifactError(
             expected("metrics.json", "valid JSON", f"{metrics_path}: {err}")
         ) from None
-    if metrics.get("complete") is not True:
+    if not isinstance(metrics, dict) or metrics.get("complete") is not True:
         raise ArtifactError(
             expected("path", "a finished run (metrics.json with complete: true)", str(path))
         )
-    return Run(path, metrics, _run_config(path, metrics))
+    return metrics
+
+
+def _recorded_config(path: Path, metrics: dict) -> dict:
+    """metrics.json's ``job.config`` (a dict), or an ArtifactError."""
+    config = (metrics.get("job") or {}).get("config")
+    if not isinstance(config, dict):
+        raise ArtifactError(
+            expected(
+                "path",
+                "a run recorded by ptsf_torch.train (metrics.json with job.config)",
+                f"{path} (no job.config)",
+            )
+        )
+    return config
 
 
 def _run_config(path: Path, metrics: dict) -> DictConfig:
-    """The config the run used: Hydra's .hydra/config.yaml, else metrics.json's ``job.config``
-    with the keys that do not change results (jobs.NOT_RESULT_KEYS) from the packaged defaults."""
-    hydra_file = path / ".hydra" / "config.yaml"
-    if hydra_file.is_file():
-        return OmegaConf.load(hydra_file)
-    config = (metrics.get("job") or {}).get("config")
-    if config is None:
-        raise ArtifactError(
-            expected("path", "a run with its config (job.config or .hydra/config.yaml)", str(path))
-        )
+    """The config the run used: metrics.json's ``job.config`` with the keys that do not change
+    results (jobs.NOT_RESULT_KEYS) from the packaged defaults."""
     from ptsf_torch.app.config import config_dir
     from ptsf_torch.app.jobs import NOT_RESULT_KEYS
 
-    config = dict(config)  # metrics["job"] stays as saved
-
+    config = dict(_recorded_config(path, metrics))  # metrics["job"] stays as saved
+    check_targets(config, source=f"run folder {path} (metrics.json job.config)")
     defaults = OmegaConf.load(Path(config_dir()) / "config.yaml")
     for key in NOT_RESULT_KEYS:
         if key not in config and key in defaults:
@@ -163,3 +226,101 @@ def _run_config(path: Path, metrics: dict) -> DictConfig:
                 else defaults[key]
             )
     return OmegaConf.create(config)
+
+
+def _check_hydra_record(path: Path, metrics: dict) -> None:
+    """Refuse a ``.hydra/config.yaml`` that disagrees with ``job.config`` (compared as
+    jobs.job_record normalises a config: resolved, JSON values, NOT_RESULT_KEYS left out)."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    from ptsf_torch.app.jobs import NOT_RESULT_KEYS
+
+    hydra_file = path / ".hydra" / "config.yaml"
+    if not hydra_file.is_file():
+        return
+    try:
+        saved = OmegaConf.to_container(OmegaConf.load(hydra_file), resolve=True)
+    except (OSError, ValueError, OmegaConfBaseException) as err:
+        raise ArtifactError(
+            expected(".hydra/config.yaml", "a readable, resolvable YAML config", f"{err}")
+        ) from None
+    if not isinstance(saved, dict):
+        raise ArtifactError(expected(".hydra/config.yaml", "a mapping", type(saved).__name__))
+    for key in NOT_RESULT_KEYS:
+        saved.pop(key, None)
+    saved = json.loads(json.dumps(saved))
+    differing = _differences(saved, _recorded_config(path, metrics))
+    if differing:
+        shown = ", ".join(differing[:10]) + (
+            f" (+{len(differing) - 10} more)" * (len(differing) > 10)
+        )
+        raise ArtifactError(
+            f"run folder {path}: .hydra/config.yaml disagrees with the config metrics.json "
+            f"records (job.config) at {shown}: the file was edited after the run or another "
+            "run or sweep into the same folder rewrote it, so it is unknown which settings "
+            "gave these results; refused"
+        )
+
+
+def _differences(a: object, b: object, where: str = "") -> list[str]:
+    """Dotted paths at which two JSON-like trees differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for key in sorted(set(a) | set(b), key=str):
+            sub = f"{where}.{key}" if where else str(key)
+            if key not in a or key not in b:
+                out.append(sub)
+            else:
+                out.extend(_differences(a[key], b[key], sub))
+        return out
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [
+            p for i, (x, y) in enumerate(zip(a, b)) for p in _differences(x, y, f"{where}[{i}]")
+        ]
+    return [] if a == b and type(a) is type(b) else [where or "<root>"]
+
+
+def _recorded_hash(metrics: dict, name: str) -> str | None:
+    """metrics.json ``artifacts.<name>.sha256``; None if the run recorded no artifacts (a
+    folder written before ptsf_torch recorded them: load_run warns once)."""
+    artifacts = metrics.get("artifacts")
+    if artifacts is None:
+        return None
+    digest = (artifacts.get(name) or {}).get("sha256") if isinstance(artifacts, dict) else None
+    if not (isinstance(digest, str) and len(digest) == 64):
+        raise ArtifactError(
+            expected(f"metrics.json artifacts.{name}.sha256", "64 hex digits", digest)
+        )
+    return digest
+
+
+def _check_gp_file(gp_path: Path, metrics: dict) -> None:
+    """Refuse a gp.pt whose bytes do not have the recorded SHA-256 (before it is unpickled)."""
+    from ptsf_torch.core.integrity import artifact_error, file_sha256
+
+    recorded = _recorded_hash(metrics, "gp.pt")
+    if recorded is None or not gp_path.is_file():
+        return  # a missing file: MultiOutputGP.load names it
+    actual = file_sha256(gp_path)
+    if actual != recorded:
+        raise artifact_error(
+            gp_path,
+            f"not the GP of this run: its sha256 is {actual}, metrics.json records {recorded} "
+            "(copied from another run or modified after it was written)",
+            what="GP checkpoint",
+        )
+
+
+def _check_training_data(gp_path: Path, gp, metrics: dict) -> None:
+    """Refuse a loaded GP whose training data do not have the recorded SHA-256."""
+    from ptsf_torch.core.integrity import artifact_error
+
+    recorded = _recorded_hash(metrics, "training_data")
+    actual = gp.data.sha256()
+    if recorded is not None and actual != recorded:
+        raise artifact_error(
+            gp_path,
+            f"its training data hash to sha256 {actual}, metrics.json records {recorded} "
+            "(not the data of this run)",
+            what="GP checkpoint",
+        )

@@ -43,6 +43,7 @@ __all__ = [
     "UnsealedFileWarning",
     "artifact_error",
     "content_hash",
+    "file_sha256",
     "load_state",
     "seal",
     "verify",
@@ -125,6 +126,15 @@ def content_hash(state: Mapping[str, Any]) -> str:
     h = hashlib.sha256()
     _feed(h, HASH_SCHEME, "scheme")
     _feed(h, {k: v for k, v in state.items() if k != HASH_KEY}, "state")
+    return h.hexdigest()
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of the bytes of the file at ``path`` (read in 1 MiB chunks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
     return h.hexdigest()
 
 

@@ -80,6 +80,20 @@ class TrainingData:
     def shared_inputs(self) -> bool:
         return self.inputs.shape[0] == 1
 
+    def sha256(self) -> str:
+        """Hex SHA-256 of the data's canonical bytes: for ``inputs``, ``targets``, ``noise_std``
+        and ``box`` in this order, the name, the shape and the float64 values (C order, little
+        endian). The same data give the same hash on any device and in any dtype that holds
+        them exactly (metrics.json ``artifacts.training_data``)."""
+        import hashlib
+
+        h = hashlib.sha256(b"ptsf_torch.learning.data.TrainingData/1")
+        for name in ("inputs", "targets", "noise_std", "box"):
+            t = getattr(self, name).detach().to("cpu", torch.float64).contiguous()
+            h.update(f"\n{name}:{tuple(t.shape)}:".encode())
+            h.update(t.numpy().astype("<f8", copy=False).tobytes())
+        return h.hexdigest()
+
 
 def validate_training_data(inputs: torch.Tensor, targets: torch.Tensor) -> None:
     if inputs.ndim != 3:

@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 from ptsf_torch.control.controllers import ControllerSpec
 from ptsf_torch.core.exceptions import ConfigError, expected
+from ptsf_torch.core.integrity import file_sha256
 from ptsf_torch.core.io import atomic_write_json
 from ptsf_torch.core.memory import peak_rss_gib
 from ptsf_torch.core.parallel import worker_count
@@ -135,7 +136,9 @@ class Study:
         start = time.perf_counter()
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        gp_report, bound_map = self._gp_report(out_dir) if self.needs_gp else (None, None)
+        gp_report, bound_map, artifacts = (
+            self._gp_report(out_dir) if self.needs_gp else (None, None, None)
+        )
         rollouts = run_controllers(self.setup, self.controllers)
         o = self.output
         metrics = write_results(
@@ -157,13 +160,16 @@ class Study:
         rss = peak_rss_gib()
         metrics["peak_rss_gib"] = None if math.isnan(rss) else rss  # NaN: not measurable here
         metrics.update(meta or {})
+        if artifacts is not None:
+            metrics["artifacts"] = artifacts
         metrics["complete"] = True  # written last: report and skip_finished require it
         atomic_write_json(out_dir / "metrics.json", metrics)
         return Results(metrics, rollouts, out_dir, list(metrics.get("figures", [])))
 
-    def _gp_report(self, out_dir: Path) -> tuple[dict, dict | None]:
+    def _gp_report(self, out_dir: Path) -> tuple[dict, dict | None, dict]:
         """Train the GP, check its quality and health (before any rollout), save gp.pt; returns
-        (gp report, ratio map or None)."""
+        (gp report, ratio map or None, metrics.json ``artifacts``: the SHA-256 of gp.pt's bytes
+        and of the training data, which ptsf_torch.app.runs.load_run checks)."""
         learned = self.learn()
         start = time.perf_counter()
         q = self.quality
@@ -189,4 +195,8 @@ class Study:
         report["health"] = gp_health(learned.gp, report, learned.losses, fitted=fitted)
         enforce(report["health"], on_failure=q.on_failure)
         learned.gp.save(out_dir / "gp.pt")
-        return report, bound_map
+        artifacts = {
+            "gp.pt": {"sha256": file_sha256(out_dir / "gp.pt")},
+            "training_data": {"sha256": learned.gp.data.sha256()},
+        }
+        return report, bound_map, artifacts

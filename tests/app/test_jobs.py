@@ -256,3 +256,52 @@ def test_a_hydra_run_logs_its_summary_and_config_errors_in_one_line(tmp_path):
     assert bad.returncode == 1
     assert "ConfigError: sim.dt: expected a finite number > 0 (got -1)" in bad.stderr
     assert "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) <= 5
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def test_second_sweep_into_a_running_sweep_changes_nothing(tmp_path):
+    """Before: the second sweep was refused only at its first job's start, after Hydra had
+    rewritten the running sweep's multirun.yaml and that job's .hydra/ (metrics of alpha 100,
+    a config saying 300). Now the sweep folder is locked in on_multirun_start, before Hydra
+    writes anything. The running sweep is stood in for by a process holding the sweep folder's
+    lock (as its parent does) and its job 0's (as that job does)."""
+    sweep = tmp_path / "sweep"
+    hydra_dir = sweep / "0" / ".hydra"
+    hydra_dir.mkdir(parents=True)
+    (sweep / "multirun.yaml").write_text("safety:\n  alpha: 100\n")
+    (hydra_dir / "config.yaml").write_text("safety:\n  alpha: 100\nsim:\n  horizon: 1.0\n")
+    (hydra_dir / "overrides.yaml").write_text("- safety.alpha=100\n")
+    (sweep / "0" / "train.log").write_text("running\n")
+    code = textwrap.dedent(
+        f"""
+        import time
+        from ptsf_torch.app.jobs import RunFolderLock
+        with RunFolderLock({str(sweep)!r}), RunFolderLock({str(sweep / "0")!r}):
+            print("held", flush=True)
+            time.sleep(60)
+        """
+    )
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        before = _snapshot(sweep)
+        proc = subprocess.run(
+            [sys.executable, "-m", "ptsf_torch.app.train", "-m", *TINY, "safety.alpha=300"]
+            + ["sim.horizon=0.2", f"hydra.sweep.dir={sweep}"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        after = _snapshot(sweep)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert proc.returncode != 0
+    assert f"held by pid {holder.pid}" in proc.stderr, proc.stderr[-2000:]
+    assert "hydra.sweep.dir: expected a folder no other run is writing into" in proc.stderr
+    assert sorted(after) == sorted(before)
+    for name, content in before.items():
+        assert after[name] == content, name

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +13,8 @@ import torch
 
 import ptsf_torch
 from ptsf_torch.app.jobs import job_record
-from ptsf_torch.app.runs import load_arrays, load_run
+from ptsf_torch.app.runs import UnverifiedRunWarning, allow_target, load_arrays, load_run
+from ptsf_torch.app.targets import TargetNotAllowed
 from ptsf_torch.core.exceptions import ArtifactError, ConfigError
 from ptsf_torch.dynamics.systems import Plant
 from ptsf_torch.sim.rollout import rollout
@@ -171,3 +173,229 @@ def test_a_rollout_with_another_dt_than_the_chain_is_refused(finished):
             0.01,
             2e-3,
         )
+
+
+# ---------------------------------------------------------------- a run folder is data, not code
+@pytest.fixture(scope="module")
+def other_run(tmp_path_factory):
+    """Another small study (seed 1: other d, other training data, another GP), no arrays."""
+    from hydra import compose, initialize_config_dir
+
+    from ptsf_torch.app.config import config_dir
+    from ptsf_torch.app.train import run
+
+    overrides = [*SMALL, "seed=1", "sim.horizon=0.02", "output.save_arrays=false"]
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=overrides)
+    path = tmp_path_factory.mktemp("seed1")
+    run(cfg, path, job=job_record(cfg, overrides))
+    return path
+
+
+def _copy(folder, tmp_path):
+    import shutil
+
+    return Path(shutil.copytree(folder, tmp_path / "run"))
+
+
+def _edit_job_config(folder, edit):
+    metrics = json.loads((folder / "metrics.json").read_text())
+    edit(metrics["job"]["config"])
+    (folder / "metrics.json").write_text(json.dumps(metrics))
+
+
+def _first_u(run):
+    ro = run.rollout("ptsgpc")
+    u, _ = run.controller("ptsgpc")(ro.t[0], ro.x[:, 0])
+    return u, ro.u[:, 0]
+
+
+class _Payload:
+    """Unpickling it creates ``marker`` (stands for any code an attacker would run)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        import builtins
+
+        return builtins.open, (self.marker, "w")
+
+
+def test_a_torch_load_payload_in_the_config_is_refused_before_anything_runs(finished, tmp_path):
+    """Before: controller() instantiated torch.load(weights_only=False) over the embedded
+    pickle (Hydra's blocklist stops os.system only), which ran the payload."""
+    import base64
+    import pickle
+
+    marker = tmp_path / "payload_ran"
+    folder = _copy(finished["float64"], tmp_path)
+    blob = base64.b64encode(pickle.dumps(_Payload(marker))).decode()
+    node = {
+        "_target_": "torch.load",
+        "f": {
+            "_target_": "io.BytesIO",
+            "initial_bytes": {"_target_": "base64.b64decode", "s": blob},
+        },
+        "weights_only": False,
+    }
+    _edit_job_config(folder, lambda c: c["controllers"].__setitem__("ptsgpc", node))
+    with pytest.raises(TargetNotAllowed) as info:
+        load_run(folder).controller("ptsgpc")
+    assert not marker.exists()
+    text = str(info.value)
+    where = "controllers.ptsgpc"
+    for sub, target in (("", "torch.load"), (".f", "io.BytesIO")):
+        assert f"{where}{sub}: _target_ '{target}'" in text
+    assert f"{where}.f.initial_bytes: _target_ 'base64.b64decode'" in text
+
+
+@pytest.mark.parametrize("kind", ["open", "copyfile"])
+def test_file_writing_targets_are_refused(finished, tmp_path, kind):
+    """builtins.open(mode='w') truncated a file (nested in the robot node: Hydra builds nested
+    nodes first, without the robot's dtype/device), shutil.copyfile overwrote one."""
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    if kind == "open":
+        where, node = (
+            "robot.masses",
+            {"_target_": "builtins.open", "file": str(victim), "mode": "w"},
+        )
+    else:
+        source = tmp_path / "junk.txt"
+        source.write_text("junk")
+        where = "controllers.ptsc"
+        node = {"_target_": "shutil.copyfile", "src": str(source), "dst": str(victim)}
+    folder = _copy(finished["float64"], tmp_path)
+    section, key = where.split(".")
+    _edit_job_config(folder, lambda c: c[section].__setitem__(key, node))
+    with pytest.raises(TargetNotAllowed, match=rf"{where}: _target_ '{node['_target_']}'"):
+        load_run(folder).controller("ptsgpc")
+    assert victim.read_text() == "precious"
+
+
+def test_a_user_registered_target_is_allowed(finished, tmp_path, monkeypatch):
+    """A robot class of the user's own package loads once registered, with the recorded u."""
+    from ptsf_torch.app import targets
+
+    monkeypatch.setattr(targets, "_registered", set())
+    package = tmp_path / "pkg"
+    package.mkdir()
+    (package / "my_robots.py").write_text(
+        "from ptsf_torch.dynamics.robots import TwoLinkArm as MyArm\n"
+    )
+    monkeypatch.syspath_prepend(str(package))
+    folder = _copy(finished["float64"], tmp_path)
+    _edit_job_config(folder, lambda c: c["robot"].__setitem__("_target_", "my_robots.MyArm"))
+    with pytest.raises(TargetNotAllowed, match="robot: _target_ 'my_robots.MyArm'"):
+        load_run(folder)
+    allow_target("my_robots.MyArm")
+    u, recorded = _first_u(load_run(folder))
+    torch.testing.assert_close(u, recorded, rtol=0, atol=1e-9)
+
+
+def _compose_small(*extra):
+    from hydra import compose, initialize_config_dir
+
+    from ptsf_torch.app.config import config_dir
+
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+        return compose(config_name="config", overrides=[*SMALL, *extra])
+
+
+def test_a_hydra_config_edited_after_the_run_is_refused(finished, tmp_path):
+    """Before: .hydra/config.yaml won over job.config, so a rewritten file (an edit, or a
+    second sweep into the folder) credited the results to other settings."""
+    from omegaconf import OmegaConf
+
+    folder = _copy(finished["float64"], tmp_path)
+    (folder / ".hydra").mkdir()
+    honest = _compose_small("output.array_dtype=float64", "progress=true")  # not a result key
+    OmegaConf.save(honest, folder / ".hydra" / "config.yaml")
+    u, recorded = _first_u(load_run(folder))  # the honest record agrees
+    torch.testing.assert_close(u, recorded, rtol=0, atol=1e-9)
+
+    edited = _compose_small("output.array_dtype=float64", "safety.alpha=300", "sim.horizon=0.2")
+    OmegaConf.save(edited, folder / ".hydra" / "config.yaml")
+    with pytest.raises(ArtifactError, match="disagrees") as info:
+        load_run(folder)
+    assert "at safety.alpha, sim.horizon:" in str(info.value)
+
+
+def _reseal(path, edit):
+    from ptsf_torch.core.integrity import load_state, seal
+
+    state = load_state(path)
+    edit(state)
+    torch.save(seal(state), path)
+
+
+def test_a_gp_from_another_run_is_refused(finished, other_run, tmp_path):
+    """Before: another run's sealed gp.pt loaded silently (another GP, other inputs u)."""
+    import shutil
+
+    folder = _copy(finished["float64"], tmp_path)
+    shutil.copyfile(other_run / "gp.pt", folder / "gp.pt")
+    with pytest.raises(ArtifactError, match="not the GP of this run") as info:
+        load_run(folder).controller("ptsgpc")
+    recorded = json.loads((finished["float64"] / "metrics.json").read_text())["artifacts"]
+    assert str(folder / "gp.pt") in str(info.value)
+    assert f"records {recorded['gp.pt']['sha256']}" in str(info.value)
+
+
+def test_a_gp_edited_and_resealed_is_refused(finished, tmp_path):
+    """The seal is a plain SHA-256 of the content: anyone recomputes it after an edit."""
+    folder = _copy(finished["float64"], tmp_path)
+
+    def scale_lengthscales(state):
+        for key in state["model"]:
+            if "lengthscale" in key:
+                state["model"][key] = state["model"][key] * 3.0
+
+    _reseal(folder / "gp.pt", scale_lengthscales)
+    with pytest.raises(ArtifactError, match="not the GP of this run"):
+        load_run(folder)
+
+
+def test_gp_training_data_are_checked_against_the_record(finished, tmp_path):
+    """Resealed gp.pt with other targets and its new file hash written into metrics.json:
+    the training-data hash still refuses it."""
+    from ptsf_torch.core.integrity import file_sha256
+
+    folder = _copy(finished["float64"], tmp_path)
+    _reseal(folder / "gp.pt", lambda s: s.__setitem__("targets", s["targets"] + 1.0))
+    metrics = json.loads((folder / "metrics.json").read_text())
+    metrics["artifacts"]["gp.pt"]["sha256"] = file_sha256(folder / "gp.pt")
+    (folder / "metrics.json").write_text(json.dumps(metrics))
+    with pytest.raises(ArtifactError, match="training data hash to sha256"):
+        load_run(folder).setup()
+
+
+def test_metrics_record_the_artifact_hashes(finished):
+    from ptsf_torch.core.integrity import file_sha256
+    from ptsf_torch.learning.gp import MultiOutputGP
+
+    artifacts = json.loads((finished["float64"] / "metrics.json").read_text())["artifacts"]
+    gp_path = finished["float64"] / "gp.pt"
+    assert artifacts["gp.pt"]["sha256"] == file_sha256(gp_path)
+    assert artifacts["training_data"]["sha256"] == MultiOutputGP.load(gp_path).data.sha256()
+
+
+def test_a_folder_without_artifact_hashes_loads_with_a_warning(finished, tmp_path):
+    folder = _copy(finished["float64"], tmp_path)
+    metrics = json.loads((folder / "metrics.json").read_text())
+    del metrics["artifacts"]
+    (folder / "metrics.json").write_text(json.dumps(metrics))
+    with pytest.warns(UnverifiedRunWarning, match="records no artifact hashes"):
+        run = load_run(folder)
+    u, recorded = _first_u(run)
+    torch.testing.assert_close(u, recorded, rtol=0, atol=1e-9)
+
+
+def test_a_folder_without_job_config_is_refused(finished, tmp_path):
+    folder = _copy(finished["float64"], tmp_path)
+    metrics = json.loads((folder / "metrics.json").read_text())
+    del metrics["job"]
+    (folder / "metrics.json").write_text(json.dumps(metrics))
+    with pytest.raises(ArtifactError, match="no job.config"):
+        load_run(folder)
