@@ -335,43 +335,45 @@ class RunFolderLockCallback(_Callback):
     takes it while the sweep's parent holds the sweep folder's)."""
 
     def __init__(self) -> None:
-        self._locks: list[RunFolderLock] = []
+        # per scope ("run", "sweep", "job"): a job that failed to take its folder must not
+        # release the sweep's lock at its end
+        self._locks: dict[str, list[RunFolderLock]] = {"run": [], "sweep": [], "job": []}
 
-    def _take(self, folder: Path | None) -> None:
+    def _take(self, scope: str, folder: Path | None) -> None:
         if folder is not None:
             lock = RunFolderLock(folder)
             lock.acquire()
-            self._locks.append(lock)
+            self._locks[scope].append(lock)
 
-    def _drop(self) -> None:
-        if self._locks:
-            self._locks.pop().release()
+    def _drop(self, scope: str) -> None:
+        if self._locks[scope]:
+            self._locks[scope].pop().release()
 
     def on_run_start(self, config, **kwargs) -> None:
         # Hydra turns a callback's exceptions into warnings: leave with the message instead,
         # before Hydra writes .hydra/ and the log into the other run's folder
         try:
-            self._take(_run_dir(config))
+            self._take("run", _run_dir(config))
         except RunFolderBusy as err:
             raise SystemExit(f"Error: {err}") from None
 
     def on_run_end(self, config, **kwargs) -> None:
-        self._drop()
+        self._drop("run")
 
     def on_multirun_start(self, config, **kwargs) -> None:
         # as on_run_start: leave before the sweeper rewrites the running sweep's multirun.yaml
         try:
-            self._take(_sweep_dir(config))
+            self._take("sweep", _sweep_dir(config))
         except RunFolderBusy as err:
             raise SystemExit(
                 f"Error: {str(err).replace('hydra.run.dir', 'hydra.sweep.dir')}"
             ) from None
 
     def on_multirun_end(self, config, **kwargs) -> None:
-        self._drop()
+        self._drop("sweep")
 
     def on_job_start(self, config, **kwargs) -> None:
-        self._take(_job_dir(config))  # re-entrant: in a single run, the run folder again
+        self._take("job", _job_dir(config))  # re-entrant: in a single run, the run folder again
 
     def on_job_end(self, config, **kwargs) -> None:
-        self._drop()
+        self._drop("job")

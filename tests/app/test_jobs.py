@@ -305,3 +305,42 @@ def test_second_sweep_into_a_running_sweep_changes_nothing(tmp_path):
     assert sorted(after) == sorted(before)
     for name, content in before.items():
         assert after[name] == content, name
+
+
+def _busy_elsewhere(folder: Path) -> bool:
+    """Whether another process finds ``folder`` locked."""
+    code = textwrap.dedent(
+        f"""
+        from ptsf_torch.app.jobs import RunFolderBusy, RunFolderLock
+        try:
+            RunFolderLock({str(folder)!r}).acquire()
+            print("free")
+        except RunFolderBusy:
+            print("busy")
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    return out.stdout.strip() == "busy"
+
+
+def test_a_job_that_cannot_take_its_folder_keeps_the_sweep_locked(tmp_path):
+    """A job whose folder is busy fails in on_job_start; its on_job_end must not release the
+    lock of the sweep, which goes on with its next jobs (basic launcher: one process)."""
+    from omegaconf import OmegaConf
+
+    sweep = tmp_path / "sweep"
+    cfg = OmegaConf.create({"hydra": {"sweep": {"dir": str(sweep)}}})
+    job0 = OmegaConf.create({"hydra": {"runtime": {"output_dir": str(sweep / "0")}}})
+    callback = jobs.RunFolderLockCallback()
+    callback.on_multirun_start(config=cfg)
+    holder = _holder(sweep / "0", 60)
+    try:
+        with pytest.raises(RunFolderBusy):
+            callback.on_job_start(config=job0)
+        callback.on_job_end(config=job0)
+        assert _busy_elsewhere(sweep)
+    finally:
+        holder.kill()
+        holder.wait()
+    callback.on_multirun_end(config=cfg)
+    assert not _busy_elsewhere(sweep)

@@ -470,3 +470,23 @@ def test_state_saves_every_constructor_argument():
     other = {"self", "data", "mean_function", "_estimate_mean"}
     params = set(inspect.signature(MultiOutputGP.__init__).parameters)
     assert params == saved | in_state_dict | other, params - saved - in_state_dict - other
+
+
+def test_training_data_hash_is_canonical():
+    """The same values give one hash in float32 and float64; any value, shape or field change
+    gives another (metrics.json artifacts.training_data)."""
+    inputs = torch.tensor([[[0.0, 0.5], [1.0, -0.25]]], dtype=F64)
+    targets = torch.tensor([[[1.0, 2.0], [3.0, 4.0]]], dtype=F64)
+    box = torch.tensor([[-1.0, 1.0], [-1.0, 1.0]], dtype=F64)
+    noise = torch.tensor([0.01, 0.01], dtype=F64)
+    digest = TrainingData(inputs, targets, noise, box).sha256()
+    assert len(digest) == 64
+    same = TrainingData(inputs.float(), targets.float(), noise, box.float())
+    assert same.sha256() == digest
+    other = [
+        TrainingData(inputs, targets + 1e-12, noise, box),
+        TrainingData(inputs, targets, noise * 2, box),
+        TrainingData(inputs, targets, noise, box * 2),
+        TrainingData(inputs.expand(2, 2, 2), targets.expand(2, 2, 2), noise, box),
+    ]
+    assert len({d.sha256() for d in other} | {digest}) == 5
