@@ -16,7 +16,8 @@ and the saved GP, so a collaborator can re-simulate or deploy it without re-trai
 A run folder is data, never code, and :func:`load_run` trusts none of it blindly:
 
 - **The config** is the one metrics.json records (``job.config``, the resolved config of the
-  job; the keys that do not change results, jobs.NOT_RESULT_KEYS, from the packaged defaults).
+  job; the keys that do not change results, jobs.NOT_RESULT_KEYS, from the packaged defaults);
+  a folder without it (not written by ``ptsf_torch.train``) is refused.
   Hydra's ``.hydra/config.yaml``, where present, must agree with it key for key (resolved, the
   same keys left out): a disagreement means the file was edited after the run, or a second
   sweep into the same folder rewrote it, so the folder is refused (ArtifactError naming the
@@ -197,7 +198,8 @@ def _read_metrics(path: Path) -> dict:
 
 def _recorded_config(path: Path, metrics: dict) -> dict:
     """metrics.json's ``job.config`` (a dict), or an ArtifactError."""
-    config = (metrics.get("job") or {}).get("config")
+    job = metrics.get("job")
+    config = job.get("config") if isinstance(job, dict) else None
     if not isinstance(config, dict):
         raise ArtifactError(
             expected(
