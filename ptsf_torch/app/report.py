@@ -15,10 +15,8 @@ by ``ptsf_torch.app.train.main``); a job folder with neither, or a job of the sw
   barriers of min_h), ``<name>.tracking_rmse``, ``<name>.qp_infeasible_steps``;
   ``gp.uniform_coverage``, ``gp.trajectory_uniform_coverage``, ``gp.pointwise_coverage`` and
   ``time_s`` (total wall time);
-- metadata that is not a table column: ``overrides`` (the job's override strings; of a
-  finished job those metrics.json records with its results, warning if ``.hydra/overrides.yaml``
-  disagrees) and ``filtered_controllers`` (controllers with a safety filter, from
-  ``.hydra/config.yaml``).
+- metadata that is not a table column: ``overrides`` (the job's override strings) and
+  ``filtered_controllers`` (controllers with a safety filter, from ``.hydra/config.yaml``).
 
 ``write_report`` writes ``report.csv``, ``report.md`` and one ``report_<key>.png`` per swept key
 (the headline metric against that key, mean over the other keys plus every job as a dot). Reading
@@ -34,7 +32,6 @@ import json
 import math
 import re
 import sys
-import warnings
 from pathlib import Path
 
 import yaml
@@ -134,24 +131,6 @@ def _filtered(job_dir: Path, metrics: dict | None) -> list[str]:
     return [n for n in names if n != "nominal"]
 
 
-def _recorded_overrides(job_dir: Path, metrics: dict, from_hydra: list[str]) -> list[str]:
-    """A finished job's overrides as metrics.json records them with its results (``job``);
-    Hydra's overrides.yaml where there is no record. A disagreement (the file edited, or
-    rewritten by another sweep into the folder) is warned about: the results belong to the
-    recorded settings."""
-    recorded = (metrics.get("job") or {}).get("overrides") if isinstance(metrics, dict) else None
-    if not isinstance(recorded, list):
-        return from_hydra
-    recorded = [str(o) for o in recorded]
-    if recorded != from_hydra:
-        warnings.warn(
-            f"{job_dir}: .hydra/overrides.yaml {from_hydra} disagrees with the overrides "
-            f"metrics.json records with the results {recorded}: the report uses the recorded ones",
-            stacklevel=3,
-        )
-    return recorded
-
-
 def _read_job(root: Path, job_dir: Path) -> dict:
     overrides = [str(o) for o in (_load_yaml(job_dir / ".hydra" / "overrides.yaml") or [])]
     row = {"job": job_dir.relative_to(root).as_posix(), "status": MISSING, "error": None}
@@ -166,7 +145,6 @@ def _read_job(root: Path, job_dir: Path) -> dict:
         row["status"] = FINISHED if complete else INCOMPLETE
         if complete:
             row.update(_metric_columns(metrics))
-            row["overrides"] = _recorded_overrides(job_dir, metrics, overrides)
     row["filtered_controllers"] = _filtered(job_dir, metrics if isinstance(metrics, dict) else None)
     return row
 

@@ -344,18 +344,3 @@ def test_a_job_that_cannot_take_its_folder_keeps_the_sweep_locked(tmp_path):
         holder.wait()
     callback.on_multirun_end(config=cfg)
     assert not _busy_elsewhere(sweep)
-
-
-def test_report_credits_results_to_the_overrides_recorded_with_them(tmp_path):
-    """A job's overrides.yaml rewritten after its run (alpha 300) while its metrics.json
-    records alpha 100: the row says 100, with a warning."""
-    for job, (on_file, recorded) in enumerate([("300", "100"), ("400", "400")]):
-        folder = tmp_path / str(job)
-        (folder / ".hydra").mkdir(parents=True)
-        (folder / ".hydra" / "overrides.yaml").write_text(f"- safety.alpha={on_file}\n")
-        metrics = {"controllers": {}, "complete": True}
-        metrics["job"] = {"overrides": [f"safety.alpha={recorded}"]}
-        (folder / "metrics.json").write_text(json.dumps(metrics))
-    with pytest.warns(UserWarning, match=r"disagrees with the overrides metrics.json records"):
-        rows = collect(tmp_path)
-    assert [(r["job"], r["safety.alpha"]) for r in rows] == [("0", 100), ("1", 400)]
