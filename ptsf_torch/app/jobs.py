@@ -9,7 +9,8 @@ folder, stale temporary files and error.json.
   ``<dir>/.ptsf.lock`` (released by the kernel if the process dies, so a killed run never
   leaves a stale lock); a second run into a busy folder fails at once with the holder's pid.
   :class:`RunFolderLockCallback` takes the lock in Hydra's ``on_run_start``, before Hydra writes
-  ``.hydra/config.yaml``, so the second run cannot overwrite the first one's config either.
+  ``.hydra/config.yaml``, so the second run cannot overwrite the first one's config either; a
+  sweep's folder likewise in ``on_multirun_start``, before multirun.yaml and any job's .hydra/.
 - **Debris**: temporary files of ``ptsf_torch.core.io``'s atomic writes (``.<name>.*.tmp``) left by a
   killed run are removed when the next run takes the folder.
 """
