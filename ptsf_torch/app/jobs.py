@@ -9,7 +9,8 @@ folder, stale temporary files and error.json.
   ``<dir>/.ptsf.lock`` (released by the kernel if the process dies, so a killed run never
   leaves a stale lock); a second run into a busy folder fails at once with the holder's pid.
   :class:`RunFolderLockCallback` takes the lock in Hydra's ``on_run_start``, before Hydra writes
-  ``.hydra/config.yaml``, so the second run cannot overwrite the first one's config either.
+  ``.hydra/config.yaml``, so the second run cannot overwrite the first one's config either; a
+  sweep's folder likewise in ``on_multirun_start``, before multirun.yaml and any job's .hydra/.
 - **Debris**: temporary files of ``ptsf_torch.core.io``'s atomic writes (``.<name>.*.tmp``) left by a
   killed run are removed when the next run takes the folder.
 """
@@ -319,38 +320,62 @@ except ImportError:  # pragma: no cover
     _Callback = object
 
 
+def _sweep_dir(config) -> Path | None:
+    from omegaconf import OmegaConf
+
+    path = OmegaConf.select(config, "hydra.sweep.dir", default=None)
+    return None if path is None else Path(str(path))
+
+
 class RunFolderLockCallback(_Callback):
     """Hydra callback (conf/config.yaml ``hydra.callbacks``): the run folder's lock from before
-    Hydra writes into it (``on_run_start``) to the end of the run; each multirun job's folder
-    from its start to its end (Hydra has then written the job's .hydra/ already; train.main's
-    own lock stops the job before it writes anything else)."""
+    Hydra writes into it (``on_run_start``) to the end of the run; a sweep's folder
+    (``hydra.sweep.dir``) from ``on_multirun_start``, which Hydra 1.3 calls before the sweeper
+    writes multirun.yaml and before any job's .hydra/, to the end of the sweep, so a second
+    sweep into a running one stops with nothing written; each multirun job's folder from its
+    start to its end (a subfolder, its own lock file: a job in a launcher's worker process
+    takes it while the sweep's parent holds the sweep folder's)."""
 
     def __init__(self) -> None:
-        self._locks: list[RunFolderLock] = []
+        # per scope ("run", "sweep", "job"): a job that failed to take its folder must not
+        # release the sweep's lock at its end
+        self._locks: dict[str, list[RunFolderLock]] = {"run": [], "sweep": [], "job": []}
 
-    def _take(self, folder: Path | None) -> None:
+    def _take(self, scope: str, folder: Path | None) -> None:
         if folder is not None:
             lock = RunFolderLock(folder)
             lock.acquire()
-            self._locks.append(lock)
+            self._locks[scope].append(lock)
 
-    def _drop(self) -> None:
-        if self._locks:
-            self._locks.pop().release()
+    def _drop(self, scope: str) -> None:
+        if self._locks[scope]:
+            self._locks[scope].pop().release()
 
     def on_run_start(self, config, **kwargs) -> None:
         # Hydra turns a callback's exceptions into warnings: leave with the message instead,
         # before Hydra writes .hydra/ and the log into the other run's folder
         try:
-            self._take(_run_dir(config))
+            self._take("run", _run_dir(config))
         except RunFolderBusy as err:
             raise SystemExit(f"Error: {err}") from None
 
     def on_run_end(self, config, **kwargs) -> None:
-        self._drop()
+        self._drop("run")
+
+    def on_multirun_start(self, config, **kwargs) -> None:
+        # as on_run_start: leave before the sweeper rewrites the running sweep's multirun.yaml
+        try:
+            self._take("sweep", _sweep_dir(config))
+        except RunFolderBusy as err:
+            raise SystemExit(
+                f"Error: {str(err).replace('hydra.run.dir', 'hydra.sweep.dir')}"
+            ) from None
+
+    def on_multirun_end(self, config, **kwargs) -> None:
+        self._drop("sweep")
 
     def on_job_start(self, config, **kwargs) -> None:
-        self._take(_job_dir(config))  # re-entrant: in a single run, the run folder again
+        self._take("job", _job_dir(config))  # re-entrant: in a single run, the run folder again
 
     def on_job_end(self, config, **kwargs) -> None:
-        self._drop()
+        self._drop("job")
