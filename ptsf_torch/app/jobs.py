@@ -244,7 +244,9 @@ def write_error(out_dir: Path, err: BaseException, overrides: list[str]) -> None
 # --- one run per folder --------------------------------------------------------------------
 class RunFolderLock:
     """Exclusive lock of a run folder, re-entrant within one process (the Hydra callback and
-    ``train.main`` both take it). Usable as a context manager."""
+    ``train.main`` both take it). Usable as a context manager. Not inherited: a forked child
+    (a worker of core.parallel) closes its copies of the descriptors, so a child outliving its
+    parent cannot keep the folder locked."""
 
     _held: dict[Path, tuple[int, int]] = {}  # folder -> (fd, depth), this process
 
@@ -290,12 +292,28 @@ class RunFolderLock:
             fcntl.flock(fd, fcntl.LOCK_UN)
             os.close(fd)
 
+    @classmethod
+    def _forget_in_child(cls) -> None:
+        """In a forked child (os.register_at_fork): close the inherited lock descriptors without
+        unlocking (the lock belongs to the open file description the parent still holds), so a
+        child that outlives its parent cannot keep the folder locked."""
+        for fd, _ in cls._held.values():
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        cls._held.clear()
+
     def __enter__(self) -> RunFolderLock:
         self.acquire()
         return self
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=RunFolderLock._forget_in_child)
 
 
 def _run_dir(config) -> Path | None:

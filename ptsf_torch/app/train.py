@@ -28,6 +28,7 @@ from ptsf_torch.app.jobs import (
     set_aside_previous,
     write_error,
 )
+from ptsf_torch.app.signals import JobTerminated, exit_status, stop_on_signals
 from ptsf_torch.core.exceptions import PTSFError
 from ptsf_torch.core.progress import job_scope
 from ptsf_torch.study.experiment import (
@@ -84,12 +85,19 @@ def main(cfg: DictConfig) -> None:
     A job whose directory already holds a complete metrics.json of the same config, code and
     library versions is skipped when ``skip_finished`` is true (default); a failing job writes
     error.json (type, message, traceback, overrides) into its directory and re-raises, so the
-    job still counts as failed.
+    job still counts as failed. So does a job stopped by SIGTERM or Ctrl-C (app.signals): its
+    worker processes are stopped before the lock is released, metrics.json is absent or
+    complete, and SIGTERM exits with status 143 (128 + 15).
     """
     hc = HydraConfig.get()
     out_dir = Path(hc.runtime.output_dir)
     overrides = [str(o) for o in hc.overrides.task]
-    with _compact_errors(), RunFolderLock(out_dir), job_scope(_sweep_label(hc)):
+    with (
+        _compact_errors(),
+        RunFolderLock(out_dir),
+        stop_on_signals(),  # inside the lock: workers stop before it is released
+        job_scope(_sweep_label(hc)),
+    ):
         try:
             job = job_record(cfg, overrides)
             if is_finished(cfg, out_dir, job):
@@ -102,9 +110,12 @@ def main(cfg: DictConfig) -> None:
                 run_finetune(cfg, out_dir)
                 return
             run(cfg, out_dir, job=job)
-        except Exception as err:
+        except (Exception, KeyboardInterrupt) as err:
             write_error(out_dir, err, overrides)
             raise
+        except JobTerminated as err:
+            write_error(out_dir, err, overrides)
+            raise SystemExit(exit_status(err)) from err
 
 
 def _sweep_label(hc) -> str | None:

@@ -15,6 +15,7 @@ __all__ = [
     "SimulationError",
     "SolverError",
     "ArtifactError",
+    "WorkerError",
     "expected",
 ]
 
@@ -52,6 +53,12 @@ class ArtifactError(PTSFError, ValueError):
     not a torch zip archive, truncated, corrupted (CRC or integrity hash mismatch), unsafe to
     unpickle, or without the expected content. The message names the file and the reason in
     one line (ptsf_torch.core.integrity)."""
+
+
+class WorkerError(PTSFError, RuntimeError):
+    """A worker process (core.parallel) died while its results were awaited: killed by a signal
+    (the out-of-memory killer's SIGKILL) or exited; the message names the item it was running,
+    its pid and its exit code or signal."""
 
 
 def expected(name: str, form: str, got: object) -> str:

@@ -264,9 +264,16 @@ def _ratios(gp, bound, d_true, input_map, x, description, keep_maps, workers: in
         return _fold(gp, bound, d_true, input_map, x, plan, keep_maps)
     size = -(-len(plan) // workers)
     blocks = [plan[i : i + size] for i in range(0, len(plan), size)]
+
+    def label(i: int) -> str:
+        return f"bound check block {i} ({len(blocks[i])} chunks from check point {blocks[i][0][0]})"
+
     parts = dict(
         map_forked(
-            lambda block: _fold(gp, bound, d_true, input_map, x, block, False)[0], blocks, workers
+            lambda block: _fold(gp, bound, d_true, input_map, x, block, False)[0],
+            blocks,
+            workers,
+            label=label,
         )
     )
     acc = parts[0]

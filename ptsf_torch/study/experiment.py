@@ -255,7 +255,8 @@ def run_controllers(
     workers = worker_count(setup.workers, len(order), device=setup.x0.device)
     start, out = time.perf_counter(), {}
     simulate = functools.partial(_simulate, setup, specs, derive=workers > 1)
-    for i, (ro, timings) in map_forked(simulate, order, workers):
+    label = lambda i: f"controller {order[i]!r} (simulation)"  # noqa: E731
+    for i, (ro, timings) in map_forked(simulate, order, workers, label=label):
         name = order[i]
         out[name] = ro
         for key, seconds in timings.items():
@@ -771,7 +772,8 @@ def _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animat
             functools.partial(_ratio_figure, setup, bound_map, shown, out_dir, formats, plot_runs)
         )
     workers = worker_count(setup.workers, len(tasks), device=setup.x0.device)
-    pending = map_forked(lambda task: task(), tasks, workers)
+    label = lambda i: _figure_label(tasks[i])  # noqa: E731
+    pending = map_forked(lambda task: task(), tasks, workers, label=label)
 
     def finish() -> list[str]:
         names: list[list[str]] = [[] for _ in tasks]
@@ -781,6 +783,12 @@ def _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animat
         return [Path(p).name for paths in names for p in paths]
 
     return finish
+
+
+def _figure_label(task) -> str:
+    """A figure task as a worker's error names it: its key (_figure_tasks) or its function."""
+    name = getattr(task, "__name__", None) or getattr(getattr(task, "func", None), "__name__", "")
+    return f"figure task {name!r}"
 
 
 @dataclass
@@ -1209,7 +1217,9 @@ def _figure_tasks(
     tasks: list[Callable[[], list[str]]] = []
 
     def add(key: str, draw: Callable, *args, **kwargs) -> None:
-        tasks.append(lambda: plots.save_figure(draw(*args, **kwargs), out_dir, key, formats))
+        task = lambda: plots.save_figure(draw(*args, **kwargs), out_dir, key, formats)  # noqa: E731
+        task.__name__ = key  # (names the figure in a worker's error)
+        tasks.append(task)
 
     if setup.system.block_dim == 2:
         add("joint_space", _joint_space_figure, setup, rollouts, names, t, q_ref, plot_runs)

@@ -84,6 +84,33 @@ def test_lock_is_released_when_the_holder_dies(tmp_path):
     assert (tmp_path / jobs.LOCK_NAME).read_text() == ""
 
 
+def test_a_forked_child_does_not_keep_the_lock(tmp_path):
+    """A child forked while the lock is held (a worker of core.parallel) closes its copy of the
+    lock's descriptor: when the holder dies, the folder is free at once although the child
+    still runs (flock belongs to the open file description, which the child shared)."""
+    code = textwrap.dedent(
+        f"""
+        import os, time
+        from ptsf_torch.app.jobs import RunFolderLock
+        with RunFolderLock({str(tmp_path)!r}):
+            child = os.fork()
+            if child == 0:
+                time.sleep(30)
+                os._exit(0)
+            print(child, flush=True)
+            os._exit(0)  # the holder dies; the child sleeps on
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    child = int(proc.stdout.readline())
+    try:
+        proc.wait(timeout=30)
+        with RunFolderLock(tmp_path):  # not refused naming the dead holder's pid
+            pass
+    finally:
+        os.kill(child, signal.SIGKILL)
+
+
 def test_lock_is_reentrant_within_a_process(tmp_path):
     outer, inner = RunFolderLock(tmp_path), RunFolderLock(tmp_path / "." / "")
     with outer, inner:

@@ -1,8 +1,18 @@
-"""Forked worker processes (ptsf_torch.core.parallel): results, errors, shutdown, worker count."""
+"""Forked worker processes (ptsf_torch.core.parallel): results, errors, shutdown, worker count,
+and no hang and no orphan when a process dies (a worker, or the parent by SIGTERM / SIGKILL).
 
+The death tests run their map in a child Python process with a hard timeout, so that a
+regression (a map waiting forever for a dead worker) fails instead of hanging the suite."""
+
+import json
 import multiprocessing
 import os
+import signal
+import subprocess
+import sys
+import textwrap
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -86,3 +96,147 @@ def test_a_daemonic_worker_gets_one_worker_not_an_error():
     with multiprocessing.get_context("fork").Pool(1) as pool:
         assert pool.map(_workers_inside_a_daemon, [0]) == [1]
     assert worker_count(4, 4, device=CPU) == 4  # here, in the main process
+
+
+# --- a process that dies: no hang, no orphan ---------------------------------------------------
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, dead but not yet reaped, does not)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    except OSError:  # no /proc: ask the kernel (a zombie counts as alive there)
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+    return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+
+
+def _gone_within(pids, seconds: float) -> list[int]:
+    """The pids still alive after waiting up to ``seconds`` for them to end."""
+    deadline = time.monotonic() + seconds
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return [p for p in pids if _alive(p)]
+
+
+def _python(code: str, *args: str, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(code), *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kwargs,
+    )
+
+
+#: maps of 4 items in 2 workers, one per way of dying (argv[2:]): item 1 dies once the others
+#: sleep in their items; a JSON line per map: the error, its seconds, the workers still alive
+_DYING_WORKER = """
+    import json, os, signal, sys, time
+    from pathlib import Path
+    from ptsf_torch.core.parallel import map_forked
+
+    for how in sys.argv[2:]:
+        pids = Path(sys.argv[1]) / how
+        pids.mkdir()
+
+        def task(x):
+            (pids / str(os.getpid())).touch()
+            if x == 1:
+                time.sleep(0.5)
+                os._exit(3) if how == "exit" else os.kill(os.getpid(), signal.SIGKILL)
+            time.sleep(20)
+
+        start = time.monotonic()
+        try:
+            dict(map_forked(task, [0, 1, 2, 3], 2))
+            out = {"error": None}
+        except Exception as err:
+            out = {"error": type(err).__name__, "message": str(err)}
+        out["seconds"] = time.monotonic() - start
+        out["workers"] = [int(p.name) for p in pids.iterdir()]
+        out["alive"] = [pid for pid in out["workers"] if Path(f"/proc/{pid}").exists()]
+        print(json.dumps(out), flush=True)
+"""
+
+
+def test_a_worker_that_dies_fails_the_map_naming_its_item_and_stops_the_others(tmp_path):
+    """A worker ending by os._exit(3) or killed by SIGKILL (the OOM killer's signal):
+    WorkerError within seconds, naming the item, the pid and the exit code or signal; the other
+    worker (asleep in its item) is stopped, not left running. (multiprocessing.Pool waited
+    forever here.)"""
+    proc = _python(_DYING_WORKER, str(tmp_path), "exit", "sigkill")
+    try:
+        stdout, stderr = proc.communicate(timeout=40)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        stdout, stderr = proc.communicate()
+        pytest.fail(f"map_forked hung on a dead worker; it printed {stdout!r}")
+    finally:
+        for pid in [int(p.name) for p in tmp_path.glob("*/*")]:  # (a failing run's orphans)
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+    lines = [json.loads(line) for line in stdout.strip().splitlines()]
+    assert len(lines) == 2, stderr
+    for out, end in zip(lines, ["exit code 3", "killed by SIGKILL"], strict=True):
+        assert out["error"] == "WorkerError", out
+        assert "while running item 1" in out["message"] and end in out["message"], out
+        assert out["seconds"] < 10.0
+        assert len(out["workers"]) == 2 and out["alive"] == [], "a worker was left running"
+
+
+#: a process holding a run folder's lock while 2 workers sleep in their items (argv: folder)
+_LOCK_HOLDER = """
+    import os, sys, time
+    from pathlib import Path
+    from ptsf_torch.app.jobs import RunFolderLock
+    from ptsf_torch.core.parallel import map_forked
+
+    folder = Path(sys.argv[1])
+
+    def task(x):
+        (folder / f"worker.{os.getpid()}").touch()
+        time.sleep(60)
+
+    with RunFolderLock(folder / "run"):
+        pending = map_forked(task, [0, 1], 2)
+        while len(list(folder.glob("worker.*"))) < 2:
+            time.sleep(0.02)
+        print("ready", flush=True)
+        list(pending)
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_workers_die_with_their_parent_and_do_not_keep_its_folder_lock(tmp_path, sig):
+    """A parent (holding a run folder's lock) ended by SIGTERM (timeout, kill, Slurm, systemd)
+    or SIGKILL: its sleeping workers end with it (PR_SET_PDEATHSIG) and, not holding the lock's
+    descriptor (RunFolderLock closes it in a forked child), leave the folder free at once."""
+    from ptsf_torch.app.jobs import RunFolderBusy, RunFolderLock
+
+    proc = _python(_LOCK_HOLDER, str(tmp_path))
+    try:
+        assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
+        workers = [int(p.name.split(".")[1]) for p in tmp_path.glob("worker.*")]
+        with pytest.raises(RunFolderBusy):  # held by the parent
+            RunFolderLock(tmp_path / "run").acquire()
+        proc.send_signal(sig)
+        proc.wait(timeout=10)
+        alive = _gone_within(workers, 5.0)
+        free = True
+        try:
+            RunFolderLock(tmp_path / "run").acquire()
+            RunFolderLock(tmp_path / "run").release()
+        except RunFolderBusy:
+            free = False
+    finally:
+        proc.kill()
+        proc.communicate()
+        for pid in [int(p.name.split(".")[1]) for p in tmp_path.glob("worker.*")]:
+            if _alive(pid):  # (a failing run's orphans)
+                os.kill(pid, signal.SIGKILL)
+    assert len(workers) == 2 and not alive, f"workers outlived their parent: {alive}"
+    assert free, "the folder lock outlived the parent (kept by its workers)"

@@ -1,0 +1,166 @@
+"""A job ended by SIGTERM (app.signals, train.main): its forked workers stopped, its folder lock
+released, no partial metrics.json, error.json written, exit status 143. Each case runs in a
+child process with a hard timeout, so that a regression fails instead of hanging the suite."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from ptsf_torch.app.jobs import LOCK_NAME, RunFolderBusy, RunFolderLock
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, dead but not yet reaped, does not)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+
+
+def _processes_naming(text: str) -> list[int]:
+    """Live processes whose command line contains ``text`` (a job's forked workers share its
+    command line, and with it its unique run folder)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and int(entry.name) != os.getpid():
+            try:
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if text in cmdline and _alive(int(entry.name)):
+                out.append(int(entry.name))
+    return out
+
+
+def _workers(pid: int, text: str) -> list[int]:
+    """The forked children of ``pid`` (their command line contains ``text``, as the parent's)."""
+    return [p for p in _processes_naming(text) if _ppid(p) == pid]
+
+
+def _ppid(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _kill_all(pids) -> None:
+    for pid in pids:  # (a failing run's orphans)
+        if _alive(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
+pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+
+#: a job scope whose map is pending while this process does other work (sleeps): SIGTERM must
+#: stop the workers itself (stop_all), before the lock is released; argv: the folder
+_SCOPE = """
+    import json, os, sys, time
+    from pathlib import Path
+    from ptsf_torch.app.jobs import RunFolderLock
+    from ptsf_torch.app.signals import JobTerminated, exit_status, stop_on_signals
+    from ptsf_torch.core.parallel import map_forked
+
+    folder = Path(sys.argv[1])
+
+    def task(x):
+        (folder / f"worker.{os.getpid()}").touch()
+        time.sleep(60)
+
+    workers = []
+    try:
+        with RunFolderLock(folder / "run"), stop_on_signals():
+            pending = map_forked(task, [0, 1], 2)
+            while len(workers) < 2:
+                workers = [int(p.name[7:]) for p in folder.glob("worker.*")]
+                time.sleep(0.02)
+            print("ready", flush=True)
+            time.sleep(60)  # not iterating: the ForkedMap's own cleanup does not run
+    except JobTerminated as err:
+        alive = [pid for pid in workers if Path(f"/proc/{pid}").exists()]
+        print(json.dumps({"error": str(err), "alive": alive}), flush=True)
+        sys.exit(exit_status(err))
+"""
+
+
+def test_sigterm_in_a_job_scope_stops_its_workers_and_exits_with_143(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(_SCOPE), str(tmp_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=15)
+    finally:
+        proc.kill()
+        _kill_all(int(p.name[7:]) for p in tmp_path.glob("worker.*"))
+    assert proc.returncode == 128 + signal.SIGTERM, stderr
+    out = json.loads(stdout.strip().splitlines()[-1])
+    assert out == {"error": "terminated by SIGTERM (signal 15)", "alive": []}
+    with RunFolderLock(tmp_path / "run"):
+        pass
+
+
+TRAIN = [
+    "+experiment=two_link",
+    "runs=2",
+    "sim.horizon=0.3",
+    "data.num_points=49",
+    "output.figures=false",
+    "progress=false",
+    "sim.workers=2",
+]
+
+
+def test_a_training_job_stopped_by_sigterm_leaves_no_worker_no_lock_and_no_metrics(tmp_path):
+    """``python -m ptsf_torch.train`` SIGTERMed while its forked workers run (bound check or
+    simulation): it exits within seconds with status 143, no process of it is left, the folder
+    is free, metrics.json was never written and error.json names the signal."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ptsf_torch.train", *TRAIN, f"hydra.run.dir={out}"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 240
+        while len(_workers(proc.pid, str(out))) < 2 and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.communicate()[1][-3000:]
+            time.sleep(0.05)
+        workers = _workers(proc.pid, str(out))
+        assert len(workers) >= 2, "no worker processes appeared"
+        proc.send_signal(signal.SIGTERM)
+        start = time.monotonic()
+        _, stderr = proc.communicate(timeout=30)
+        seconds = time.monotonic() - start
+        left = _processes_naming(str(out))
+    finally:
+        proc.kill()
+        _kill_all(_processes_naming(str(out)))
+    assert proc.returncode == 128 + signal.SIGTERM, stderr[-3000:]
+    assert seconds < 20.0
+    assert left == [] and not any(_alive(pid) for pid in workers)
+    assert not (out / "metrics.json").exists()
+    assert not list(out.glob(".*.tmp"))
+    error = json.loads((out / "error.json").read_text())
+    assert error["error_type"] == "JobTerminated" and "SIGTERM" in error["message"]
+    try:  # a re-run into the folder is not refused
+        RunFolderLock(out).acquire()
+    except RunFolderBusy as err:
+        pytest.fail(f"the folder stayed locked: {err}")
+    RunFolderLock(out).release()
+    assert (out / LOCK_NAME).read_text() == ""
