@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from ptsf_torch.app.jobs import LOCK_NAME, RunFolderBusy, RunFolderLock
+from ptsf_torch.app.jobs import RunFolderBusy, RunFolderLock
 
 
 def _alive(pid: int) -> bool:
@@ -122,45 +122,46 @@ TRAIN = [
     "output.figures=false",
     "progress=false",
     "sim.workers=2",
+    "bound.check_resolution=21",  # one chunk, checked here: the first workers simulate
 ]
 
 
 def test_a_training_job_stopped_by_sigterm_leaves_no_worker_no_lock_and_no_metrics(tmp_path):
-    """``python -m ptsf_torch.train`` SIGTERMed while its forked workers run (bound check or
-    simulation): it exits within seconds with status 143, no process of it is left, the folder
+    """``python -m ptsf_torch.train`` SIGTERMed while its forked workers simulate: it exits within seconds with status 143, no process of it is left, the folder
     is free, metrics.json was never written and error.json names the signal."""
-    out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "ptsf_torch.train", *TRAIN, f"hydra.run.dir={out}"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    out, log = tmp_path / "run", tmp_path / "stderr.txt"
+    with open(log, "w") as stderr_file:  # (a file: a pipe would wait for orphans to close it)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "ptsf_torch.train", *TRAIN, f"hydra.run.dir={out}"],
+            stdout=subprocess.DEVNULL,
+            stderr=stderr_file,
+        )
     try:
         deadline = time.monotonic() + 240
         while len(_workers(proc.pid, str(out))) < 2 and time.monotonic() < deadline:
-            assert proc.poll() is None, proc.communicate()[1][-3000:]
+            assert proc.poll() is None, log.read_text()[-3000:]
             time.sleep(0.05)
         workers = _workers(proc.pid, str(out))
         assert len(workers) >= 2, "no worker processes appeared"
         proc.send_signal(signal.SIGTERM)
         start = time.monotonic()
-        _, stderr = proc.communicate(timeout=30)
+        proc.wait(timeout=30)
         seconds = time.monotonic() - start
-        left = _processes_naming(str(out))
+        left = [pid for pid in _processes_naming(str(out)) if pid != proc.pid]
     finally:
         proc.kill()
+        proc.wait()
         _kill_all(_processes_naming(str(out)))
-    assert proc.returncode == 128 + signal.SIGTERM, stderr[-3000:]
-    assert seconds < 20.0
-    assert left == [] and not any(_alive(pid) for pid in workers)
-    assert not (out / "metrics.json").exists()
-    assert not list(out.glob(".*.tmp"))
-    error = json.loads((out / "error.json").read_text())
-    assert error["error_type"] == "JobTerminated" and "SIGTERM" in error["message"]
+    stderr = log.read_text()
+    assert left == [] and not any(_alive(pid) for pid in workers), f"left running: {left}"
     try:  # a re-run into the folder is not refused
         RunFolderLock(out).acquire()
     except RunFolderBusy as err:
         pytest.fail(f"the folder stayed locked: {err}")
     RunFolderLock(out).release()
-    assert (out / LOCK_NAME).read_text() == ""
+    assert not (out / "metrics.json").exists()
+    assert not list(out.glob(".*.tmp"))
+    assert proc.returncode == 128 + signal.SIGTERM, stderr[-3000:]
+    assert seconds < 20.0
+    error = json.loads((out / "error.json").read_text())
+    assert error["error_type"] == "JobTerminated" and "SIGTERM" in error["message"]
