@@ -222,14 +222,17 @@ class ForkedMap:
         workers: list | None = None,
         *,
         label: Callable[[int], str] | None = None,
-        running=None,
+        shared: tuple | None = None,
         total: int = 0,
     ) -> None:
         self._results = results  # in this process: the generator of (i, fn(items[i]))
         self._workers = workers or []  # forked: [(process, connection, slot)]
         self._label = label or (lambda i: f"item {i}")
         self._owner = os.getpid()  # a forked child inherits this object but not the workers
-        self._running = running  # shared array: the item index each worker took last
+        # (the workers' shared counter and array: held here while they may run, since freed
+        # shared memory would be handed to the next map's counter)
+        self._shared = shared
+        self._running = None if shared is None else shared[1]  # the index each worker took last
         self._total = total
         self._forked = bool(self._workers)
         self._received: set[int] = set()
@@ -372,4 +375,4 @@ def map_forked(
     except BaseException:
         ForkedMap(workers=started).close()
         raise
-    return ForkedMap(workers=started, label=label, running=running, total=len(items))
+    return ForkedMap(workers=started, label=label, shared=(counter, running), total=len(items))

@@ -86,30 +86,43 @@ _SCOPE = """
                 time.sleep(0.02)
             print("ready", flush=True)
             time.sleep(60)  # not iterating: the ForkedMap's own cleanup does not run
-    except JobTerminated as err:
+    except (JobTerminated, KeyboardInterrupt) as err:
         alive = [pid for pid in workers if Path(f"/proc/{pid}").exists()]
-        print(json.dumps({"error": str(err), "alive": alive}), flush=True)
-        sys.exit(exit_status(err))
+        print(json.dumps({"error": repr(err), "alive": alive}), flush=True)
+        sys.exit(exit_status(err) if isinstance(err, JobTerminated) else 130)
 """
 
 
-def test_sigterm_in_a_job_scope_stops_its_workers_and_exits_with_143(tmp_path):
+@pytest.mark.parametrize(
+    ("sig", "error"),
+    [
+        (signal.SIGTERM, "JobTerminated('terminated by SIGTERM (signal 15)')"),
+        (signal.SIGINT, "KeyboardInterrupt()"),  # Ctrl-C: to the whole process group
+    ],
+)
+def test_a_signal_in_a_job_scope_stops_its_workers_before_the_lock_is_released(
+    tmp_path, sig, error
+):
+    """SIGTERM raises JobTerminated (exit status 143 by exit_status), Ctrl-C KeyboardInterrupt
+    (the workers, which got it too, ignore it): either way the scope stops the workers of a map
+    whose results nobody is taking (stop_all) before the lock is released."""
     proc = subprocess.Popen(
         [sys.executable, "-c", textwrap.dedent(_SCOPE), str(tmp_path)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        start_new_session=True,  # its own process group, as a terminal job has
     )
     try:
         assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
-        proc.send_signal(signal.SIGTERM)
+        os.killpg(proc.pid, sig) if sig == signal.SIGINT else proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=15)
     finally:
         proc.kill()
         _kill_all(int(p.name[7:]) for p in tmp_path.glob("worker.*"))
-    assert proc.returncode == 128 + signal.SIGTERM, stderr
+    assert proc.returncode == 128 + sig, stderr
     out = json.loads(stdout.strip().splitlines()[-1])
-    assert out == {"error": "terminated by SIGTERM (signal 15)", "alive": []}
+    assert out == {"error": error, "alive": []}
     with RunFolderLock(tmp_path / "run"):
         pass
 

@@ -63,6 +63,26 @@ def test_an_error_in_a_worker_is_raised_here_with_its_type_and_stops_the_pool():
     assert not multiprocessing.active_children()
 
 
+def _touch(path):
+    Path(path).touch()
+    return path
+
+
+def test_workers_go_on_while_the_caller_does_other_work_and_maps_run_at_once(tmp_path):
+    """More items than workers: every item is done before the caller iterates (the workers
+    take the next item themselves); two maps pending at once give each its own results."""
+    paths = [str(tmp_path / f"{i}") for i in range(6)]
+    first = map_forked(_touch, paths, 2)
+    second = map_forked(_pid_and_square, [5, 6, 7], 2)
+    deadline = time.monotonic() + 30
+    while not all(Path(p).exists() for p in paths) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert all(Path(p).exists() for p in paths)
+    assert {i: sq for i, (_, sq) in second} == {0: 25, 1: 36, 2: 49}
+    assert dict(first) == dict(enumerate(paths))
+    assert not multiprocessing.active_children()
+
+
 def test_closing_stops_running_workers():
     pending = map_forked(time.sleep, [30.0, 30.0], 2)
     start = time.perf_counter()
