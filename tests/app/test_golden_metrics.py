@@ -7,8 +7,9 @@ kernels and MKL's code path from the CPU at run time, so the same code gives res
 in the last bits between machines. Most results carry such a difference through unchanged (a few
 ulps: 1e-9 relative is ample). A few are chaotic in round-off: where a window starts on the
 boundary (h(t0) ~ 1e-16), Theorem 1's gain c ~ 1/h(t0) turns a last-bit difference into
-milliseconds of cap activation (``cap_active_from_s``, ``phi_cap_active_fraction``) and into
-1e-7-relative changes of the trajectory after it (``min_h`` of that window). Their tolerance is
+milliseconds of cap activation (``cap_active_from_s``: 43 vs 48 ms measured,
+``phi_cap_active_fraction``), and a closed loop at its phi cap amplifies it along the trajectory
+(PTSC's window-2 ``min_h`` in ablation_controllers: 9.8e-8 absolute, 9e-6 relative). Their tolerance is
 measured, not guessed: ``python tests/app/golden_cases.py --spread`` recomputes every case under
 four CPU code paths (golden_cases.VARIANTS) and writes, per leaf that moved, the largest change
 seen against the stored file (tests/data/golden/spread.json; the stored files came from another
@@ -30,8 +31,9 @@ import re
 import pytest
 from golden_cases import CASES, GOLDEN_DIR, SPREAD_FILE, _leaves, compute
 
-#: a leaf that did not move across the measured code paths: round-off of an ordinary BLAS change
-#: (the largest such change measured was 1.7e-11 relative, spread.json's ``moved`` below 1e-9)
+#: round-off of an ordinary BLAS change: apart from the chaotic leaves below, no leaf of magnitude
+#: above 1e-3 moved by more than 3.9e-10 relative across the measured code paths, and none below it
+#: by more than 1e-12 (spread.json, AMD EPYC against the stored Intel run)
 RTOL, ATOL = 1e-9, 1e-12
 
 #: headroom over the largest change seen across the 5 measured code paths, for CPUs not sampled
