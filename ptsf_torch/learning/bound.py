@@ -137,10 +137,8 @@ class ErrorBound:
                 gp.kernel_name, gp.lengthscale, gp.outputscale, gp.rq_alpha
             )  # (R, m)
             L_mu = L_k * math.sqrt(N) * cache["alpha"].norm(dim=-1)
-            if "lambda_min" in cache:
-                inv_norm = torch.full(
-                    (R, mo), 1.0 / cache["lambda_min"], dtype=L_k.dtype, device=L_k.device
-                )
+            if "lambda_min" in cache:  # Kronecker: a number (shared) or one per GP (R, m)
+                inv_norm = (1.0 / torch.as_tensor(cache["lambda_min"])).to(L_k).expand(R, mo)
             elif cache["shared"]:
                 L = cache["L"][0, 0]
                 K = L @ L.T
@@ -316,7 +314,7 @@ def _max_mean_gradient_norm(gp: MultiOutputGP, pts: torch.Tensor, factor: float)
     """
     with torch.no_grad():  # under autograd the cache would be a dense Cholesky: never Kronecker
         c = gp.posterior_cache()  # (the default experiment built it densely: +~18 s, measured)
-    if "kron" in c or gp.prior_mean.function is not None:
+    if "kron" in c or "kron_batch" in c or gp.prior_mean.function is not None:
         return None
     size = max(1, MEAN_GRADIENT_CHUNK_POINTS // gp.runs)
     # blocks of runs (each run's arithmetic unchanged: the products are batched over runs) whose
@@ -365,6 +363,9 @@ def _log_det_regularised(gp: MultiOutputGP) -> torch.Tensor:
     cache = gp.posterior_cache()
     if "kron" in cache:
         return (-torch.log(cache["kron"].D).sum()).reshape(1, 1)
+    if "kron_batch" in cache:
+        kron = cache["kron_batch"]
+        return -torch.log(kron.D).flatten(1).sum(-1).reshape(kron.R, kron.m)
     L = cache["L"]
     return 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
 

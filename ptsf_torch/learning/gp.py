@@ -45,7 +45,7 @@ from ptsf_torch.learning.kernels import (
     kernel_of_scaled,
     make_gpytorch_kernel,
 )
-from ptsf_torch.learning.kronecker import KroneckerPosterior, grid_axes
+from ptsf_torch.learning.kronecker import BatchedKroneckerPosterior, KroneckerPosterior, grid_axes
 from ptsf_torch.learning.means import PriorMean
 
 __all__ = ["MultiOutputGP"]
@@ -385,19 +385,18 @@ class MultiOutputGP(torch.nn.Module):
             opt = torch.optim.LBFGS(params, lr=lr, max_iter=20, line_search_fn="strong_wolfe")
         else:
             raise ConfigError(expected("optimizer", "'adam' or 'lbfgs'", optimizer))
-        mll = gpytorch.mlls.ExactMarginalLogLikelihood(self.likelihood, self.model)
         self.model.train()
         losses: list[float] = []
         bar = progress_bar(
             range(iterations), desc="GP marginal likelihood", disable=not progress, leave=False
         )
+        axes = self.ml_grid_axes()
         with gpytorch.settings.max_cholesky_size(GP_MAX_CHOLESKY_SIZE):
             for _ in bar:
 
                 def closure():
                     opt.zero_grad()
-                    out = self.model(*self.model.train_inputs)
-                    loss = -mll(out, self.model.train_targets.contiguous()).sum()
+                    loss = self.neg_mll(axes).sum()
                     loss.backward()
                     return loss
 
@@ -409,6 +408,40 @@ class MultiOutputGP(torch.nn.Module):
         self._cache = None
         self.estimate_prior_mean()  # the exact maximiser over c at the fitted kernel
         return losses
+
+    def ml_grid_axes(self) -> list[torch.Tensor] | None:
+        """The grid axes when :meth:`fit` uses the exact Kronecker marginal likelihood
+        (learning.kronecker_mll): ``structure="auto"``, the rbf kernel (product-separable; the
+        Matern and rq kernels are not, and keep the dense Cholesky) and inputs that are one full
+        grid shared by all runs (learning.kronecker.grid_axes, the posterior's detector); else
+        None."""
+        if self.structure != "auto" or self.kernel_name != "rbf" or not self.data.shared_inputs:
+            return None
+        return grid_axes(self.data.inputs[0])
+
+    def neg_mll(self, axes: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """Negative log marginal likelihood per data point ``(R, m)`` of the GPyTorch model's
+        hyperparameters (what :meth:`fit` minimises, summed): by Kronecker algebra on the grid
+        ``axes`` (:meth:`ml_grid_axes`), else GPyTorch's ExactMarginalLogLikelihood (dense
+        Cholesky). The same value either way (tested to 1e-8 relative); differentiable."""
+        if axes is None:
+            mll = gpytorch.mlls.ExactMarginalLogLikelihood(self.likelihood, self.model)
+            with gpytorch.settings.max_cholesky_size(GP_MAX_CHOLESKY_SIZE):
+                out = self.model(*self.model.train_inputs)
+                return -mll(out, self.model.train_targets.contiguous())
+        from ptsf_torch.learning.kronecker_mll import kronecker_neg_mll
+
+        R, m, d = self.runs, self.num_outputs, self.input_dim
+        residual = self.data.targets - self.prior_mean.values(self.data.inputs)  # (R, N, m)
+        ls = self.model.covar_module.base_kernel.lengthscale.reshape(R * m, -1).expand(R * m, d)
+        loss = kronecker_neg_mll(
+            axes,
+            residual.permute(0, 2, 1).reshape(R * m, -1),
+            ls,
+            self.model.covar_module.outputscale.reshape(R * m),
+            self.likelihood.noise.reshape(R * m),
+        )
+        return loss.reshape(R, m)
 
     # ----------------------------------------------------------------------------- prior mean
     @property
@@ -533,6 +566,17 @@ class MultiOutputGP(torch.nn.Module):
                 }
                 self._cache, self._cache_key = cache, key
                 return cache
+        batched = self._batched_kronecker(ls, os_, noise, self.residual_targets())
+        if batched is not None:
+            cache = {
+                "kron_batch": batched,
+                "shared": False,
+                "lambda_min": batched.lambda_min,
+                "outputscale": os_,
+                "alpha": batched.alpha.reshape(self.runs, self.num_outputs, -1),
+            }
+            self._cache, self._cache_key = cache, key
+            return cache
         K = kernel_matrix(self.kernel_name, X, X, ls, os_, alpha)  # (Rk, mk, N, N)
         N = K.shape[-1]
         eye = torch.eye(N, dtype=K.dtype, device=K.device)
@@ -558,6 +602,30 @@ class MultiOutputGP(torch.nn.Module):
             cache["W"] = torch.linalg.solve_triangular(L, eye.expand_as(L), upper=False)
         self._cache, self._cache_key = cache, key
         return cache
+
+    def _batched_kronecker(self, ls, os_, noise, targets) -> BatchedKroneckerPosterior | None:
+        """The Kronecker posterior with one hyperparameter set per (run, output) of
+        ``targets (R, N, m)`` when it applies (``structure="auto"``, rbf, one shared grid,
+        outside autograd), else None."""
+        if (
+            self.structure != "auto"
+            or self.kernel_name != "rbf"
+            or not self.data.shared_inputs
+            or torch.is_grad_enabled()
+        ):
+            return None
+        axes = grid_axes(self.data.inputs[0])
+        if axes is None:
+            return None
+        R, m, d = self.runs, self.num_outputs, self.input_dim
+        return BatchedKroneckerPosterior(
+            axes,
+            ls.expand(R, m, 1, d).reshape(R, m, d),
+            os_.expand(R, m),
+            noise.expand(R, m),
+            targets.permute(0, 2, 1),
+            GP_JITTER,
+        )
 
     @staticmethod
     def _cache_scaled_inputs(cache: dict) -> None:
@@ -588,6 +656,10 @@ class MultiOutputGP(torch.nn.Module):
                 GP_JITTER,
             )
             return kron.alpha.flatten(2)
+        ones = torch.ones(self.runs, X.shape[-2], self.num_outputs, dtype=X.dtype, device=X.device)
+        batched = self._batched_kronecker(ls, os_, noise, ones)
+        if batched is not None:
+            return batched.alpha.reshape(self.runs, self.num_outputs, -1)
         K = kernel_matrix(self.kernel_name, X, X, ls, os_, alpha)
         eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)
         K = K + (noise.unsqueeze(-1).unsqueeze(-1) + GP_JITTER) * eye
@@ -683,6 +755,12 @@ class MultiOutputGP(torch.nn.Module):
         inner = x.shape[1:-1]
         if "kron" in c:
             return self._kronecker_posterior(c, x, return_var)
+        if "kron_batch" in c:
+            mean, var = c["kron_batch"](x.reshape(R, -1, self.input_dim), return_var)
+            mean = mean.reshape(R, *inner, self.num_outputs)
+            if not self.prior_mean.is_zero:
+                mean = mean + self.prior_mean.values(x)
+            return mean, None if var is None else var.reshape(R, *inner, self.num_outputs)
         xf = x.reshape(R, -1, self.input_dim)
         step = _runs_per_block(c, R, xf.shape[1])
         if step >= R:
@@ -808,10 +886,16 @@ class MultiOutputGP(torch.nn.Module):
             -1, self.input_dim
         )
         c = self.posterior_cache()
+        R, Q, m = self.runs, points.shape[0], self.num_outputs
+        if "kron_batch" in c:
+            mean, var = c["kron_batch"].on_grid(list(axes))
+            mean = mean.reshape(R, m, Q).transpose(1, 2)
+            if not self.prior_mean.is_zero:
+                mean = mean + self.prior_mean.values(points.unsqueeze(0))
+            return mean, var.reshape(R, m, Q).transpose(1, 2) if return_var else None
         if "kron" not in c:
             return self.posterior(points.unsqueeze(0), return_var)
         mean, var = c["kron"].on_grid(list(axes))
-        R, Q, m = self.runs, points.shape[0], self.num_outputs
         mean = mean.reshape(R, m, Q).transpose(1, 2)
         if not self.prior_mean.is_zero:
             mean = mean + self.prior_mean.values(points.unsqueeze(0))

@@ -14,15 +14,18 @@ so, with k(x) = s^2 k_1(x) (x) ... (x) k_d(x) and v_i = Q_i^T k_i(x):
 
 This is the same posterior as the dense Cholesky path (agreement to ~1e-10 is tested), at
 O(sum n_i^2 + N) per query instead of O(N^2): 300x fewer operations for the paper's 30 x 30 grid.
-It applies when the inputs are a full grid shared by all runs and outputs, the kernel is rbf and
-the hyperparameters are shared; ``MultiOutputGP`` selects it automatically outside autograd.
+It applies when the inputs are a full grid shared by all runs and outputs and the kernel is rbf;
+``KroneckerPosterior`` serves hyperparameters shared by every run and output (one
+eigendecomposition per axis), ``BatchedKroneckerPosterior`` one set per (run, output), e.g.
+after a marginal-likelihood fit (one per axis and GP). ``MultiOutputGP`` selects them
+automatically outside autograd.
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["grid_axes", "KroneckerPosterior"]
+__all__ = ["grid_axes", "KroneckerPosterior", "BatchedKroneckerPosterior"]
 
 
 def grid_axes(X: torch.Tensor) -> list[torch.Tensor] | None:
@@ -132,3 +135,89 @@ class KroneckerPosterior:
         mean = self.s2 * self._modes(self.alpha, C)
         quad = self._modes(self.D, [(Ci @ Qi).pow(2) for Ci, Qi in zip(C, self.Q)])
         return mean, (self.s2 - self.s2**2 * quad).clamp_min(0.0)
+
+
+class BatchedKroneckerPosterior:
+    """Posterior of R x m rbf GPs on one shared grid, each with its own hyperparameters.
+
+    ``axes``: d tensors (n_i,); ``lengthscale (R, m, d)``; ``outputscale``, ``noise`` ``(R, m)``;
+    ``targets (R, m, N)``. The same eqs. (3)-(4) as :class:`KroneckerPosterior`, with
+    the eigendecompositions K_i = Q_i diag(lam_i) Q_i^T batched over the R m GPs
+    (``Q[i] (R m, n_i, n_i)``, ``D (R m, n_1, ..., n_d)``); the products are batched over the
+    GPs (bmm), so each GP's arithmetic does not depend on how many are evaluated together.
+    ``lambda_min (R, m)``: the smallest eigenvalue of K + (sigma_n^2 + jitter) I per GP.
+    """
+
+    def __init__(self, axes, lengthscale, outputscale, noise, targets, jitter: float) -> None:
+        self.axes = axes
+        self.R, self.m = outputscale.shape
+        B = self.R * self.m
+        self.d = len(axes)
+        self.shape = tuple(len(a) for a in axes)
+        self.ls = lengthscale.reshape(B, self.d)
+        self.s2 = outputscale.reshape(B)
+        Qs, lams = [], []
+        for i, u in enumerate(axes):
+            Ki = torch.exp(-0.5 * ((u[:, None] - u[None, :]) / self.ls[:, i, None, None]) ** 2)
+            lam, Q = torch.linalg.eigh(Ki)
+            Qs.append(Q)
+            lams.append(lam.clamp_min(0.0))
+        self.Q = Qs
+        lam_full = lams[0]
+        for lam in lams[1:]:
+            lam_full = lam_full.unsqueeze(-1) * lam.reshape(B, *([1] * (lam_full.ndim - 1)), -1)
+        grid = (B, *([1] * self.d))
+        S = lam_full * self.s2.reshape(grid) + (noise.reshape(B) + jitter).reshape(grid)
+        self.D = 1.0 / S  # (B, n_1, ..., n_d)
+        self.lambda_min = S.flatten(1).amin(-1).reshape(self.R, self.m)
+        Y = targets.reshape(B, *self.shape)
+        self.alpha = self._modes(self.D * self._modes(Y, [Q.mT for Q in Qs]), Qs)
+
+    def _modes(self, T: torch.Tensor, mats: list[torch.Tensor]) -> torch.Tensor:
+        """Axis 1 + i of ``T (B, n_1, ..., n_d)`` times ``mats[i] (B, q_i, n_i)``, every i."""
+        for i, M in enumerate(mats):
+            moved = torch.movedim(T, 1 + i, -1)
+            shape = moved.shape
+            out = torch.bmm(moved.reshape(shape[0], -1, shape[-1]), M.mT)
+            T = torch.movedim(out.reshape(*shape[:-1], -1), -1, 1 + i)
+        return T
+
+    def _factors(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """k_i(x) ``(B, Q, n_i)`` for queries ``x (R, Q, d)``."""
+        xb = x.unsqueeze(1).expand(self.R, self.m, *x.shape[1:]).reshape(-1, *x.shape[1:])
+        return [
+            torch.exp(-0.5 * ((xb[..., i : i + 1] - u) / self.ls[:, i, None, None]) ** 2)
+            for i, u in enumerate(self.axes)
+        ]
+
+    def __call__(self, x: torch.Tensor, return_var: bool = True):
+        """Mean and variance ``(R, Q, m)`` each at ``x (R, Q, d)``."""
+        ks = self._factors(x)
+        B, nq = self.R * self.m, x.shape[1]
+        t = torch.bmm(self.alpha.reshape(B, -1, self.shape[-1]), ks[-1].mT)  # (B, .., Q)
+        for i in range(self.d - 2, -1, -1):
+            t = (t.reshape(B, -1, self.shape[i], nq) * ks[i].mT.unsqueeze(1)).sum(-2)
+        mean = (self.s2.unsqueeze(-1) * t.reshape(B, nq)).reshape(self.R, self.m, nq)
+        if not return_var:
+            return mean.transpose(1, 2), None
+        vs = [torch.bmm(k, Q).pow(2) for k, Q in zip(ks, self.Q)]  # (B, Q, n_i)
+        quad = torch.bmm(vs[0], self.D.reshape(B, self.shape[0], -1))  # (B, Q, n_2 .. n_d)
+        for i in range(1, self.d):
+            quad = (quad.reshape(B, nq, self.shape[i], -1) * vs[i].unsqueeze(-1)).sum(-2)
+        s2 = self.s2.unsqueeze(-1)
+        var = (s2 - s2.pow(2) * quad.reshape(B, nq)).clamp_min(0.0)
+        return mean.transpose(1, 2), var.reshape(self.R, self.m, nq).transpose(1, 2)
+
+    def on_grid(self, query_axes: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and variance ``(R, m, q_1, ..., q_d)`` on the full query grid (the separable
+        mode products of :meth:`KroneckerPosterior.on_grid`, per GP)."""
+        C = [
+            torch.exp(-0.5 * ((qa[:, None] - u[None, :]) / self.ls[:, i, None, None]) ** 2)
+            for i, (qa, u) in enumerate(zip(query_axes, self.axes))
+        ]
+        grid = (-1, *([1] * self.d))
+        mean = self.s2.reshape(grid) * self._modes(self.alpha, C)
+        quad = self._modes(self.D, [torch.bmm(Ci, Qi).pow(2) for Ci, Qi in zip(C, self.Q)])
+        var = (self.s2.reshape(grid) - self.s2.pow(2).reshape(grid) * quad).clamp_min(0.0)
+        out = (self.R, self.m, *var.shape[1:])
+        return mean.reshape(out), var.reshape(out)
