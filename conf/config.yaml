@@ -62,6 +62,10 @@ data:
   input: x1          # x1 (joint positions) | state
 
 gp:
+  model: exact       # exact (Lemma 1 bound; Kronecker algebra on a grid) | sgpr (sparse, for large
+                     # scattered data: data.sampling=uniform; split-conformal bound, learning/sparse.py)
+  inducing_points: 512    # sgpr: M inducing inputs per run (a seeded subset of the data)
+  calibration_points: 1000  # sgpr: measurements per run held out for the conformal bound
   optimize: false    # false: the paper's fixed hyperparameters (kernel group)
   iterations: 100
   lr: 0.05

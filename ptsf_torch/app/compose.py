@@ -373,6 +373,7 @@ def _check_learning_config(cfg: DictConfig, m: int, d_in: int) -> None:
                 expected("data.box", f"null or {d_in} pairs [lower, upper], lower < upper", box)
             )
     _check_bound_config(cfg, m)
+    _check_gp_model_config(cfg)
     for key, size in (("data.noise_std", m), ("gp.noise_std", m)):
         value = plain(OmegaConf.select(cfg, key, default=None))
         if isinstance(value, list) and len(value) != size:
@@ -388,6 +389,44 @@ def _check_learning_config(cfg: DictConfig, m: int, d_in: int) -> None:
                     ls,
                 )
             )
+
+
+def _check_gp_model_config(cfg: DictConfig) -> None:
+    """``gp.model`` other than exact: i.i.d. data (the conformal bound's exchangeability),
+    Lemma 1's bound kind replaced by the conformal one (not rkhs), and enough held-out points
+    (conformal rank ceil((n + 1)(1 - delta)) <= n) that leave some to fit."""
+    kind = _gp_kind(cfg)
+    if kind == "exact":
+        return
+    if cfg.data.sampling != "uniform":
+        raise ConfigError(
+            expected(
+                "data.sampling",
+                f"uniform with gp.model={kind} (its split-conformal bound needs i.i.d. "
+                "measurements; a grid is fitted exactly by the Kronecker GP, gp.model=exact)",
+                cfg.data.sampling,
+            )
+        )
+    if cfg.bound.kind != "lederer":
+        raise ConfigError(
+            expected(
+                "bound.kind",
+                f"lederer (the default) with gp.model={kind}: its bound is the split-conformal "
+                "calibration on gp.calibration_points held-out points",
+                cfg.bound.kind,
+            )
+        )
+    n = int(cfg.gp.calibration_points)
+    need = math.ceil(1 / float(cfg.bound.delta) - 1 - 1e-12)
+    if not (need <= n < cfg.data.num_points):
+        raise ConfigError(
+            expected(
+                "gp.calibration_points",
+                f"an integer in [{need}, data.num_points = {cfg.data.num_points}) (at least "
+                f"1/delta - 1 for bound.delta={cfg.bound.delta}, and points left to fit)",
+                n,
+            )
+        )
 
 
 def _check_bound_config(cfg: DictConfig, m: int) -> None:
@@ -448,10 +487,53 @@ def train_gp(cfg: DictConfig, setup: MonteCarloSetup) -> LearnedGP:
         setup.system.block_dim,
     )
     data = _training_data(cfg, setup)
+    if _gp_kind(cfg) != "exact":
+        return _train_scalable_gp(cfg, setup, data)
     gp = _gp_model(cfg, data, dtype=setup.x0.dtype, device=setup.x0.device)
     gp, losses, hit = _fit_or_cached(cfg, gp, data)
     fitted = bool(cfg.gp.optimize) and not hit
     return LearnedGP(gp=gp, bound=error_bound(cfg, gp), losses=losses, fitted=fitted)
+
+
+def _gp_kind(cfg: DictConfig) -> str:
+    return OmegaConf.select(cfg, "gp.model", default="exact")
+
+
+def _train_scalable_gp(cfg: DictConfig, setup: MonteCarloSetup, data) -> LearnedGP:
+    """``gp.model`` other than exact (learning.sparse.GP_MODELS): the last
+    ``gp.calibration_points`` measurements of each run are held out, the model is built (and
+    with ``gp.optimize`` fitted) on the others, and its error bound is the split-conformal one
+    of those held-out points (learning.calibration.point_conformal_bound): Lemma 1 holds for
+    the exact posterior only. The GP cache (gp.cache_dir) holds exact GPs only."""
+    from ptsf_torch.learning.calibration import point_conformal_bound
+    from ptsf_torch.learning.data import TrainingData
+
+    n_cal = int(cfg.gp.calibration_points)
+    if OmegaConf.select(cfg, "gp.cache_dir", default=None) is not None:
+        log.info("gp.cache_dir: gp.model=%s is not cached (exact GPs only)", _gp_kind(cfg))
+    if OmegaConf.select(cfg, "sim.fused_step", default=False):
+        log.info(
+            "sim.fused_step: the fused step holds a Kronecker (2-D grid) exact GP only; "
+            "gp.model=%s runs the library step",
+            _gp_kind(cfg),
+        )
+    keep = data.num_points - n_cal
+    fit_data = TrainingData(data.inputs[:, :keep], data.targets[:, :keep], data.noise_std, data.box)
+    gp = _gp_model(cfg, fit_data, dtype=setup.x0.dtype, device=setup.x0.device)
+    losses = _fit(gp, cfg) if cfg.gp.optimize else []
+    bound = point_conformal_bound(
+        gp, data.inputs[:, keep:], data.targets[:, keep:], float(cfg.bound.delta)
+    )
+    log.info(
+        "GP %s: %d inducing points, %d fit + %d calibration points per run; conformal scale "
+        "mean %.4g",
+        _gp_kind(cfg),
+        gp.num_inducing,
+        keep,
+        n_cal,
+        float(bound.scale.mean()),
+    )
+    return LearnedGP(gp=gp, bound=bound, losses=losses, fitted=bool(cfg.gp.optimize))
 
 
 def _training_data(cfg: DictConfig, setup: MonteCarloSetup):
@@ -474,8 +556,21 @@ def _training_data(cfg: DictConfig, setup: MonteCarloSetup):
 
 
 def _gp_model(cfg: DictConfig, data, *, dtype, device):
-    """The ``kernel`` node (a partial MultiOutputGP) with the ``gp`` options and prior mean."""
+    """The ``kernel`` node (a partial MultiOutputGP) with the ``gp`` options and prior mean,
+    as the ``gp.model`` class (learning.sparse.GP_MODELS)."""
     make_gp = _instantiate(cfg.kernel, "kernel")
+    if _gp_kind(cfg) != "exact":
+        import functools
+
+        from ptsf_torch.learning.sparse import GP_MODELS
+
+        make_gp = functools.partial(
+            GP_MODELS[_gp_kind(cfg)],
+            *make_gp.args,
+            **make_gp.keywords,
+            inducing_points=int(cfg.gp.inducing_points),
+            seed=int(cfg.seed),
+        )
     mean = cfg.gp.mean
     function = None
     if mean.function is not None:

@@ -133,6 +133,8 @@ RANGES: dict[str, _Range] = {
     "gp.iterations": _Range(lo=0, integer=True),
     "gp.lr": _POS,
     "gp.noise_std": _Range(lo=0, lo_open=True, listable=True, nullable=True),
+    "gp.inducing_points": _Range(lo=1, integer=True),
+    "gp.calibration_points": _Range(lo=1, integer=True),
     "bound.delta": _Range(lo=0, hi=1, lo_open=True, hi_open=True),
     "bound.tau": _POS,
     "bound.safety_factor": _Range(lo=1),
@@ -203,6 +205,7 @@ CHOICES: dict[str, tuple] = {
     "data.input": ("x1", "state"),
     "gp.optimizer": ("adam", "lbfgs"),
     "gp.variance_mode": ("exact", "cached"),
+    "gp.model": ("exact", "sgpr"),  # learning.sparse.GP_MODELS
     "gp.mean.kind": ("zero", "constant", "function"),  # learning.means.PRIOR_MEANS
     "gp.mean.estimate": ("ml", "data_mean", "fixed"),  # learning.means.MEAN_ESTIMATES
     "bound.kind": ("lederer", "rkhs"),  # learning.bound.BOUNDS

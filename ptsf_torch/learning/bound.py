@@ -233,7 +233,7 @@ class ErrorBound:
             t = t.detach().cpu()
             return {"mean": t.mean(0).tolist(), "max": t.amax(0).tolist()}
 
-        if self.kind == "rkhs":
+        if self.kind in ("rkhs", "conformal"):
             return {
                 "kind": self.kind,
                 "delta": self.delta,

@@ -54,6 +54,8 @@ __all__ = [
     "scores_at",
     "with_scale",
     "SCALE_ROUNDING",
+    "POINT_CONFORMAL_STATEMENT",
+    "point_conformal_bound",
 ]
 
 #: relative margin on the calibrated scale: the run whose score is s_(k) lies exactly on the
@@ -191,4 +193,45 @@ def calibrate(scores: torch.Tensor, miscoverage: float) -> Calibration:
         rank=conformal_rank(s.numel(), miscoverage),
         target=1 - miscoverage,
         coverage=float((s <= scale).double().mean()),
+    )
+
+
+#: the statement of :func:`point_conformal_bound` (metrics.json ``gp.bound.statement``)
+POINT_CONFORMAL_STATEMENT = (
+    "split conformal over held-out data points (Vovk et al. 2005): for each run and output j, "
+    "with the k-th smallest score s_j of n calibration points, k = ceil((n + 1)(1 - delta)), "
+    "Pr{|y_j - mu_j(x)| <= s_j sigma_j(x)} >= 1 - delta for a new measurement (x, y) "
+    "exchangeable with the calibration points (i.i.d. data: data.sampling=uniform), and "
+    ">= 1 - m delta for all outputs at once (union bound); marginal over x, not uniform in x "
+    "(Lemma 1's 'for all x' claim needs the exact GP posterior)"
+)
+
+
+def point_conformal_bound(
+    gp: MultiOutputGP, inputs: torch.Tensor, targets: torch.Tensor, delta: float
+) -> ErrorBound:
+    """Split-conformal error bound eta_j(x) = s_j sigma_j(x) from held-out measurements.
+
+    ``inputs (1 or R, n, d_in)``, ``targets (R, n, m)``: n calibration points per run that the
+    GP was not fitted on. The score of a point is |y_j - mu_j(x)| / sigma_j(x) (C1 at one
+    point, gamma = 0) and s_j its conformal quantile (C2) per run and output with
+    miscoverage ``delta`` (:data:`POINT_CONFORMAL_STATEMENT`). Raises a ValueRangeError for
+    fewer than 1/delta - 1 points."""
+    n = targets.shape[1]
+    k = conformal_rank(n, delta)
+    with torch.no_grad():
+        mean, var = gp.posterior(inputs)
+        scores = _score((targets - mean).abs(), var, torch.zeros_like(gp.noise))  # (R, n, m)
+        scale = torch.sort(scores, dim=1).values[:, k - 1] * (1 + SCALE_ROUNDING)  # (R, m)
+    zeros = torch.zeros_like(scale)
+    details = {
+        "statement": POINT_CONFORMAL_STATEMENT,
+        "calibration_points": n,
+        "rank": k,
+        "target_coverage_per_output": 1 - delta,
+        "calibration_coverage": float((scores <= scale.unsqueeze(1)).double().mean()),
+    }
+    beta = float(scale.amax() ** 2)
+    return ErrorBound(
+        beta, zeros, zeros, zeros, zeros, zeros, delta, math.nan, "conformal", scale, details
     )

@@ -8,7 +8,10 @@ Measured before these checks: ``data.num_points=1`` gave a uniform bound coverag
 Checks (each ``{"ok", "value", "limit", "message"}`` in metrics.json ``health``):
 
 - ``uniform_coverage``: the fraction of runs whose bound holds on the whole check grid is at
-  least 1 - m delta (the probability Theorem 1 / Lemma 1 promise);
+  least 1 - m delta (the probability Theorem 1 / Lemma 1 promise); for a split-conformal bound
+  (a scalable GP, learning.sparse) ``pointwise_coverage`` instead: the fraction of held-out
+  (run, point) pairs covered for all outputs is at least 1 - m delta (its promise is marginal
+  over x, not uniform);
 - ``fit_loss``: a marginal-likelihood fit ended with a finite loss no higher than it started;
 - ``fit_limits``: no learned hyperparameter sits on a bound of its constraint;
 - ``finite``: the held-out RMSE, the bound eta and the errors are finite numbers.
@@ -41,6 +44,21 @@ class HealthError(PTSFError, RuntimeError):
 
 def _check(ok: bool, value, limit, message: str) -> dict:
     return {"ok": bool(ok), "value": value, "limit": limit, "message": "ok" if ok else message}
+
+
+def _pointwise_coverage(report: dict, pairs: int) -> dict:
+    """The held-out coverage estimate from ``pairs`` (run, point) pairs against 1 - m delta,
+    less 3 binomial standard errors of that estimate (its sampling noise: 0.003 for 2000
+    pairs at 0.98)."""
+    value, required = report["pointwise_coverage"], report["required_coverage"]
+    limit = required - 3 * math.sqrt(required * (1 - required) / max(pairs, 1))
+    return _check(
+        value >= limit,
+        value,
+        limit,
+        f"held-out pointwise bound coverage {value:.3g} < {limit:.3g} (1 - m delta = "
+        f"{required:.3g} less 3 standard errors of {pairs} pairs; the conformal bound's promise)",
+    )
 
 
 def _coverage(report: dict) -> dict:
@@ -99,10 +117,19 @@ def _finite(report: dict) -> dict:
     return _check(ok, None, None, "non-finite GP posterior (RMSE, eta or error)")
 
 
-def gp_health(gp, report: dict, losses: list[float], *, fitted: bool) -> dict:
-    """The checks above from ``experiment.gp_quality``'s report, the fit's losses and the GP."""
+def gp_health(
+    gp, report: dict, losses: list[float], *, fitted: bool, pointwise_pairs: int = 1
+) -> dict:
+    """The checks above from ``experiment.gp_quality``'s report, the fit's losses and the GP;
+    ``pointwise_pairs``: the (run, point) pairs of the report's pointwise coverage."""
+    conformal = report.get("bound", {}).get("kind") == "conformal"
     checks = {
-        "uniform_coverage": _coverage(report),
+        # a conformal bound promises coverage at a random point, not uniformly in x
+        **(
+            {"pointwise_coverage": _pointwise_coverage(report, pointwise_pairs)}
+            if conformal
+            else {"uniform_coverage": _coverage(report)}
+        ),
         "fit_loss": _fit_loss(losses if fitted else []),
         "fit_limits": _fit_limits(gp, fitted),
         "finite": _finite(report),

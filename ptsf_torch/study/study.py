@@ -186,7 +186,13 @@ class Study:
         if getattr(learned.gp, "cache_info", None) is not None:
             report["cache"] = learned.gp.cache_info
         fitted = learned.fitted or bool(learned.losses)
-        report["health"] = gp_health(learned.gp, report, learned.losses, fitted=fitted)
+        report["health"] = gp_health(
+            learned.gp,
+            report,
+            learned.losses,
+            fitted=fitted,
+            pointwise_pairs=learned.gp.runs * q.test_points,
+        )
         enforce(report["health"], on_failure=q.on_failure)
         learned.gp.save(out_dir / "gp.pt")
         return report, bound_map
