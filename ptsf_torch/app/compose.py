@@ -295,6 +295,7 @@ def _check_memory(cfg: DictConfig, robot, barrier, specs: dict, d_in: int) -> No
         dense=cfg.data.sampling != "grid",
         test_points=cfg.bound.test_points,
         check_points=res**d_in if d_in <= 3 else cfg.bound.check_points,
+        inducing=None if _gp_kind(cfg) == "exact" else int(cfg.gp.inducing_points),
     )
     terms = check_fits(size)
     log.debug("memory estimate [GiB]: %s", {k: round(v / 2**30, 3) for k, v in terms.items()})

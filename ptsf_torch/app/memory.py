@@ -48,6 +48,8 @@ class StudySize:
     dense: bool
     test_points: int
     check_points: int
+    #: inducing points M of a sparse GP (gp.model=sgpr), None for the exact GP
+    inducing: int | None = None
 
 
 def estimate_study_bytes(size: StudySize) -> dict[str, tuple[int, str]]:
@@ -63,7 +65,14 @@ def estimate_study_bytes(size: StudySize) -> dict[str, tuple[int, str]]:
     if not s.gp:
         return out
     data = s.runs * s.points * (s.d_in + s.dof) * _F64
-    if s.dense:  # per run and output: the N x N covariance and its Cholesky factor
+    if s.inducing is not None:  # sparse: M x M factors per run and output, blocked K_ZX
+        M = min(s.inducing, s.points)
+        out["GP inducing factors"] = (
+            data + 6 * s.runs * s.dof * M * M * _F64 + 4 * 2**24 * _F64,
+            "runs x gp.inducing_points^2",
+        )
+        cross = s.runs * s.dof * s.test_points * M * _F64
+    elif s.dense:  # per run and output: the N x N covariance and its Cholesky factor
         out["GP covariance"] = (
             data + 2 * s.runs * s.dof * s.points**2 * _F64,
             "runs x data.num_points^2 (data.sampling=uniform)",

@@ -1389,6 +1389,8 @@ def _gp_lines(g: dict) -> list[str]:
     req = g["required_coverage"]
     worst = g["worst_ratio"]
     verdict = "ok" if g["uniform_coverage_ok"] else "FAILED: the bound's assumption does not hold"
+    if g["bound"]["kind"] == "conformal":  # promises coverage at random points, not for all x
+        verdict = "not promised by the conformal bound; its check is the pointwise coverage"
     lines = [
         f"GP ({g['prior_mean']['kind']} prior mean, {g['bound']['kind']} bound): test RMSE "
         f"{', '.join(f'{v:.3g}' for v in g['test_rmse'])}; uniform coverage "

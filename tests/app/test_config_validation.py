@@ -37,6 +37,29 @@ BAD = [
     ("data.sampling=random", "data.sampling", "one of ['grid', 'uniform']", "'random'"),
     ("gp.optimizer=sgd", "gp.optimizer", "one of ['adam', 'lbfgs']", "'sgd'"),
     ("kernel.kernel=linear", "kernel.kernel", "one of ['rbf'", "'linear'"),
+    # the scalable GP (learning.sparse) and its conformal bound
+    ("gp.model=svgp", "gp.model", "one of ['exact', 'sgpr']", "'svgp'"),
+    ("gp.inducing_points=0", "gp.inducing_points", "an integer >= 1", "0"),
+    ("gp.calibration_points=1.5", "gp.calibration_points", "an integer >= 1", "1.5"),
+    ("gp.model=sgpr", "data.sampling", "uniform with gp.model=sgpr", "'grid'"),
+    (
+        ["gp.model=sgpr", "data.sampling=uniform", "gp.calibration_points=50"],
+        "gp.calibration_points",
+        "an integer in [99, data.num_points = 900)",
+        "50",
+    ),
+    (
+        ["gp.model=sgpr", "data.sampling=uniform", "gp.calibration_points=900"],
+        "gp.calibration_points",
+        "an integer in [99, data.num_points = 900)",
+        "900",
+    ),
+    (
+        ["gp.model=sgpr", "data.sampling=uniform", "bound.kind=rkhs", "bound.rkhs_norm=1"],
+        "bound.kind",
+        "lederer (the default) with gp.model=sgpr",
+        "'rkhs'",
+    ),
     # ranges: step, horizon, runs
     ("sim.dt=0", "sim.dt", "a finite number > 0", "0"),
     ("sim.dt=-0.001", "sim.dt", "a finite number > 0", "-0.001"),
