@@ -25,6 +25,9 @@ bench:
     horizon: null           # sim.horizon of the child studies (null: the config's)
     save_arrays: true
     studies: [[250, null], [2000, 250], [10000, 250]]   # [runs, sim.batch_size or null]
+  gp_scale:                 # GP at scale (app/bench_gp_scale.py: Kronecker vs dense fit, sgpr at
+                            # 10k / 50k scattered 14-D points, posterior step cost): minutes, off
+    enabled: false          # unless enabled (or alone: python -m ptsf_torch.app.bench_gp_scale)
   finetune:                 # item 8 (issue 14): the default fine-tuning run, in a child process
     enabled: true
     overrides: ["+experiment=two_link_finetune", "progress=false"]

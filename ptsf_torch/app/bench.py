@@ -622,6 +622,12 @@ def _opt_in_items(cfg: DictConfig, quick: bool, streaming: dict, put) -> list:
                 put("streaming", lambda: _run_streaming(cfg, streaming)),
             )
         )
+    gp_scale = b.get("gp_scale", None)
+    if gp_scale is not None and gp_scale.get("enabled", False):
+        from ptsf_torch.app.bench_gp_scale import gp_scale_item
+
+        opts = {k: v for k, v in dict(gp_scale).items() if k != "enabled"}
+        items.append(("GP at scale", put("gp_scale", lambda: gp_scale_item(opts, quick))))
     if b.finetune.enabled and not quick:
         items.append(("fine-tuning (child process)", lambda res: _finetune(b, quick, res)))
     elif b.finetune.enabled:  # quick: not run (a ~1 min child process), row says so

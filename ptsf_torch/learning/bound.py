@@ -137,8 +137,10 @@ class ErrorBound:
                 gp.kernel_name, gp.lengthscale, gp.outputscale, gp.rq_alpha
             )  # (R, m)
             L_mu = L_k * math.sqrt(N) * cache["alpha"].norm(dim=-1)
-            if "lambda_min" in cache:  # Kronecker: a number (shared) or one per GP (R, m)
-                inv_norm = (1.0 / torch.as_tensor(cache["lambda_min"])).to(L_k).expand(R, mo)
+            if "lambda_min" in cache:
+                inv_norm = torch.full(
+                    (R, mo), 1.0 / cache["lambda_min"], dtype=L_k.dtype, device=L_k.device
+                )
             elif cache["shared"]:
                 L = cache["L"][0, 0]
                 K = L @ L.T

@@ -571,7 +571,6 @@ class MultiOutputGP(torch.nn.Module):
             cache = {
                 "kron_batch": batched,
                 "shared": False,
-                "lambda_min": batched.lambda_min,
                 "outputscale": os_,
                 "alpha": batched.alpha.reshape(self.runs, self.num_outputs, -1),
             }

@@ -142,7 +142,7 @@ def test_batched_kronecker_posterior_equals_dense_per_gp_hyperparameters():
         torch.testing.assert_close(g1, g2, rtol=1e-9, atol=1e-9)
         torch.testing.assert_close(w1, w2, rtol=1e-7, atol=1e-11)
         lam_dense = torch.linalg.eigvalsh(cd["L"] @ cd["L"].mT)[..., 0]
-        torch.testing.assert_close(ck["lambda_min"], lam_dense, rtol=1e-6, atol=0)
+        torch.testing.assert_close(ck["kron_batch"].lambda_min, lam_dense, rtol=1e-6, atol=0)
         torch.testing.assert_close(
             _log_det_regularised(kron), _log_det_regularised(dense), rtol=1e-10, atol=0
         )
