@@ -56,6 +56,23 @@ def test_coverage_below_one_minus_m_delta_fails(small_gp):
     assert "0.97 < 1 - m delta = 0.98" in bad["checks"]["uniform_coverage"]["message"]
 
 
+def test_conformal_bound_is_checked_by_its_held_out_pointwise_coverage(small_gp):
+    """A split-conformal bound (gp.model=sgpr) promises coverage at random points, not for all
+    x: its check is the pointwise coverage against 1 - m delta less 3 standard errors of the
+    estimate (2000 pairs at 0.98: limit 0.9706); the uniform coverage is not checked."""
+    report = {**_report(coverage=0.0), "bound": {"kind": "conformal"}}
+    ok = gp_health(small_gp, {**report, "pointwise_coverage": 0.975}, [], fitted=False,
+                   pointwise_pairs=2000)  # fmt: skip
+    assert ok["failed"] == [] and "uniform_coverage" not in ok["checks"]
+    assert abs(ok["checks"]["pointwise_coverage"]["limit"] - 0.9706) < 1e-4
+    bad = gp_health(small_gp, {**report, "pointwise_coverage": 0.97}, [], fitted=False,
+                    pointwise_pairs=2000)  # fmt: skip
+    assert bad["failed"] == ["pointwise_coverage"]
+    assert (
+        "held-out pointwise bound coverage 0.97" in bad["checks"]["pointwise_coverage"]["message"]
+    )
+
+
 def test_a_fit_whose_loss_rose_or_became_nan_fails(small_gp):
     assert gp_health(small_gp, _report(), [3.0, 2.0, 1.5], fitted=True)["failed"] == []
     rose = gp_health(small_gp, _report(), [3.0, 2.0, 3.5], fitted=True)
