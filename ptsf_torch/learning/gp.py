@@ -372,7 +372,10 @@ class MultiOutputGP(torch.nn.Module):
     ) -> list[float]:
         """Maximise the exact marginal likelihood of every (run, output) GP jointly (the loss is
         the sum over the batch, so each GP's gradient is its own). Returns the loss per step
-        (negative log marginal likelihood per data point, summed over the batch)."""
+        (negative log marginal likelihood per data point, summed over the batch). On a shared
+        full grid with the rbf kernel (:meth:`ml_grid_axes`) the loss and its gradient come
+        from Kronecker algebra (learning.kronecker_mll, O(sum n_i^3 + N sum n_i) per GP and
+        step), else from GPyTorch's dense Cholesky: the same values (:meth:`neg_mll`)."""
         if not (isinstance(iterations, int) and iterations >= 0):
             raise ValueRangeError(expected("iterations", "an integer >= 0", iterations))
         check_positive("lr", lr, elementwise=True)
