@@ -235,7 +235,7 @@ class ErrorBound:
             t = t.detach().cpu()
             return {"mean": t.mean(0).tolist(), "max": t.amax(0).tolist()}
 
-        if self.kind == "rkhs":
+        if self.kind in ("rkhs", "conformal"):
             return {
                 "kind": self.kind,
                 "delta": self.delta,
@@ -316,7 +316,7 @@ def _max_mean_gradient_norm(gp: MultiOutputGP, pts: torch.Tensor, factor: float)
     """
     with torch.no_grad():  # under autograd the cache would be a dense Cholesky: never Kronecker
         c = gp.posterior_cache()  # (the default experiment built it densely: +~18 s, measured)
-    if "kron" in c or gp.prior_mean.function is not None:
+    if "kron" in c or "kron_batch" in c or gp.prior_mean.function is not None:
         return None
     size = max(1, MEAN_GRADIENT_CHUNK_POINTS // gp.runs)
     # blocks of runs (each run's arithmetic unchanged: the products are batched over runs) whose
@@ -365,6 +365,9 @@ def _log_det_regularised(gp: MultiOutputGP) -> torch.Tensor:
     cache = gp.posterior_cache()
     if "kron" in cache:
         return (-torch.log(cache["kron"].D).sum()).reshape(1, 1)
+    if "kron_batch" in cache:
+        kron = cache["kron_batch"]
+        return -torch.log(kron.D).flatten(1).sum(-1).reshape(kron.R, kron.m)
     L = cache["L"]
     return 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
 
