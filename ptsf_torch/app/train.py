@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 from pathlib import Path
 
 import hydra
@@ -29,7 +30,7 @@ from ptsf_torch.app.jobs import (
     write_error,
 )
 from ptsf_torch.core.exceptions import PTSFError
-from ptsf_torch.core.progress import job_scope
+from ptsf_torch.core.progress import bars_and_logs, job_scope
 from ptsf_torch.study.experiment import (
     summary_table,
 )
@@ -63,16 +64,25 @@ def _show(text: str) -> None:
 
 class StudyError(CompactHydraException):
     """A ptsf_torch error (bad config, failed health check, busy folder, unusable file) as
-    Hydra shows it: one line, no traceback (``HYDRA_FULL_ERROR=1`` shows the full one)."""
+    Hydra shows it in a sweep: one line, no traceback (``HYDRA_FULL_ERROR=1`` shows the full
+    one)."""
 
 
 @contextlib.contextmanager
-def _compact_errors():
-    """Re-raise the library's own errors (PTSFError) as StudyError so Hydra prints one clear
-    line; anything else (a bug) keeps its traceback."""
+def _compact_errors(*, single: bool):
+    """The library's own errors (PTSFError) as one clear line; anything else (a bug) keeps its
+    traceback. In a single run (``single``) the error is logged once (write_error's line, or
+    here) and the process exits with status 1: Hydra would print it a second time, with its
+    overrides and a HYDRA_FULL_ERROR footer (also for a CompactHydraException), unless
+    HYDRA_FULL_ERROR is set. In a sweep it is re-raised as StudyError, so that the job counts
+    as failed and the sweep goes on."""
     try:
         yield
     except PTSFError as err:
+        if single and not os.environ.get("HYDRA_FULL_ERROR"):
+            if not getattr(err, "_ptsf_logged", False):
+                log.error("%s: %s", type(err).__name__, err)
+            raise SystemExit(1) from None
         raise StudyError(f"{type(err).__name__}: {err}") from err
 
 
@@ -89,7 +99,13 @@ def main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
     out_dir = Path(hc.runtime.output_dir)
     overrides = [str(o) for o in hc.overrides.task]
-    with _compact_errors(), RunFolderLock(out_dir), job_scope(_sweep_label(hc)):
+    label = _sweep_label(hc)
+    with (
+        _compact_errors(single=label is None),
+        RunFolderLock(out_dir),
+        bars_and_logs(),
+        job_scope(label),
+    ):
         try:
             job = job_record(cfg, overrides)
             if is_finished(cfg, out_dir, job):
@@ -103,7 +119,8 @@ def main(cfg: DictConfig) -> None:
                 return
             run(cfg, out_dir, job=job)
         except Exception as err:
-            write_error(out_dir, err, overrides)
+            write_error(out_dir, err, overrides)  # logs the error
+            err._ptsf_logged = True
             raise
 
 

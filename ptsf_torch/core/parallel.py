@@ -27,7 +27,7 @@ from collections.abc import Callable, Iterator, Sequence
 import torch
 
 from ptsf_torch.core.exceptions import ConfigError, expected
-from ptsf_torch.core.progress import set_bar_line
+from ptsf_torch.core.progress import in_worker
 
 __all__ = ["FORK_METHOD", "ForkedMap", "map_forked", "usable_cores", "worker_count"]
 
@@ -62,19 +62,18 @@ def worker_count(requested: int | None, tasks: int, *, device: torch.device) -> 
 
 
 def _init_worker(threads: int, workers: int) -> None:
-    """A worker's torch threads (its share of the parent's; OpenMP pools do not survive a fork)
-    and its own terminal line for progress bars."""
+    """A worker's torch threads (its share of the parent's; OpenMP pools do not survive a fork);
+    no progress bars in a worker (core.progress: the workers' bars would share the terminal's
+    lines; their phases are log lines)."""
     torch.set_num_threads(threads)
     _fresh_bar_lock()
-    identity = multiprocessing.current_process()._identity
-    set_bar_line((identity[-1] - 1) % workers if identity else None)
+    in_worker()
 
 
 def _fresh_bar_lock() -> None:
     """A new tqdm write lock in a worker: the parent's could have been held by another of its
-    threads (tqdm's monitor) at the fork, and only the forking thread survives it. (No lock
-    shared between processes: tqdm would make one with multiprocessing's default context, which
-    fixes the parent's start method; the workers' bars have their own lines instead.)"""
+    threads (tqdm's monitor) at the fork, and only the forking thread survives it; a worker's
+    log lines go through tqdm.write (core.progress.bars_and_logs), which takes it."""
     import threading
 
     from tqdm import tqdm

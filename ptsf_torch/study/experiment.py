@@ -16,6 +16,7 @@ import ctypes
 import dataclasses
 import functools
 import logging
+import re
 import shutil
 import time
 import zipfile
@@ -37,6 +38,7 @@ from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.io import _atomic
 from ptsf_torch.core.memory import peak_rss_gib
 from ptsf_torch.core.parallel import map_forked, worker_count
+from ptsf_torch.core.progress import phase
 from ptsf_torch.dynamics.systems import ControlAffineSystem, Plant, plant_for
 from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.coverage import WorstRatio, bound_ratio, uniform_check
@@ -276,6 +278,8 @@ def _simulate(
     ``derived``, as part of the worker's work; without, write_results computes them one
     controller at a time, so that one process holds one barrier record at a time."""
     start = time.perf_counter()
+    steps = int(round(setup.horizon / setup.dt))
+    log.info("%s: simulating %d runs x %d steps ...", name, setup.x0.shape[0], steps)
     ro = rollout(
         setup.plant(exact=True),
         setup.simulated_controller(specs[name]),
@@ -293,7 +297,7 @@ def _simulate(
     ro.derived["h"] = _barrier_values(setup, ro)
     if _checks_between(setup, specs[name]):
         ro.derived["between"], timings["between_samples"] = _timed_between(
-            setup, ro, ro.derived["h"]
+            setup, ro, ro.derived["h"], name=name
         )
     return ro, timings
 
@@ -597,10 +601,14 @@ def _trajectory_report(red: dict, t: torch.Tensor) -> dict[str, object]:
     }
 
 
-def _timed_between(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> tuple[dict, float]:
-    """:func:`_between_samples` and the seconds it took."""
+def _timed_between(
+    setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor, *, name: str
+) -> tuple[dict, float]:
+    """:func:`_between_samples` of controller ``name`` and the seconds it took (logged)."""
     start = time.perf_counter()
-    return _between_samples(setup, ro, h), time.perf_counter() - start
+    with phase(f"{name}: rates re-checked between samples ({setup.fine_substeps}x finer)"):
+        between = _between_samples(setup, ro, h)
+    return between, time.perf_counter() - start
 
 
 def _between_samples(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> dict:
@@ -750,7 +758,8 @@ def _write_files(setup, arrays, shown, t, out_dir, formats, plot_runs, bound_map
         drawn = _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animation)
     if arrays is not None:
         start = time.perf_counter()
-        arrays.finish()
+        with phase("rollouts.npz: writing"):
+            arrays.finish()
         setup.timings["arrays"] = time.perf_counter() - start  # rollouts.npz
     return None if drawn is None else drawn()
 
@@ -771,6 +780,7 @@ def _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animat
             functools.partial(_ratio_figure, setup, bound_map, shown, out_dir, formats, plot_runs)
         )
     workers = worker_count(setup.workers, len(tasks), device=setup.x0.device)
+    log.info("figures: drawing %d in %d process(es) ...", len(tasks), workers)
     pending = map_forked(lambda task: task(), tasks, workers)
 
     def finish() -> list[str]:
@@ -778,6 +788,7 @@ def _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animat
         for i, paths in pending:
             names[i] = paths
         setup.timings["plotting"] = time.perf_counter() - start
+        log.info("figures: %d files in %.1f s", sum(map(len, names)), setup.timings["plotting"])
         return [Path(p).name for paths in names for p in paths]
 
     return finish
@@ -854,7 +865,7 @@ def _reduce_controller(part, name, ro, offset: int, q_ref, out: _Outputs) -> dic
     if _checks_between(part, None if out.specs is None else out.specs[name]):
         between = ro.derived.get("between")
         if between is None:  # a batch of BatchedRollouts (or a rollout from elsewhere)
-            between, seconds = _timed_between(part, ro, h)
+            between, seconds = _timed_between(part, ro, h, name=name)
             part.timings["between_samples"] = part.timings.get("between_samples", 0.0) + seconds
     red = {
         "runs": ro.runs,
@@ -1297,43 +1308,95 @@ def _num(value, spec: str) -> str:
     return "n/a" if value is None else format(value, spec)
 
 
+#: the horizon as WindowSchedule.describe names it in a cut window's description
+_CUT_AT = re.compile(r"\(cut by the horizon at t = ([^)]+)\)")
+
+
+def _window_status(window, described: str) -> tuple[str, str]:
+    """(``"full"`` | ``"cut"`` | ``"not reached"``, the column's interval): a window the
+    horizon cuts is named by its simulated part, ``[0, 0.3) of [0, 1)``."""
+    t0, T = window
+    match = _CUT_AT.search(described)
+    interval = described.split(" (")[0]
+    if match is None:
+        return "full", interval
+    horizon = float(match.group(1))
+    if t0 >= horizon - 1e-9:
+        return "not reached", interval
+    return "cut", f"[{t0:g}, {horizon:g}) of {interval}"
+
+
 def summary_table(metrics: dict) -> str:
     """Console table: per controller and window the tolerant / strict / certified PTSf rates
     (metrics.py), headline figures, what removed runs from the certified rates, and the checks of
-    the GP's error bound."""
+    the GP's error bound.
+
+    A window the horizon cuts is headed by its simulated part (``w1 [0, 0.3) of [0, 1)``) and
+    its rates are starred (its initially unsafe runs count as not satisfied: Definition 2 needs
+    the window's end); a window that starts after the horizon is ``not reached``. The text only:
+    metrics.json keeps the numbers (None where not reached)."""
     ctrls = metrics["controllers"]
-    described = metrics.get("windows_described") or [
-        f"[{a:g}, {a + b:g})" for a, b in metrics["windows"]
-    ]
+    windows = metrics["windows"]
+    described = metrics.get("windows_described") or [f"[{a:g}, {a + b:g})" for a, b in windows]
+    status = [_window_status(w, d) for w, d in zip(windows, described)]
     head = (
         ["controller"]
-        + [f"w{k + 1} {d.split(' (')[0]} tol/strict/cert" for k, d in enumerate(described)]
+        + [
+            f"w{k + 1} {interval}" + (" tol/strict/cert" if kind != "not reached" else "")
+            for k, (kind, interval) in enumerate(status)
+        ]
         + ["min h (after w1)", "RMSE", "infeas. steps", "max|u|"]
     )
-    rows = [_table_row(name, c) for name, c in ctrls.items()]
+    kinds = [kind for kind, _ in status]
+    rows = [_table_row(name, c, kinds) for name, c in ctrls.items()]
     widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
     fmt = lambda r: "  ".join(s.rjust(w) for s, w in zip(r, widths))  # noqa: E731
     lines = [fmt(head), "  ".join("-" * w for w in widths)] + [fmt(r) for r in rows]
     for name, c in ctrls.items():
         lines += _assumption_lines(name, c)
-    lines += _between_samples_lines(ctrls)
-    cut = [d for d in described if "cut by" in d]
-    if cut:
-        lines.append("windows cut by the horizon: " + ", ".join(cut))
+    lines += _between_samples_lines(ctrls, kinds)
+    lines += _window_notes(status)
     if "gp" in metrics:
         lines += _gp_lines(metrics["gp"])
     return "\n".join(lines)
 
 
-def _table_row(name: str, c: dict) -> list[str]:
+def _window_notes(status: list[tuple[str, str]]) -> list[str]:
+    """What the starred (cut) and ``not reached`` columns mean, when there are any."""
+    lines = []
+    cut = [f"w{k + 1}" for k, (kind, _) in enumerate(status) if kind == "cut"]
+    if cut:
+        lines.append(
+            f"* {', '.join(cut)} cut by the horizon: rates of the simulated part, "
+            "runs that start unsafe count as not satisfied"
+        )
+    missed = [f"w{k + 1}" for k, (kind, _) in enumerate(status) if kind == "not reached"]
+    if missed:
+        lines.append(f"not reached (start after the horizon): {', '.join(missed)}")
+    return lines
+
+
+def _rates_text(triple, kind: str) -> str:
+    """A window's tol/strict/cert cell: ``not reached``, or the rates (starred when cut)."""
+    if kind == "not reached":
+        return "not reached"
+    text = "/".join(_num(r, ".2f") for r in triple)
+    return text + ("*" if kind == "cut" else "")
+
+
+def _table_row(name: str, c: dict, kinds: list[str] | None = None) -> list[str]:
     """One controller's row: tol/strict/cert per window, min h, RMSE, infeasible steps, max|u|."""
     missing = [None] * len(c["ptsf_rate"])
+    kinds = kinds or ["full"] * len(missing)
     rates = [
-        "/".join(_num(r, ".2f") for r in triple)
-        for triple in zip(
-            c["ptsf_rate"],
-            c.get("ptsf_rate_strict", missing),
-            c.get("ptsf_rate_certified", missing),
+        _rates_text(triple, kind)
+        for triple, kind in zip(
+            zip(
+                c["ptsf_rate"],
+                c.get("ptsf_rate_strict", missing),
+                c.get("ptsf_rate_certified", missing),
+            ),
+            kinds,
         )
     ]
     min_h = [v for v in c["min_h"] if v is not None]
@@ -1372,30 +1435,37 @@ def _assumption_lines(name: str, c: dict) -> list[str]:
     return lines
 
 
-def _between_samples_lines(ctrls: dict) -> list[str]:
+def _between_samples_lines(ctrls: dict, kinds: list[str] | None = None) -> list[str]:
     between = {n: c["between_samples"] for n, c in ctrls.items() if "between_samples" in c}
     if not between:
         return []
     substeps = next(iter(between.values()))["substeps"]
-    rates = "; ".join(
-        f"{n} {'/'.join(_num(r, '.2f') for r in b['ptsf_rate_strict'])}" for n, b in between.items()
-    )
-    return [
-        f"between samples ({substeps}x finer re-simulation of the held inputs), strict rates: {rates}"
-    ]
+    lines = [f"between samples ({substeps}x finer re-simulation of the held inputs), strict rates:"]
+    for n, b in between.items():
+        rates = b["ptsf_rate_strict"]
+        cells = [
+            "not reached"
+            if kind == "not reached"
+            else _num(r, ".2f") + ("*" if kind == "cut" else "")
+            for r, kind in zip(rates, kinds or ["full"] * len(rates))
+        ]
+        lines.append(f"  {n}: {' / '.join(cells)}")
+    return lines
 
 
 def _gp_lines(g: dict) -> list[str]:
     req = g["required_coverage"]
     worst = g["worst_ratio"]
     verdict = "ok" if g["uniform_coverage_ok"] else "FAILED: the bound's assumption does not hold"
+    rmse = ", ".join(f"{v:.3g}" for v in g["test_rmse"])
+    x = [round(v, 3) for v in worst.get("input", [])]
     lines = [
-        f"GP ({g['prior_mean']['kind']} prior mean, {g['bound']['kind']} bound): test RMSE "
-        f"{', '.join(f'{v:.3g}' for v in g['test_rmse'])}; uniform coverage "
-        f"{g['uniform_coverage']:.2f} of runs (required >= {req:.2f}: {verdict}); worst "
-        f"|d - mu|/eta = {worst['value']:.3g} (run {worst['run']}, output {worst['output'] + 1}, "
-        f"x = {[round(v, 3) for v in worst.get('input', [])]}); pointwise "
-        f"{g['pointwise_coverage']:.4f}"
+        f"GP ({g['prior_mean']['kind']} prior mean, {g['bound']['kind']} bound): test RMSE {rmse}; "
+        f"pointwise coverage {g['pointwise_coverage']:.4f}",
+        f"GP uniform coverage: {g['uniform_coverage']:.2f} of runs (required >= {req:.2f}: "
+        f"{verdict})",
+        f"GP worst |d - mu|/eta = {worst['value']:.3g} (run {worst['run']}, output "
+        f"{worst['output'] + 1}, x = {x})",
     ]
     if "trajectory_uniform_coverage" in g:
         tw = g["trajectory_worst_ratio"]

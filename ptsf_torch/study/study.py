@@ -21,6 +21,7 @@ from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.io import atomic_write_json
 from ptsf_torch.core.memory import peak_rss_gib
 from ptsf_torch.core.parallel import worker_count
+from ptsf_torch.core.progress import phase
 from ptsf_torch.core.seeding import seeded
 from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.gp import MultiOutputGP
@@ -123,7 +124,8 @@ class Study:
     def learn(self) -> LearnedGP:
         """Train the GP and its bound into ``setup`` (setup.gp, setup.bound); no report."""
         start = time.perf_counter()
-        learned = self.learner()
+        with phase("GP: data and fit"):
+            learned = self.learner()
         self.setup.gp, self.setup.bound = learned.gp, learned.bound
         self.setup.timings["gp_training"] = time.perf_counter() - start
         return learned
@@ -167,7 +169,23 @@ class Study:
         learned = self.learn()
         start = time.perf_counter()
         q = self.quality
-        report = gp_quality(
+        with phase("GP: error bound checked (held-out and uniform points)"):
+            report = self._quality(learned)
+        bound_map = report.pop("uniform_map", None)
+        self.setup.timings["bound_check"] = time.perf_counter() - start
+        report["fit_losses"] = learned.losses
+        if getattr(learned.gp, "cache_info", None) is not None:
+            report["cache"] = learned.gp.cache_info
+        fitted = learned.fitted or bool(learned.losses)
+        report["health"] = gp_health(learned.gp, report, learned.losses, fitted=fitted)
+        enforce(report["health"], on_failure=q.on_failure)
+        learned.gp.save(out_dir / "gp.pt")
+        return report, bound_map
+
+    def _quality(self, learned: LearnedGP) -> dict:
+        """gp_quality of the learned GP and bound with this study's quality options."""
+        q = self.quality
+        return gp_quality(
             learned.gp,
             learned.bound,
             self.setup.d_true,
@@ -180,13 +198,3 @@ class Study:
             keep_map=bool(self.output.figures or self.output.save_arrays),
             workers=worker_count(self.setup.workers, learned.gp.runs, device=self.setup.x0.device),
         )
-        bound_map = report.pop("uniform_map", None)
-        self.setup.timings["bound_check"] = time.perf_counter() - start
-        report["fit_losses"] = learned.losses
-        if getattr(learned.gp, "cache_info", None) is not None:
-            report["cache"] = learned.gp.cache_info
-        fitted = learned.fitted or bool(learned.losses)
-        report["health"] = gp_health(learned.gp, report, learned.losses, fitted=fitted)
-        enforce(report["health"], on_failure=q.on_failure)
-        learned.gp.save(out_dir / "gp.pt")
-        return report, bound_map
