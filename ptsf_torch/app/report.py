@@ -19,8 +19,10 @@ by ``ptsf_torch.app.train.main``); a job folder with neither, or a job of the sw
 - metadata that is not a table column: ``overrides`` (the job's override strings) and
   ``filtered_controllers`` (controllers with a safety filter, from ``.hydra/config.yaml``).
 
-``write_report`` writes ``report.csv``, ``report.md`` and one ``report_<key>.png`` per swept key
-(the headline metric against that key, mean over the other keys plus every job as a dot). Reading
+``write_report`` writes ``report.csv`` (every column), ``report.md`` (a table of the jobs and
+one per controller) and one ``report_<key>.png`` per swept key (the headline metric against that
+key, mean over the other keys plus every job as a dot; the default, ``ptsf_rate_last``, is the
+rate of the last window each job's horizon reached). Reading
 results needs neither Hydra's app nor a config; only the expansion of never-started jobs uses
 Hydra's override parser when it is installed.
 """
@@ -46,6 +48,7 @@ INCOMPLETE = "incomplete"
 META = ("overrides", "filtered_controllers")  # row keys that are no table column
 DEFAULT_METRIC = "ptsf_rate_last"
 _PER_CONTROLLER = ("ptsf_rate_w", "min_h", "tracking_rmse", "qp_infeasible_steps")
+_RATE_KINDS = ("ptsf_rate", "ptsf_rate_strict", "ptsf_rate_certified")
 
 
 # --- reading ------------------------------------------------------------------------------------
@@ -272,20 +275,58 @@ def _md_cell(value) -> str:
     return _fmt(value).replace("|", "\\|").replace("\n", " ")
 
 
+def _md_table(head: list[str], body: list[list]) -> list[str]:
+    return [
+        "| " + " | ".join(head) + " |",
+        "|" + "|".join("---" for _ in head) + "|",
+        *("| " + " | ".join(_md_cell(v) for v in row) + " |" for row in body),
+    ]
+
+
 def _write_md(path: Path, rows: list[dict], cols: list[str], title: str) -> None:
+    """report.md: the jobs (status, swept keys, GP checks, time, error), then one table per
+    controller (its tol/strict/cert rates per window, min h, RMSE, infeasible steps); every
+    column is in report.csv."""
     counts = {
         s: sum(r["status"] == s for r in rows) for s in (FINISHED, FAILED, MISSING, INCOMPLETE)
     }
+    keys = [c for c in cols if c in _keys_of(rows)]
+    job_cols = ["job", "status", *keys, *(c for c in cols if c.startswith("gp.")), "time_s"]
+    job_cols = [c for c in job_cols if c in cols] + ["error"]
     lines = [
         f"# Sweep report: {title}",
         "",
         f"{len(rows)} jobs: " + ", ".join(f"{n} {s}" for s, n in counts.items()),
         "",
-        "| " + " | ".join(cols) + " |",
-        "|" + "|".join("---" for _ in cols) + "|",
+        "## Jobs",
+        "",
+        *_md_table(job_cols, [[r.get(c) for c in job_cols] for r in rows]),
     ]
-    lines += ["| " + " | ".join(_md_cell(r.get(c)) for c in cols) + " |" for r in rows]
+    for ctrl in _controllers(rows):
+        windows = max((len(_window_rates(r, ctrl)) for r in rows), default=0)
+        head = ["job", *keys, *(f"w{k + 1} tol/strict/cert" for k in range(windows))]
+        head += ["min h", "RMSE", "infeas. steps"]
+        body = []
+        for r in rows:
+            if r["status"] != FINISHED:
+                continue
+            triples = zip(*(_window_rates(r, ctrl, kind) for kind in _RATE_KINDS))
+            rates = ["/".join(_rate(v) for _, v in triple) for triple in triples]
+            tail = [r.get(f"{ctrl}.{m}") for m in ("min_h", "tracking_rmse", "qp_infeasible_steps")]
+            body.append([r["job"], *(r.get(k) for k in keys), *rates, *tail])
+        lines += ["", f"## {ctrl}", "", *_md_table(head, body)]
     path.write_text("\n".join(lines) + "\n")
+
+
+def _controllers(rows: list[dict]) -> list[str]:
+    """Every controller with a column in the rows, in first-seen order."""
+    out: list[str] = []
+    for r in rows:
+        for k in r:
+            m = re.fullmatch(r"(.+)\.ptsf_rate_w\d+", k)
+            if m and m[1] not in out:
+                out.append(m[1])
+    return out
 
 
 def _series(rows: list[dict], metric: str) -> dict[str, list]:
@@ -299,12 +340,9 @@ def _series(rows: list[dict], metric: str) -> dict[str, list]:
     out = {}
     for c in ctrls:
         if metric == DEFAULT_METRIC:
-            vals, known = [], False
-            for r in rows:
-                ks = [k for k in r if k.startswith(f"{c}.ptsf_rate_w")]
-                last = max(ks, key=lambda k: int(k.rsplit("_w", 1)[1]), default=None)
-                vals.append(r.get(last) if last else None)
-                known = known or last is not None
+            found = [_last_reached(r, c) for r in rows]
+            vals = [None if f is None else f[1] for f in found]
+            known = any(f is not None for f in found)
         else:
             vals = [r.get(f"{c}.{metric}") for r in rows]
             known = any(f"{c}.{metric}" in r for r in rows)
@@ -318,13 +356,34 @@ def _series(rows: list[dict], metric: str) -> dict[str, list]:
     return out
 
 
+def _window_rates(row: dict, controller: str, kind: str = "ptsf_rate") -> list[tuple[int, object]]:
+    """(k, rate) of every window k = 1, 2, ... of ``controller`` in a row, in window order."""
+    found = [re.fullmatch(rf"{re.escape(controller)}\.{kind}_w(\d+)", k) for k in row]
+    return sorted((int(m[1]), row[m.group(0)]) for m in found if m)
+
+
+def _last_reached(row: dict, controller: str) -> tuple[int, float] | None:
+    """(k, rate) of the last window of ``controller`` that has a rate (reached by the horizon),
+    None if none has: a sweep whose horizon ends before the last window is plotted by the last
+    window it reached."""
+    rated = [(k, v) for k, v in _window_rates(row, controller) if v is not None]
+    return rated[-1] if rated else None
+
+
+def _last_windows_note(rows: list[dict], series: dict) -> str:
+    """Which windows ``ptsf_rate_last`` took, e.g. ``w1`` or ``w1, w2``, for the plot's title."""
+    ks = sorted({f[0] for r in rows for c in series if (f := _last_reached(r, c)) is not None})
+    return ", ".join(f"w{k}" for k in ks)
+
+
 def _plot(path: Path, rows: list[dict], key: str, metric: str, series: dict) -> None:
     _plot_figure(rows, key, metric, series).savefig(path, dpi=120, bbox_inches="tight")
 
 
 def _plot_figure(rows: list[dict], key: str, metric: str, series: dict):
     """``metric`` against the levels of ``key``: per series (controller) the mean over the other
-    keys (line) and every job (dots), in the run figures' styles (plots.STYLES)."""
+    keys (line) and every job (dots), in the run figures' styles (plots.STYLES); for
+    ``ptsf_rate_last`` the title names the windows it took."""
     from matplotlib.figure import Figure
 
     from ptsf_torch.study.plots import controller_styles, legend_outside, metric_label
@@ -364,15 +423,22 @@ def _plot_figure(rows: list[dict], key: str, metric: str, series: dict):
     ax.set_xticks(range(len(levels)), [_fmt(v) for v in levels])
     ax.set_xlim(-0.5, len(levels) - 0.5)
     ax.set_xlabel(key)
-    ax.set_ylabel(metric_label(metric))
-    ax.set_title(
-        f"{metric_label(metric)} vs {key} (mean over the other keys; dots: jobs)", fontsize=10
-    )
+    label = metric_label(metric)
+    if metric == DEFAULT_METRIC and (note := _last_windows_note(rows, series)):
+        label += f" ({note})"
+    ax.set_ylabel(label)
+    ax.set_title(f"{label} vs {key} (mean over the other keys; dots: jobs)", fontsize=10)
     ax.grid(alpha=0.3)
     if plotted:
         legend_outside(ax)
     else:
-        ax.text(0.5, 0.5, "no finite values", transform=ax.transAxes, ha="center")
+        ax.text(
+            0.5,
+            0.5,
+            f"no finite values of {metric} (python -m ptsf_torch.report --metric ...)",
+            transform=ax.transAxes,
+            ha="center",
+        )
     return fig
 
 
@@ -385,8 +451,8 @@ def write_report(path, metric: str = DEFAULT_METRIC, plots: bool = True, *, out_
     ``out_dir`` (default: ``path``).
 
     ``metric``: a table column (e.g. ``gp.uniform_coverage``, ``gp.trajectory_uniform_coverage``, ``gp.pointwise_coverage``) or a per-controller metric plotted for
-    every filtered controller (``ptsf_rate_last`` = last window, ``ptsf_rate_w1``, ``min_h``,
-    ``tracking_rmse``, ``qp_infeasible_steps``). Returns ``{"rows", "columns", "files"}``.
+    every filtered controller (``ptsf_rate_last`` = the last window the horizon reached,
+    ``ptsf_rate_w1``, ``min_h``, ``tracking_rmse``, ``qp_infeasible_steps``). Returns ``{"rows", "columns", "files"}``.
     """
     root = Path(path)
     dest = root if out_dir is None else Path(out_dir)
@@ -455,7 +521,7 @@ def main(argv=None) -> int:
         "--metric",
         default=DEFAULT_METRIC,
         help="plotted metric: a column or a per-controller metric (default: %(default)s, the "
-        "PTSf rate of the last window for every filtered controller)",
+        "PTSf rate of the last window the horizon reached, for every filtered controller)",
     )
     parser.add_argument("--no-plots", action="store_true", help="tables only")
     parser.add_argument(

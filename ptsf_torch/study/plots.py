@@ -120,7 +120,7 @@ _METRICS = {
     "ptsf_rate": "PTSf rate",
     "ptsf_rate_strict": "PTSf rate (strict)",
     "ptsf_rate_certified": "PTSf rate (certified)",
-    "ptsf_rate_last": "PTSf rate, last window",
+    "ptsf_rate_last": "PTSf rate, last reached window",
     "min_h": r"$\min_{i,t}\ h^{(i)}$",
     "tracking_rmse": "tracking RMSE [rad]",
     "qp_infeasible_steps": "QP infeasible steps",

@@ -127,3 +127,55 @@ def test_windows_without_a_rate_print_as_n_a(tmp_path, capsys):
     rows = _rows(tmp_path / "report.csv")
     assert rows[0]["ptsgpc.ptsf_rate_w2"] == "" and rows[1]["ptsgpc.ptsf_rate_w2"] == "0.5"
     assert (tmp_path / "report_sim.horizon.png").is_file()
+
+
+def test_the_default_plot_takes_the_last_reached_window(tmp_path):
+    """A sweep whose horizon ends before the last window (the small sweep everyone tries first)
+    plots the rate of the last window it reached, not an empty plot, and says which."""
+    from ptsf_torch.app.report import _plot_figure, _series
+
+    _job(tmp_path, "0", ["safety.alpha=100"], metrics=_metrics([0.5, None], complete=True))
+    _job(tmp_path, "1", ["safety.alpha=400"], metrics=_metrics([1.0, None], complete=True))
+    rows = collect(tmp_path)
+    for r in rows:
+        r["filtered_controllers"] = ["ptsgpc"]
+    series = _series(rows, "ptsf_rate_last")
+    assert series == {"ptsgpc": [0.5, 1.0]}
+    ax = _plot_figure(rows, "safety.alpha", "ptsf_rate_last", series).axes[0]
+    assert [list(line.get_ydata()) for line in ax.get_lines()] == [[0.5, 1.0]]
+    assert "(w1)" in ax.get_ylabel() and not ax.texts
+
+
+def test_report_md_has_a_table_per_controller(tmp_path):
+    _job(tmp_path, "0", ["safety.alpha=100"], metrics=_metrics([0.5, None], complete=True))
+    _job(tmp_path, "1", ["safety.alpha=400"], error={"error_type": "ConfigError", "message": "x"})
+    write_report(tmp_path, plots=False)
+    md = (tmp_path / "report.md").read_text()
+    assert "## Jobs" in md and "## nominal" in md and "## ptsgpc" in md
+    assert "| 0 | 100 | 0.50/0.50/0.50 | n/a/n/a/n/a | -0.5 | 0.1 | 0 |" in md
+    assert "| 1 | failed | 400 |" in md
+    assert max(len(line) for line in md.splitlines()) < 160
+
+
+@pytest.mark.slow
+def test_a_short_real_sweep_gives_a_non_empty_plot(tmp_path):
+    """The first sweep a user tries: horizon 0.5 (window 2 not reached), two alphas; the report
+    exits 0 and its default plot has every filtered controller's line (~80 s)."""
+    import os
+    import subprocess
+    import sys
+
+    from ptsf_torch.app.report import _plot_figure, _series
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    args = ["+experiment=two_link", "runs=2", "sim.horizon=0.5", "safety.alpha=100,400"]
+    args += ["data.num_points=49", "output.figures=false", "progress=false"]
+    cmd = [sys.executable, "-m", "ptsf_torch.train", "-m", *args, f"hydra.sweep.dir={tmp_path}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert report_main([str(tmp_path)]) == 0
+    rows = [r for r in collect(tmp_path) if r["status"] == "finished"]
+    assert len(rows) == 2
+    ax = _plot_figure(rows, "safety.alpha", "ptsf_rate_last", _series(rows, "ptsf_rate_last"))
+    assert len(ax.axes[0].get_lines()) == 3 and not ax.axes[0].texts
+    assert (tmp_path / "report_safety.alpha.png").is_file()

@@ -101,7 +101,8 @@ def _assert_guarantee_reports(saved: dict, console: str) -> None:
     assert "bound_violated" not in saved["controllers"]["ptsc"]["certified_removed"][0]
     assert saved["windows_described"] == ["[0, 1)", "[1, 4) (cut by the horizon at t = 1.1)"]
     assert "tol/strict/cert" in console and "uniform coverage" in console
-    assert "windows cut by the horizon: [1, 4)" in console
+    assert "w2 [1, 1.1) of [1, 4) tol/strict/cert" in console
+    assert "* w2 cut by the horizon" in console
 
 
 def test_paper_literal_experiment_composes_with_a_zero_prior_mean(compose_cfg):

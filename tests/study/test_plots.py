@@ -290,7 +290,7 @@ def test_report_plot_uses_the_style_table():
 
 
 def test_metric_labels():
-    assert plots.metric_label("ptsf_rate_last") == "PTSf rate, last window"
+    assert plots.metric_label("ptsf_rate_last") == "PTSf rate, last reached window"
     assert plots.metric_label("min_h").startswith("$")
     assert plots.metric_label("some_key") == "some key"
 
