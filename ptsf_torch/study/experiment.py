@@ -724,7 +724,7 @@ def write_results(
     learned = _gp_controllers(rollouts, specs) if setup.gp is not None else []
     batched = isinstance(rollouts, BatchedRollouts)
     arrays = _Arrays(out_dir, batched, array_dtype) if save_arrays else None
-    shown = _FigureRuns(plot_runs, learned, bound_map, specs) if figures else None
+    shown = _FigureRuns(plot_runs, learned, bound_map) if figures else None
     outputs = _Outputs(specs, learned, arrays, shown, gp_arrays=gp_report is not None)
     reduced, t = _reduce_study(setup, rollouts, outputs)
     metrics: dict[str, object] = {**meta, "tol": setup.tol}
@@ -1110,17 +1110,9 @@ class _FigureRuns:
         plot_runs: int,
         learned: list[str],
         bound_map: dict | None,
-        specs: dict[str, ControllerSpec] | None = None,
     ) -> None:
         self.plot_runs = max(int(plot_runs), 0)
         self.learned = learned[0] if learned else None
-        #: the controllers the paper's figures compare: the filters without a model and with
-        #: the GP (PTSC and PTSGPC); by name when no specs are given
-        self.compared = (
-            ["ptsc", "ptsgpc"]
-            if specs is None
-            else [n for n, sp in specs.items() if sp.filter and sp.model in ("none", "gp")]
-        )
         self.worst_run = None if bound_map is None else int(bound_map["run"])
         self.t, self.worst_x = None, None
         self.parts: dict[str, dict[str, list]] = {}
@@ -1129,9 +1121,13 @@ class _FigureRuns:
         self.t = ro.t
         n = min(max(self.plot_runs - offset, 0), ro.runs)
         if n or offset == 0:
-            kept = self.parts.setdefault(name, {"x": [], "u": [], "h": [], "err": [], "eta": []})
+            kept = self.parts.setdefault(
+                name, {"x": [], "u": [], "h": [], "err": [], "eta": [], "u_nom": []}
+            )
             for key, value in (("x", ro.x), ("u", ro.u), ("h", h)):
                 kept[key].append(value[:n].clone())
+            if offset == 0 and "u_nom" in ro.info:  # run 0's nominal input (control figure)
+                kept["u_nom"].append(ro.info["u_nom"][0].clone())
             if traj is not None and name == self.learned:
                 kept["err"].append(traj["err"][:n].clone())
                 kept["eta"].append(traj["eta"][:n].clone())
@@ -1147,6 +1143,11 @@ class _FigureRuns:
 
     def h(self) -> dict[str, torch.Tensor]:
         return {n: torch.cat(p["h"]) for n, p in self.parts.items()}
+
+    def u_nom(self, name: str) -> torch.Tensor | None:
+        """Run 0's nominal input ``(T, m)`` of controller ``name`` (None: not recorded)."""
+        p = self.parts.get(name)
+        return p["u_nom"][0] if p and p["u_nom"] else None
 
     def traj(self) -> dict[str, torch.Tensor] | None:
         """``err`` and ``eta`` of the kept runs of the first learned controller (None: none)."""
@@ -1200,6 +1201,7 @@ def _ratio_figure(setup, bound_map, shown, out_dir, formats, plot_runs) -> list[
         run,
         paths,
         name,
+        units=_joint_units(setup.system) if setup.system.block_dim == 2 else (None, None),
     )
     return plots.save_figure(fig, out_dir, "gp_bound_ratio", formats)
 
@@ -1215,7 +1217,7 @@ def _figure_tasks(
 
     rollouts, hs, traj_gp = shown.rollouts(), shown.h(), shown.traj()
     t = t.cpu().numpy()
-    names = [n for n in shown.compared if n in rollouts] or list(rollouts)
+    names = list(rollouts)  # every simulated controller
     windows = setup.schedule.windows
     tasks: list[Callable[[], list[str]]] = []
 
@@ -1227,27 +1229,47 @@ def _figure_tasks(
     if callable(getattr(setup.system, "frame_positions", None)):  # a robot: task-space picture
         add("task_space", _task_space_figure, setup, rollouts, names, q_ref, plot_runs, len(t))
     h = {n: hs[n][:plot_runs].cpu().numpy() for n in names}
-    unit = _barrier_unit(setup.barrier)
+    unit = _barrier_unit(setup.barrier, setup.system)
     add("barriers", plots.barrier_figure, t, h, setup.barrier.names, windows, unit=unit)
     if traj_gp is not None:
         err, eta = (traj_gp[k][:plot_runs].cpu().numpy() for k in ("err", "eta"))
         add("gp_error_bound", plots.gp_error_figure, t[:-1], err, eta, windows=windows)
     name = shown.learned if shown.learned in rollouts else names[-1]
-    u = rollouts[name].u[:plot_runs].cpu().numpy()
-    title = f"{plots.controller_styles([name])[name].label} control inputs"
-    add("control_inputs", plots.control_figure, t[:-1], u, title, controller=name, windows=windows)
+    u = {n: rollouts[n].u[:plot_runs].cpu().numpy() for n in names}
+    u_nom = shown.u_nom(name)
+    u_nom = None if u_nom is None else u_nom.cpu().numpy()
+    title = "Control inputs (median, min..max over runs)"
+    add(
+        "control_inputs",
+        plots.control_figure,
+        t[:-1],
+        u,
+        title,
+        controller=name,
+        windows=windows,
+        u_nom=u_nom,
+    )
     if animation:
         tasks.append(functools.partial(_animation, setup, rollouts, hs, names, t, out_dir))
     return tasks
 
 
-def _barrier_unit(barrier) -> str | None:
-    """The unit of h for the figure labels: rad for linear joint-space barriers, m for
-    task-space half-planes only; None (no unit shown) for anything else."""
+def _joint_units(system) -> tuple[str | None, ...]:
+    """The unit of each q_i: the robot's ``joint_units`` (rad revolute, m prismatic); None
+    (no unit shown) for a system that does not name them."""
+    units = getattr(system, "joint_units", None)
+    return tuple(units) if units is not None else (None,) * system.block_dim
+
+
+def _barrier_unit(barrier, system=None) -> str | None:
+    """The unit of h for the figure labels: the joints' unit for linear joint-space barriers
+    (rad when ``system`` is not given; None if its joints mix rad and m), m for task-space
+    half-planes only; None (no unit shown) for anything else."""
     from ptsf_torch.safety.barriers import LinearBarrier, TaskSpaceBarrier
 
     if isinstance(barrier, LinearBarrier):
-        return "rad"
+        units = set(_joint_units(system)) if system is not None else {"rad"}
+        return units.pop() if len(units) == 1 else None
     if isinstance(barrier, TaskSpaceBarrier) and barrier.circles.shape[0] == 0:
         return "m"
     return None
@@ -1265,11 +1287,12 @@ def _joint_space_figure(setup, rollouts, names, t, q_ref, plot_runs):
         barrier=lambda q: setup.barrier(q.to(setup.x0)),
         t=t,
         windows=setup.schedule.windows,
+        units=_joint_units(setup.system),
     )
 
 
 def _task_space_figure(setup, rollouts, names, q_ref, plot_runs, steps: int):
-    """Task-space figure of a robot (top view of a planar arm, else x-z)."""
+    """Task-space figure of a robot in the plane of its largest motion (plots.task_plane)."""
     import ptsf_torch.study.plots as plots
 
     m, stride = setup.system.block_dim, max(1, steps // 300)
@@ -1277,9 +1300,10 @@ def _task_space_figure(setup, rollouts, names, q_ref, plot_runs, steps: int):
     fr = {
         n: plots.robot_frames(setup.system, rollouts[n].x[:plot_runs, :, :m], stride) for n in names
     }
-    planar = float(np.ptp(ref[..., 2])) < 1e-9  # arm in the x-y plane: top view, else x-z
     geometry = plots.task_space_geometry(setup.barrier)
-    return plots.task_space_figure(ref, fr, geometry, (0, 1) if planar else (0, 2), plot_runs)
+    return plots.task_space_figure(
+        ref, fr, geometry, plots.task_plane(ref, *fr.values()), plot_runs
+    )
 
 
 def _animation(setup, rollouts, hs, names, t, out_dir) -> list[str]:
@@ -1295,8 +1319,7 @@ def _animation(setup, rollouts, hs, names, t, out_dir) -> list[str]:
         n: plots.robot_frames(setup.system, rollouts[n].x[:1, :, :m], stride)[0] for n in names
     }
     h = {n: hs[n][0, ::stride].cpu().numpy() for n in names}
-    planar = float(np.ptp(next(iter(frames.values()))[..., 2])) < 1e-9
-    axes = (0, 1) if planar else (0, 2)
+    axes = plots.task_plane(*frames.values())
     path = plots.write_arm_animation(
         out_dir, "animation", frames, t[::stride], h, axes=axes, windows=setup.schedule.windows
     )

@@ -146,6 +146,16 @@ def _math_constraint(name: str) -> str:
     return f"${text}$"
 
 
+def axis_label(symbol: str, unit: str | None) -> str:
+    """``symbol [unit]``; the symbol alone for no unit."""
+    return f"{symbol} [{unit}]" if unit else symbol
+
+
+def _other_runs_entry(ax) -> None:
+    """The legend entry of the thin lines (the runs besides run 0)."""
+    ax.plot([], [], color="0.5", lw=0.5, alpha=0.6, label="thin: the other runs")
+
+
 def barrier_label(i: int, name: str, unit: str | None = None) -> str:
     """Mathtext y-label of barrier row ``i`` (0-based): ``$h_1^{(i+1)}$ [unit]`` and its name."""
     u = f" [{unit}]" if unit else ""
@@ -183,25 +193,21 @@ def _limits(*arrays, include: Sequence[float] = (), pad: float = 0.05, log: bool
     return lo - pad * span, hi + pad * span
 
 
+#: opacity of a min..max band: two overlapping bands stay distinguishable (their colours mix
+#: where they overlap, each band's edges keep its own colour and line style)
+BAND_ALPHA = 0.18
+
+
 def _band(ax, t, values, style: Style, label: str) -> None:
-    """Median (thick) and min..max envelope (thin lines, hatched) of ``values (R, T)``."""
+    """Median (thick) and min..max envelope (translucent fill in the style's colour, edges in
+    its line style) of ``values (R, T)``."""
     lo, hi, med = values.min(0), values.max(0), np.median(values, axis=0)
     ax.fill_between(
-        t, lo, hi, facecolor="none", edgecolor=style.color, hatch=style.hatch, lw=0, alpha=0.45
+        t, lo, hi, facecolor=style.color, alpha=BAND_ALPHA, lw=0, label=f"{label} min..max"
     )
     for edge in (lo, hi):
         ax.plot(t, edge, color=style.color, lw=0.6, ls=style.linestyle, alpha=0.8)
     ax.plot(t, med, color=style.color, lw=1.6, ls=style.linestyle, label=f"{label} median")
-    ax.fill_between(  # legend proxy only (no data): the band's look
-        [],
-        [],
-        [],
-        facecolor="none",
-        edgecolor=style.color,
-        hatch=style.hatch,
-        lw=0.6,
-        label=f"{label} min..max",
-    )
 
 
 def _mark_windows(ax, windows, *, horizon: float | None = None, label: bool = False) -> None:
@@ -315,12 +321,13 @@ def joint_space_figure(
     t: np.ndarray | None = None,
     windows: Sequence[tuple[float, float]] = (),
     grid: int = 300,
+    units: Sequence[str | None] = ("rad", "rad"),
 ) -> plt.Figure:
     """Joint-space paths ``trajectories[name] (R, T, 2)`` (thin, run 0 bold, initial states as
     dots) and the reference ``q_ref (T, 2)`` over the safe region of ``barrier`` (a callable
     ``q (..., 2) -> h (..., d_h)``; None: no region), evaluated on a ``grid x grid`` mesh.
     With ``t (T,)``, run 0 and the reference carry diamonds at the window boundaries
-    (``windows``: (t0, duration) pairs)."""
+    (``windows``: (t0, duration) pairs). ``units``: of q_1 and q_2 (the robot's joint_units)."""
     fig, ax = plt.subplots(figsize=(6.0, 5.0))
     xlim, ylim = _joint_view(q_ref, trajectories, barrier)
     if barrier is not None:
@@ -355,8 +362,11 @@ def joint_space_figure(
     if t is not None and times:
         _boundary_markers(ax, q_ref, t, times, ref, text=True)
         ax.plot([], [], "D", color="white", mec="black", label="window boundaries")
-    ax.set(xlim=xlim, ylim=ylim, xlabel=r"$q_1$ [rad]", ylabel=r"$q_2$ [rad]")
-    ax.set_aspect("equal", adjustable="box")
+    _other_runs_entry(ax)
+    ax.set(xlim=xlim, ylim=ylim, xlabel=axis_label("$q_1$", units[0]))
+    ax.set_ylabel(axis_label("$q_2$", units[1]))
+    if units[0] == units[1]:
+        ax.set_aspect("equal", adjustable="box")
     ax.set_title("Joint-space trajectories and the safe set of the configured barrier", fontsize=10)
     legend_outside(ax)
     return fig
@@ -424,26 +434,39 @@ def gp_error_figure(
 
 def control_figure(
     t: np.ndarray,
-    u: np.ndarray,
-    title: str = "PTSGPC control inputs",
+    u: np.ndarray | dict[str, np.ndarray],
+    title: str = "Control inputs",
     *,
     controller: str = "ptsgpc",
     windows=(),
     unit: str = r"N$\,$m",
+    u_nom: np.ndarray | None = None,
 ) -> plt.Figure:
-    """``u (R, T, m)`` over ``t (T,)``: band over runs and run 0 of ``controller`` per input; the
-    y-limits contain every run (spikes included)."""
-    m = u.shape[-1]
-    st = controller_styles([controller])[controller]
+    """Control inputs over ``t (T,)``: per input one band (median, min..max over runs) per
+    controller of ``u`` (a dict ``name -> (R, T, m)``, or one array ``(R, T, m)`` of
+    ``controller``), run 0 of ``controller`` (black) and, given ``u_nom (T, m)``, the nominal
+    input u_nom that its filter received in run 0 (dotted); the y-limits contain every run."""
+    series = u if isinstance(u, dict) else {controller: u}
+    run0 = series.get(controller, next(iter(series.values())))
+    m = run0.shape[-1]
+    styles = controller_styles(list(series))
     fig, axes = plt.subplots(m, 1, figsize=(7, 2.0 * m + 0.4), sharex=True, squeeze=False)
     axes = axes[:, 0]
+    label0 = styles.get(controller, controller_styles([controller])[controller]).label
     for j, ax in enumerate(axes):
-        _band(ax, t, u[..., j], st, st.label)
-        ax.plot(t, u[0, :, j], color=COLORS["run0"], lw=0.6, alpha=0.7, label="run 0")
-        ax.set_ylim(*_limits(u[..., j], include=[0.0]))
+        for name, values in series.items():
+            _band(ax, t, values[..., j], styles[name], styles[name].label)
+        ax.plot(t, run0[0, :, j], color=COLORS["run0"], lw=0.6, alpha=0.7, label=f"{label0} run 0")
+        shown = [v[..., j] for v in series.values()]
+        if u_nom is not None:
+            ax.plot(
+                t, u_nom[:, j], color=COLORS["run0"], lw=0.9, ls=":", label=f"{label0} run 0: u_nom"
+            )
+            shown.append(u_nom[None, :, j])
+        ax.set_ylim(*_limits(*shown, include=[0.0]))
         _mark_windows(ax, windows, horizon=float(t[-1]), label=j == 0)
         ax.set_ylabel(f"$u_{{{j + 1}}}$ [{unit}]")
-        legend_outside(ax)
+        legend_outside(ax, fontsize=7)
     axes[-1].set_xlabel("$t$ [s]")
     axes[-1].set_xlim(float(t[0]), float(t[-1]))
     fig.suptitle(title)
@@ -456,6 +479,7 @@ def bound_ratio_figure(
     run: int,
     paths: dict[str, np.ndarray] | None = None,
     controller: str | None = None,
+    units: Sequence[str | None] = ("rad", "rad"),
 ) -> plt.Figure:
     """The uniform bound check of one run: ``ratio (Q,)`` = max_j |d_j - mu_j| / eta_j on a full
     grid ``points (Q, 2)`` of the GP input box (log colour scale, the contour ratio = 1 in red: the
@@ -489,8 +513,8 @@ def bound_ratio_figure(
             facecolor="0.7",
             framealpha=1.0,
         )
-    ax.set_xlabel("GP input 1 ($q_1$) [rad]")
-    ax.set_ylabel("GP input 2 ($q_2$) [rad]")
+    ax.set_xlabel(axis_label("GP input 1 ($q_1$)", units[0]))
+    ax.set_ylabel(axis_label("GP input 2 ($q_2$)", units[1]))
     verdict = "bound fails inside the contour" if Z.max() > 1.0 else "bound holds everywhere"
     ax.set_title(f"Error-bound ratio, worst run {run}: max {Z.max():.3g} ({verdict})", fontsize=9)
     return fig
@@ -519,6 +543,15 @@ def robot_frames(system, q: np.ndarray | object, stride: int = 1) -> np.ndarray:
     q = torch.as_tensor(q)[..., ::stride, :]
     with torch.no_grad():
         return system.frame_positions(q).detach().cpu().numpy()
+
+
+def task_plane(*frames: np.ndarray) -> tuple[int, int]:
+    """The two Cartesian axes (i < j) along which the frame positions ``(..., K, 3)`` spread
+    most: the plane the robot moves in (x-y for an arm in that plane, x-z for a cart-pole)."""
+    pts = np.concatenate([np.asarray(f).reshape(-1, 3) for f in frames])
+    spread = np.ptp(pts, axis=0)
+    i, j = sorted(int(a) for a in np.argsort(-spread, kind="stable")[:2])
+    return i, j
 
 
 def _task_view(ref_frames, frames, i: int, j: int):
@@ -614,6 +647,7 @@ def task_space_figure(
     empty = {"planes": np.zeros((0, 4)), "circles": np.zeros((0, 4))}
     unsafe = _draw_geometry(ax, geometry or empty, i, j, xlim, ylim)
     _draw_tips(ax, ref_frames, frames, i, j, max_runs)
+    _other_runs_entry(ax)
     if frames and snapshots > 0:
         name = list(frames)[-1]
         _draw_snapshots(ax, name, frames[name], i, j, snapshots)

@@ -281,6 +281,11 @@ class RobotContract:
                 )
                 torch.testing.assert_close(dx[i, j], robot.dynamics(xi, u[i, j]), **tol)
 
+    def test_joint_units_name_every_joint(self):
+        """``joint_units``: one of "rad" (revolute) or "m" (prismatic) per joint (figure labels)."""
+        units = tuple(self.make_robot().joint_units)
+        assert len(units) == self.make_robot().dof and set(units) <= {"rad", "m"}, units
+
     def test_frame_positions_link_lengths_constant(self):
         """Forward kinematics is rigid: distances between consecutive frames do not depend on q."""
         robot = self.make_robot()

@@ -94,10 +94,15 @@ def test_barrier_ylim_contains_band_and_zero(synthetic):
     _close(fig)
 
 
-def test_bands_are_hatched_not_blended(synthetic):
+def test_bands_are_translucent_in_their_own_colours(synthetic):
+    """Two overlapping bands stay distinguishable: each a translucent fill in its controller's
+    colour (no hatching, whose overlapping patterns could not be told apart)."""
     fig = _fig_barrier(synthetic)
-    hatches = {c.get_hatch() for c in fig.axes[0].collections if c.get_hatch()}
-    assert len(hatches) == 2  # one pattern per controller: overlaps interleave, no third colour
+    fills = [c for c in fig.axes[0].collections if len(c.get_facecolor())]
+    faces = {to_hex(c.get_facecolor()[0]) for c in fills}
+    assert {plots.STYLES[n].color.lower() for n in ("ptsc", "ptsgpc")} <= faces
+    assert all(not c.get_hatch() for c in fills)
+    assert all(c.get_facecolor()[0][3] == pytest.approx(plots.BAND_ALPHA) for c in fills)
     _close(fig)
 
 
@@ -303,3 +308,64 @@ def test_output_animation_is_a_boolean_option_off_by_default(compose_cfg):
     validate_values(compose_cfg(["output.animation=true"]))
     with pytest.raises(ConfigError, match="output.animation: expected true or false"):
         validate_values(compose_cfg(["output.animation=3"]))
+
+
+def test_a_prismatic_joint_is_labelled_in_metres(synthetic):
+    s = synthetic
+    fig = plots.joint_space_figure(s["q_ref"], s["q"], units=("m", "rad"))
+    assert (fig.axes[0].get_xlabel(), fig.axes[0].get_ylabel()) == ("$q_1$ [m]", "$q_2$ [rad]")
+    _close(fig)
+    g = np.linspace(0, 1, 10)
+    pts = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    fig = plots.bound_ratio_figure(pts, pts[:, 0] + 0.1, 0, units=("m", "rad"))
+    assert fig.axes[0].get_xlabel().endswith("[m]") and fig.axes[0].get_ylabel().endswith("[rad]")
+    _close(fig)
+
+
+def test_the_robots_name_their_joint_units():
+    from ptsf_torch.dynamics.robots import TwoLinkArm, URDFArm
+    from ptsf_torch.study.experiment import _barrier_unit, _joint_units
+
+    class Integrator:  # a system that names no joint units
+        block_dim = 2
+
+    assert _joint_units(Integrator()) == (None, None)
+
+    assert TwoLinkArm().joint_units == ("rad", "rad")
+    pytest.importorskip("pybullet_data")
+    panda = URDFArm("pybullet_data:franka_panda/panda.urdf", tip_link="panda_grasptarget")
+    assert panda.joint_units == ("rad",) * 7 + ("m", "m")  # the two finger joints slide
+    assert _barrier_unit(JointBoxBarrier([0, 0], [1, 1]), TwoLinkArm()) == "rad"
+
+
+def test_every_controller_and_u_nom_in_the_control_figure(synthetic):
+    s = synthetic
+    u = {n: s["u"] + k for k, n in enumerate(("nominal", "ptsc", "ptsgpc", "oracle"))}
+    fig = plots.control_figure(s["t"][:-1], u, controller="ptsgpc", u_nom=s["u"][0] - 3.0)
+    labels = {t.get_text() for t in fig.axes[0].get_legend().get_texts()}
+    for name in ("nominal", "PTSC", "PTSGPC", "oracle"):
+        assert f"{name} median" in labels and f"{name} min..max" in labels, labels
+    assert "PTSGPC run 0: u_nom" in labels
+    _close(fig)
+
+
+def test_the_other_runs_are_in_the_legend(synthetic):
+    s = synthetic
+    fig = plots.joint_space_figure(s["q_ref"], s["q"])
+    labels = {t.get_text() for t in fig.axes[0].get_legend().get_texts()}
+    assert "thin: the other runs" in labels
+    _close(fig)
+    ref, fr = _arm_frames(s["q_ref"]), {n: _arm_frames(q) for n, q in s["q"].items()}
+    fig = plots.task_space_figure(ref, fr)
+    assert "thin: the other runs" in {t.get_text() for t in fig.axes[0].get_legend().get_texts()}
+    _close(fig)
+
+
+def test_the_task_plane_follows_the_motion(synthetic):
+    """A cart-pole moves in x-z (its y is constant): that plane is shown, not x-y."""
+    s = synthetic
+    planar = _arm_frames(s["q_ref"])
+    assert plots.task_plane(planar) == (0, 1)
+    xz = planar[..., [0, 2, 1]]  # the same motion in the x-z plane
+    assert plots.task_plane(xz) == (0, 2)
+    assert plots.task_plane(planar[..., [2, 0, 1]]) == (1, 2)

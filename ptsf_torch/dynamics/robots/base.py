@@ -34,6 +34,12 @@ class Manipulator(ControlAffineSystem):
     def dof(self) -> int:
         return self.block_dim
 
+    @property
+    def joint_units(self) -> tuple[str, ...]:
+        """The unit of each joint coordinate q_i, ``(m,)``: ``"rad"`` (revolute, the default)
+        or ``"m"`` (prismatic); figure labels use it."""
+        return ("rad",) * self.dof
+
     @abstractmethod
     def dynamics_terms(
         self, q: torch.Tensor, dq: torch.Tensor

@@ -161,6 +161,11 @@ class URDFArm(Manipulator):
             [joints[n].type in ("revolute", "continuous") for n in joint_names], device=self.device
         )
 
+    @property
+    def joint_units(self) -> tuple[str, ...]:
+        """``"rad"`` for a revolute or continuous joint, ``"m"`` for a prismatic one, ``(m,)``."""
+        return tuple("rad" if bool(r) else "m" for r in self._revolute)
+
     def _set_links(self, model, parent_joint, frame_index, dtype) -> None:
         """Frame, mass m_i, centre of mass, inertia I_i and ancestor joints of each link i."""
         # A link counts if it has mass or a rotational inertia: URDF gives mass and inertia tensor
