@@ -57,7 +57,7 @@ reference:           # q_d,j(t) = amplitude_j sin(frequency_j t + phase_j) + off
 data:
   num_points: 900    # 30 x 30 grid
   sampling: grid     # grid | uniform
-  box: null          # GP input domain [[lo, hi], ...]; null: [-2 pi, 2 pi] per joint
+  box: null          # GP input domain [[lo, hi], ...]; null: a URDF robot's joint limits, else [-2 pi, 2 pi]
   noise_std: 0.01    # measurement noise std per output
   input: x1          # x1 (joint positions) | state
 

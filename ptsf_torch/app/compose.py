@@ -454,9 +454,24 @@ def train_gp(cfg: DictConfig, setup: MonteCarloSetup) -> LearnedGP:
     return LearnedGP(gp=gp, bound=error_bound(cfg, gp), losses=losses, fitted=fitted)
 
 
+def default_box(setup: MonteCarloSetup) -> list[list[float]]:
+    """The GP input box when ``data.box`` is null: for a robot whose GP input is q (``x1``),
+    its joint limits (the URDF's ``<limit lower upper>``; a prismatic joint's in m), the
+    paper's [-2 pi, 2 pi] for a joint without finite limits and for every other system."""
+    fallback = paper_box(setup.input_map.dim)
+    limits = getattr(setup.system, "joint_limits", None)
+    if setup.input_map.kind != "x1" or limits is None:
+        return fallback
+    box = []
+    for lo, hi, other in zip(limits[0].tolist(), limits[1].tolist(), fallback):
+        finite = math.isfinite(lo) and math.isfinite(hi) and hi > lo
+        box.append([float(lo), float(hi)] if finite else other)
+    return box
+
+
 def _training_data(cfg: DictConfig, setup: MonteCarloSetup):
     """``data``: noisy measurements of d per run on the GP input box (learning.data)."""
-    box = cfg.data.box if cfg.data.box is not None else paper_box(setup.input_map.dim)
+    box = cfg.data.box if cfg.data.box is not None else default_box(setup)
     box = OmegaConf.to_container(box) if not isinstance(box, list) else box
     with config_path("data"):
         return make_dataset(

@@ -6,12 +6,16 @@
 any order, ~6 ms per call for the iiwa (measured, robot dynamics bench item). ``pinocchio``:
 CRBA / RNEA from Pinocchio, first-order analytical derivatives (robots/pinocchio_arm.py); needs
 the ``[robots]`` extra. Both share forward kinematics, joint limits and effort limits.
+``auto`` (the default of :func:`urdf_robot`): pinocchio where Pinocchio is importable, else
+autograd (f and g of 100 states: 1.8 ms against 33 ms for planar3, 2.3 ms against 64 ms for the
+iiwa, measured on one thread).
 """
 
 from __future__ import annotations
 
 import difflib
 import importlib
+import importlib.util
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -23,7 +27,7 @@ from ptsf_torch.dynamics.robots.limits import TORQUE_LIMIT_SOURCES
 from ptsf_torch.dynamics.robots.urdf import URDFArm
 from ptsf_torch.dynamics.robots.urdf_xml import lock_joints
 
-__all__ = ["BACKENDS", "urdf_robot", "backend_class"]
+__all__ = ["AUTO", "BACKENDS", "urdf_robot", "backend_class", "resolve_backend"]
 
 #: backend name -> "module:class" (imported on use: pinocchio is optional)
 BACKENDS = {
@@ -32,12 +36,26 @@ BACKENDS = {
 }
 
 
+#: the backend that picks pinocchio where it is installed, else autograd
+AUTO = "auto"
+
+
+def resolve_backend(name: str) -> str:
+    """``name``, with ``"auto"`` resolved: ``"pinocchio"`` where Pinocchio is importable, else
+    ``"autograd"`` (the same dynamics to round-off, tests/dynamics/robots/test_pinocchio.py)."""
+    if name != AUTO:
+        return name
+    return "pinocchio" if importlib.util.find_spec("pinocchio") is not None else "autograd"
+
+
 def backend_class(name: str) -> type:
-    """The Manipulator class of backend ``name``; unknown names get the closest suggestion."""
+    """The Manipulator class of backend ``name`` (``"auto"``: :func:`resolve_backend`); unknown
+    names get the closest suggestion."""
+    name = resolve_backend(name)
     if name not in BACKENDS:
         close = difflib.get_close_matches(str(name), list(BACKENDS), n=1, cutoff=0.5)
         hint = f"did you mean {close[0]!r}? " if close else ""
-        raise ConfigError(expected("backend", f"{hint}one of {list(BACKENDS)}", name))
+        raise ConfigError(expected("backend", f"{hint}one of {[AUTO, *BACKENDS]}", name))
     module, cls = BACKENDS[name].split(":")
     return getattr(importlib.import_module(module), cls)
 
@@ -45,7 +63,7 @@ def backend_class(name: str) -> type:
 def urdf_robot(
     urdf: str | Path,
     *,
-    backend: str = "autograd",
+    backend: str = AUTO,
     gravity: Sequence[float] = (0.0, 0.0, -9.81),
     tip_link: str | None = None,
     locked_joints: Mapping[str, float] | None = None,
@@ -53,7 +71,8 @@ def urdf_robot(
     dtype: torch.dtype = DEFAULT_DTYPE,
     device: str | torch.device = "cpu",
 ) -> URDFArm:
-    """A URDF arm with the dynamics of ``backend``.
+    """A URDF arm with the dynamics of ``backend`` (``"auto"``: pinocchio where installed, else
+    autograd; module docstring).
 
     ``locked_joints``: joint name -> position held fixed (the joint leaves the model: e.g. the
     panda's fingers, m = 9 -> 7). ``torque_limits``: null (the QP takes ``qp.u_min/u_max``) or

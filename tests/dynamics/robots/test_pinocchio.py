@@ -213,7 +213,7 @@ def test_forward_without_grad_is_detached():
 def test_unknown_backend_suggests_closest():
     with pytest.raises(ConfigError, match=r"backend: expected did you mean 'pinocchio'"):
         urdf_robot("planar3.urdf", backend="pinochio")
-    with pytest.raises(ConfigError, match=r"one of \['autograd', 'pinocchio'\]"):
+    with pytest.raises(ConfigError, match=r"one of \['auto', 'autograd', 'pinocchio'\]"):
         urdf_robot("planar3.urdf", backend="mujoco")
 
 
@@ -263,3 +263,14 @@ def test_pinocchio_result_is_float64_on_the_input_device():
     torch.testing.assert_close(G, torch.tensor([2 * 9.81, 9.81 / 2], dtype=F64), rtol=0, atol=1e-12)
     assert math.isclose(float(M[1, 1]), 1 / 3, rel_tol=1e-12)  # I2 + m2 r2^2 = 1/12 + 1/4
     assert isinstance(pin_arm, URDFArm)  # shares kinematics with the reference
+
+
+def test_auto_backend_is_pinocchio_where_installed(monkeypatch):
+    """The default backend of urdf_robot: pinocchio here (installed), autograd without it."""
+    from ptsf_torch.dynamics.robots.pinocchio_arm import PinocchioArm
+
+    robot = urdf_robot("planar3.urdf", gravity=PLANAR_GRAVITY)  # backend not given: auto
+    assert isinstance(robot, PinocchioArm)
+    monkeypatch.setitem(sys.modules, "pinocchio", None)
+    robot = urdf_robot("planar3.urdf", backend="auto", gravity=PLANAR_GRAVITY)
+    assert type(robot) is URDFArm
