@@ -1227,7 +1227,8 @@ def _figure_tasks(
     if setup.system.block_dim == 2:
         add("joint_space", _joint_space_figure, setup, rollouts, names, t, q_ref, plot_runs)
     if callable(getattr(setup.system, "frame_positions", None)):  # a robot: task-space picture
-        add("task_space", _task_space_figure, setup, rollouts, names, q_ref, plot_runs, len(t))
+        arm = shown.learned  # run 0's arm drawn: the learned controller's (None: the last)
+        add("task_space", _task_space_figure, setup, rollouts, names, q_ref, plot_runs, len(t), arm)
     h = {n: hs[n][:plot_runs].cpu().numpy() for n in names}
     unit = _barrier_unit(setup.barrier, setup.system)
     add("barriers", plots.barrier_figure, t, h, setup.barrier.names, windows, unit=unit)
@@ -1291,7 +1292,7 @@ def _joint_space_figure(setup, rollouts, names, t, q_ref, plot_runs):
     )
 
 
-def _task_space_figure(setup, rollouts, names, q_ref, plot_runs, steps: int):
+def _task_space_figure(setup, rollouts, names, q_ref, plot_runs, steps: int, arm=None):
     """Task-space figure of a robot in the plane of its largest motion (plots.task_plane)."""
     import ptsf_torch.study.plots as plots
 
@@ -1301,9 +1302,8 @@ def _task_space_figure(setup, rollouts, names, q_ref, plot_runs, steps: int):
         n: plots.robot_frames(setup.system, rollouts[n].x[:plot_runs, :, :m], stride) for n in names
     }
     geometry = plots.task_space_geometry(setup.barrier)
-    return plots.task_space_figure(
-        ref, fr, geometry, plots.task_plane(ref, *fr.values()), plot_runs
-    )
+    plane = plots.task_plane(ref, *fr.values())
+    return plots.task_space_figure(ref, fr, geometry, plane, plot_runs, arm=arm)
 
 
 def _animation(setup, rollouts, hs, names, t, out_dir) -> list[str]:

@@ -59,9 +59,9 @@ log = logging.getLogger("ptsf_torch")
 
 @dataclass(frozen=True)
 class Style:
-    """How one controller is drawn in every figure: line colour and style, the band's hatch (hatched
-    bands interleave where they overlap instead of mixing into a third colour), the marker of
-    its points and the name shown in legends."""
+    """How one controller is drawn in every figure: line colour and style, a hatch pattern (for
+    fills that need one; the min..max bands are translucent fills in the colour, BAND_ALPHA),
+    the marker of its points and the name shown in legends."""
 
     color: str
     linestyle: str
@@ -634,10 +634,12 @@ def task_space_figure(
     axes: tuple[int, int] = (0, 1),
     max_runs: int = 100,
     snapshots: int = 4,
+    *,
+    arm: str | None = None,
 ) -> plt.Figure:
     """Task-space picture: tip paths of every shown controller (thin, one per run), the
-    reference tip path (dashed), the arm of run 0 at ``snapshots`` times (the last controller,
-    dark to light in time), the half-planes (shaded unsafe side) and circular obstacles of the
+    reference tip path (dashed), the arm of run 0 at ``snapshots`` times (of controller ``arm``;
+    None: the last one; dark to light in time), the half-planes (shaded unsafe side) and circular obstacles of the
     barrier. ``ref_frames (T, K, 3)``, ``frames[name] (R, T, K, 3)``; ``axes`` picks the two
     Cartesian coordinates shown (x-y for a planar arm in that plane)."""
     i, j = axes
@@ -649,7 +651,7 @@ def task_space_figure(
     _draw_tips(ax, ref_frames, frames, i, j, max_runs)
     _other_runs_entry(ax)
     if frames and snapshots > 0:
-        name = list(frames)[-1]
+        name = arm if arm in frames else list(frames)[-1]
         _draw_snapshots(ax, name, frames[name], i, j, snapshots)
     ax.set(xlim=xlim, ylim=ylim, xlabel=f"${labels[i]}$ [m]", ylabel=f"${labels[j]}$ [m]")
     ax.set_aspect("equal")

@@ -356,8 +356,10 @@ def test_the_other_runs_are_in_the_legend(synthetic):
     assert "thin: the other runs" in labels
     _close(fig)
     ref, fr = _arm_frames(s["q_ref"]), {n: _arm_frames(q) for n, q in s["q"].items()}
-    fig = plots.task_space_figure(ref, fr)
-    assert "thin: the other runs" in {t.get_text() for t in fig.axes[0].get_legend().get_texts()}
+    fig = plots.task_space_figure(ref, fr, arm="ptsc")
+    labels = {t.get_text() for t in fig.axes[0].get_legend().get_texts()}
+    assert "thin: the other runs" in labels
+    assert "PTSC arm, run 0 (dark to light in time)" in labels  # the arm of the named one
     _close(fig)
 
 
