@@ -30,13 +30,13 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tqdm.auto import tqdm
 
 from ptsf_torch.app.compose import apply_threads, build_setup, config_path, error_bound, train_gp
 from ptsf_torch.control.controllers import GPModel, OracleModel
 from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.integrity import seal
 from ptsf_torch.core.io import atomic_torch_save, atomic_write_json
+from ptsf_torch.core.progress import progress as progress_bar
 from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.calibration import (
     calibrate,
@@ -234,7 +234,7 @@ def _tune(train, held, params, opts, grid, oracles, show: bool, miscoverage) -> 
     decay = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=opts.lr_decay)
     k0 = int(round(opts.loss_window[0] / train.dt))
     history, start, best = [], None, (math.inf, None, -1)
-    bar = tqdm(range(opts.epochs), desc="fine-tuning", disable=not show)
+    bar = progress_bar(range(opts.epochs), desc="fine-tuning", disable=not show)
     for epoch in bar:
         row = {"epoch": epoch}
         if epoch % opts.eval_every == 0:

@@ -94,3 +94,30 @@ def test_a_phase_logs_its_start_and_end(caplog):
             pass
     assert [r.getMessage().split(":")[0] for r in caplog.records] == ["figures ...", "figures"]
     assert "done in" in caplog.records[-1].getMessage()
+
+
+def test_log_lines_go_around_the_bars_and_keep_the_label(capsys):
+    """Inside bars_and_logs the console handler writes through tqdm.write (which clears and
+    redraws this process's bars); a job_scope entered inside labels those lines."""
+    import sys
+
+    from tqdm.contrib.logging import _TqdmLoggingHandler
+
+    from ptsf_torch.core.progress import bars_and_logs
+
+    root = logging.getLogger()
+    console = logging.StreamHandler(sys.stdout)
+    root.addHandler(console)
+    level = root.level
+    root.setLevel(logging.INFO)
+    try:
+        with bars_and_logs():
+            assert console not in root.handlers
+            assert any(isinstance(h, _TqdmLoggingHandler) for h in root.handlers)
+            with job_scope("job 1"):
+                logging.getLogger("ptsf_torch.x").info("fit done")
+        assert console in root.handlers
+    finally:
+        root.removeHandler(console)
+        root.setLevel(level)
+    assert "[job 1] fit done" in capsys.readouterr().out
