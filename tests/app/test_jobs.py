@@ -261,5 +261,7 @@ def test_a_hydra_run_logs_its_summary_and_config_errors_in_one_line(tmp_path):
         [*cmd, "sim.dt=-1", f"hydra.run.dir={tmp_path / 'bad'}"], capture_output=True, text=True
     )
     assert bad.returncode == 1
-    assert "ConfigError: sim.dt: expected a finite number > 0 (got -1)" in bad.stderr
-    assert "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) <= 5
+    both = bad.stdout + bad.stderr  # once: the job's log line (console and train.log)
+    assert both.count("ConfigError: sim.dt: expected a finite number > 0 (got -1)") == 1
+    assert "Traceback" not in both and "HYDRA_FULL_ERROR" not in both
+    assert "sim.dt" in (tmp_path / "bad" / "train.log").read_text()
