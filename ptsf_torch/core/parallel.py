@@ -52,7 +52,7 @@ from multiprocessing.connection import wait
 import torch
 
 from ptsf_torch.core.exceptions import ConfigError, WorkerError, expected
-from ptsf_torch.core.progress import set_bar_line
+from ptsf_torch.core.progress import in_worker
 
 __all__ = ["FORK_METHOD", "ForkedMap", "map_forked", "stop_all", "usable_cores", "worker_count"]
 
@@ -112,23 +112,23 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
-def _init_worker(threads: int, line: int) -> None:
+def _init_worker(threads: int) -> None:
     """A worker's signals (default SIGTERM: the parent's handler would run here; SIGINT
-    ignored), torch threads (its share of the parent's; OpenMP pools do not survive a fork) and
-    its own terminal line for progress bars."""
+    ignored), torch threads (its share of the parent's; OpenMP pools do not survive a fork);
+    no progress bars in a worker (core.progress: the workers' bars would share the terminal's
+    lines; their phases are log lines)."""
     _LIVE.clear()  # the parent's maps: not this process's to stop
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(threads)
     _fresh_bar_lock()
-    set_bar_line(line)
+    in_worker()
 
 
 def _fresh_bar_lock() -> None:
     """A new tqdm write lock in a worker: the parent's could have been held by another of its
-    threads (tqdm's monitor) at the fork, and only the forking thread survives it. (No lock
-    shared between processes: tqdm would make one with multiprocessing's default context, which
-    fixes the parent's start method; the workers' bars have their own lines instead.)"""
+    threads (tqdm's monitor) at the fork, and only the forking thread survives it; a worker's
+    log lines go through tqdm.write (core.progress.bars_and_logs), which takes it."""
     import threading
 
     from tqdm import tqdm
@@ -157,7 +157,7 @@ def _work(fn: Callable, items: Sequence, shared: tuple, slot: int, conn, setup: 
     reduction, whose /dev/shm files fail where /dev/shm is small (containers: often 64 MB)."""
     parent, threads = setup
     _die_with_parent(parent)
-    _init_worker(threads, slot)
+    _init_worker(threads)
     counter, running = shared
     while True:
         with counter.get_lock():

@@ -16,6 +16,7 @@ import ctypes
 import dataclasses
 import functools
 import logging
+import re
 import shutil
 import time
 import zipfile
@@ -37,6 +38,7 @@ from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.io import _atomic
 from ptsf_torch.core.memory import peak_rss_gib
 from ptsf_torch.core.parallel import map_forked, worker_count
+from ptsf_torch.core.progress import phase
 from ptsf_torch.dynamics.systems import ControlAffineSystem, Plant, plant_for
 from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.coverage import WorstRatio, bound_ratio, uniform_check
@@ -277,6 +279,8 @@ def _simulate(
     ``derived``, as part of the worker's work; without, write_results computes them one
     controller at a time, so that one process holds one barrier record at a time."""
     start = time.perf_counter()
+    steps = int(round(setup.horizon / setup.dt))
+    log.info("%s: simulating %d runs x %d steps ...", name, setup.x0.shape[0], steps)
     ro = rollout(
         setup.plant(exact=True),
         setup.simulated_controller(specs[name]),
@@ -294,7 +298,7 @@ def _simulate(
     ro.derived["h"] = _barrier_values(setup, ro)
     if _checks_between(setup, specs[name]):
         ro.derived["between"], timings["between_samples"] = _timed_between(
-            setup, ro, ro.derived["h"]
+            setup, ro, ro.derived["h"], name=name
         )
     return ro, timings
 
@@ -598,10 +602,14 @@ def _trajectory_report(red: dict, t: torch.Tensor) -> dict[str, object]:
     }
 
 
-def _timed_between(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> tuple[dict, float]:
-    """:func:`_between_samples` and the seconds it took."""
+def _timed_between(
+    setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor, *, name: str
+) -> tuple[dict, float]:
+    """:func:`_between_samples` of controller ``name`` and the seconds it took (logged)."""
     start = time.perf_counter()
-    return _between_samples(setup, ro, h), time.perf_counter() - start
+    with phase(f"{name}: rates re-checked between samples ({setup.fine_substeps}x finer)"):
+        between = _between_samples(setup, ro, h)
+    return between, time.perf_counter() - start
 
 
 def _between_samples(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> dict:
@@ -717,7 +725,7 @@ def write_results(
     learned = _gp_controllers(rollouts, specs) if setup.gp is not None else []
     batched = isinstance(rollouts, BatchedRollouts)
     arrays = _Arrays(out_dir, batched, array_dtype) if save_arrays else None
-    shown = _FigureRuns(plot_runs, learned, bound_map, specs) if figures else None
+    shown = _FigureRuns(plot_runs, learned, bound_map) if figures else None
     outputs = _Outputs(specs, learned, arrays, shown, gp_arrays=gp_report is not None)
     reduced, t = _reduce_study(setup, rollouts, outputs)
     metrics: dict[str, object] = {**meta, "tol": setup.tol}
@@ -751,7 +759,8 @@ def _write_files(setup, arrays, shown, t, out_dir, formats, plot_runs, bound_map
         drawn = _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animation)
     if arrays is not None:
         start = time.perf_counter()
-        arrays.finish()
+        with phase("rollouts.npz: writing"):
+            arrays.finish()
         setup.timings["arrays"] = time.perf_counter() - start  # rollouts.npz
     return None if drawn is None else drawn()
 
@@ -772,6 +781,7 @@ def _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animat
             functools.partial(_ratio_figure, setup, bound_map, shown, out_dir, formats, plot_runs)
         )
     workers = worker_count(setup.workers, len(tasks), device=setup.x0.device)
+    log.info("figures: drawing %d in %d process(es) ...", len(tasks), workers)
     label = lambda i: _figure_label(tasks[i])  # noqa: E731
     pending = map_forked(lambda task: task(), tasks, workers, label=label)
 
@@ -780,6 +790,7 @@ def _all_figures(setup, shown, t, out_dir, formats, plot_runs, bound_map, animat
         for i, paths in pending:
             names[i] = paths
         setup.timings["plotting"] = time.perf_counter() - start
+        log.info("figures: %d files in %.1f s", sum(map(len, names)), setup.timings["plotting"])
         return [Path(p).name for paths in names for p in paths]
 
     return finish
@@ -862,7 +873,7 @@ def _reduce_controller(part, name, ro, offset: int, q_ref, out: _Outputs) -> dic
     if _checks_between(part, None if out.specs is None else out.specs[name]):
         between = ro.derived.get("between")
         if between is None:  # a batch of BatchedRollouts (or a rollout from elsewhere)
-            between, seconds = _timed_between(part, ro, h)
+            between, seconds = _timed_between(part, ro, h, name=name)
             part.timings["between_samples"] = part.timings.get("between_samples", 0.0) + seconds
     red = {
         "runs": ro.runs,
@@ -1107,17 +1118,9 @@ class _FigureRuns:
         plot_runs: int,
         learned: list[str],
         bound_map: dict | None,
-        specs: dict[str, ControllerSpec] | None = None,
     ) -> None:
         self.plot_runs = max(int(plot_runs), 0)
         self.learned = learned[0] if learned else None
-        #: the controllers the paper's figures compare: the filters without a model and with
-        #: the GP (PTSC and PTSGPC); by name when no specs are given
-        self.compared = (
-            ["ptsc", "ptsgpc"]
-            if specs is None
-            else [n for n, sp in specs.items() if sp.filter and sp.model in ("none", "gp")]
-        )
         self.worst_run = None if bound_map is None else int(bound_map["run"])
         self.t, self.worst_x = None, None
         self.parts: dict[str, dict[str, list]] = {}
@@ -1126,9 +1129,13 @@ class _FigureRuns:
         self.t = ro.t
         n = min(max(self.plot_runs - offset, 0), ro.runs)
         if n or offset == 0:
-            kept = self.parts.setdefault(name, {"x": [], "u": [], "h": [], "err": [], "eta": []})
+            kept = self.parts.setdefault(
+                name, {"x": [], "u": [], "h": [], "err": [], "eta": [], "u_nom": []}
+            )
             for key, value in (("x", ro.x), ("u", ro.u), ("h", h)):
                 kept[key].append(value[:n].clone())
+            if offset == 0 and "u_nom" in ro.info:  # run 0's nominal input (control figure)
+                kept["u_nom"].append(ro.info["u_nom"][0].clone())
             if traj is not None and name == self.learned:
                 kept["err"].append(traj["err"][:n].clone())
                 kept["eta"].append(traj["eta"][:n].clone())
@@ -1144,6 +1151,11 @@ class _FigureRuns:
 
     def h(self) -> dict[str, torch.Tensor]:
         return {n: torch.cat(p["h"]) for n, p in self.parts.items()}
+
+    def u_nom(self, name: str) -> torch.Tensor | None:
+        """Run 0's nominal input ``(T, m)`` of controller ``name`` (None: not recorded)."""
+        p = self.parts.get(name)
+        return p["u_nom"][0] if p and p["u_nom"] else None
 
     def traj(self) -> dict[str, torch.Tensor] | None:
         """``err`` and ``eta`` of the kept runs of the first learned controller (None: none)."""
@@ -1197,6 +1209,7 @@ def _ratio_figure(setup, bound_map, shown, out_dir, formats, plot_runs) -> list[
         run,
         paths,
         name,
+        units=_joint_units(setup.system) if setup.system.block_dim == 2 else (None, None),
     )
     return plots.save_figure(fig, out_dir, "gp_bound_ratio", formats)
 
@@ -1212,7 +1225,7 @@ def _figure_tasks(
 
     rollouts, hs, traj_gp = shown.rollouts(), shown.h(), shown.traj()
     t = t.cpu().numpy()
-    names = [n for n in shown.compared if n in rollouts] or list(rollouts)
+    names = list(rollouts)  # every simulated controller
     windows = setup.schedule.windows
     tasks: list[Callable[[], list[str]]] = []
 
@@ -1224,29 +1237,50 @@ def _figure_tasks(
     if setup.system.block_dim == 2:
         add("joint_space", _joint_space_figure, setup, rollouts, names, t, q_ref, plot_runs)
     if callable(getattr(setup.system, "frame_positions", None)):  # a robot: task-space picture
-        add("task_space", _task_space_figure, setup, rollouts, names, q_ref, plot_runs, len(t))
+        arm = shown.learned  # run 0's arm drawn: the learned controller's (None: the last)
+        add("task_space", _task_space_figure, setup, rollouts, names, q_ref, plot_runs, len(t), arm)
     h = {n: hs[n][:plot_runs].cpu().numpy() for n in names}
-    unit = _barrier_unit(setup.barrier)
+    unit = _barrier_unit(setup.barrier, setup.system)
     add("barriers", plots.barrier_figure, t, h, setup.barrier.names, windows, unit=unit)
     if traj_gp is not None:
         err, eta = (traj_gp[k][:plot_runs].cpu().numpy() for k in ("err", "eta"))
         add("gp_error_bound", plots.gp_error_figure, t[:-1], err, eta, windows=windows)
     name = shown.learned if shown.learned in rollouts else names[-1]
-    u = rollouts[name].u[:plot_runs].cpu().numpy()
-    title = f"{plots.controller_styles([name])[name].label} control inputs"
-    add("control_inputs", plots.control_figure, t[:-1], u, title, controller=name, windows=windows)
+    u = {n: rollouts[n].u[:plot_runs].cpu().numpy() for n in names}
+    u_nom = shown.u_nom(name)
+    u_nom = None if u_nom is None else u_nom.cpu().numpy()
+    title = "Control inputs (median, min..max over runs)"
+    add(
+        "control_inputs",
+        plots.control_figure,
+        t[:-1],
+        u,
+        title,
+        controller=name,
+        windows=windows,
+        u_nom=u_nom,
+    )
     if animation:
         tasks.append(functools.partial(_animation, setup, rollouts, hs, names, t, out_dir))
     return tasks
 
 
-def _barrier_unit(barrier) -> str | None:
-    """The unit of h for the figure labels: rad for linear joint-space barriers, m for
-    task-space half-planes only; None (no unit shown) for anything else."""
+def _joint_units(system) -> tuple[str | None, ...]:
+    """The unit of each q_i: the robot's ``joint_units`` (rad revolute, m prismatic); None
+    (no unit shown) for a system that does not name them."""
+    units = getattr(system, "joint_units", None)
+    return tuple(units) if units is not None else (None,) * system.block_dim
+
+
+def _barrier_unit(barrier, system=None) -> str | None:
+    """The unit of h for the figure labels: the joints' unit for linear joint-space barriers
+    (rad when ``system`` is not given; None if its joints mix rad and m), m for task-space
+    half-planes only; None (no unit shown) for anything else."""
     from ptsf_torch.safety.barriers import LinearBarrier, TaskSpaceBarrier
 
     if isinstance(barrier, LinearBarrier):
-        return "rad"
+        units = set(_joint_units(system)) if system is not None else {"rad"}
+        return units.pop() if len(units) == 1 else None
     if isinstance(barrier, TaskSpaceBarrier) and barrier.circles.shape[0] == 0:
         return "m"
     return None
@@ -1264,11 +1298,12 @@ def _joint_space_figure(setup, rollouts, names, t, q_ref, plot_runs):
         barrier=lambda q: setup.barrier(q.to(setup.x0)),
         t=t,
         windows=setup.schedule.windows,
+        units=_joint_units(setup.system),
     )
 
 
-def _task_space_figure(setup, rollouts, names, q_ref, plot_runs, steps: int):
-    """Task-space figure of a robot (top view of a planar arm, else x-z)."""
+def _task_space_figure(setup, rollouts, names, q_ref, plot_runs, steps: int, arm=None):
+    """Task-space figure of a robot in the plane of its largest motion (plots.task_plane)."""
     import ptsf_torch.study.plots as plots
 
     m, stride = setup.system.block_dim, max(1, steps // 300)
@@ -1276,9 +1311,9 @@ def _task_space_figure(setup, rollouts, names, q_ref, plot_runs, steps: int):
     fr = {
         n: plots.robot_frames(setup.system, rollouts[n].x[:plot_runs, :, :m], stride) for n in names
     }
-    planar = float(np.ptp(ref[..., 2])) < 1e-9  # arm in the x-y plane: top view, else x-z
     geometry = plots.task_space_geometry(setup.barrier)
-    return plots.task_space_figure(ref, fr, geometry, (0, 1) if planar else (0, 2), plot_runs)
+    plane = plots.task_plane(ref, *fr.values())
+    return plots.task_space_figure(ref, fr, geometry, plane, plot_runs, arm=arm)
 
 
 def _animation(setup, rollouts, hs, names, t, out_dir) -> list[str]:
@@ -1294,8 +1329,7 @@ def _animation(setup, rollouts, hs, names, t, out_dir) -> list[str]:
         n: plots.robot_frames(setup.system, rollouts[n].x[:1, :, :m], stride)[0] for n in names
     }
     h = {n: hs[n][0, ::stride].cpu().numpy() for n in names}
-    planar = float(np.ptp(next(iter(frames.values()))[..., 2])) < 1e-9
-    axes = (0, 1) if planar else (0, 2)
+    axes = plots.task_plane(*frames.values())
     path = plots.write_arm_animation(
         out_dir, "animation", frames, t[::stride], h, axes=axes, windows=setup.schedule.windows
     )
@@ -1307,43 +1341,95 @@ def _num(value, spec: str) -> str:
     return "n/a" if value is None else format(value, spec)
 
 
+#: the horizon as WindowSchedule.describe names it in a cut window's description
+_CUT_AT = re.compile(r"\(cut by the horizon at t = ([^)]+)\)")
+
+
+def _window_status(window, described: str) -> tuple[str, str]:
+    """(``"full"`` | ``"cut"`` | ``"not reached"``, the column's interval): a window the
+    horizon cuts is named by its simulated part, ``[0, 0.3) of [0, 1)``."""
+    t0, T = window
+    match = _CUT_AT.search(described)
+    interval = described.split(" (")[0]
+    if match is None:
+        return "full", interval
+    horizon = float(match.group(1))
+    if t0 >= horizon - 1e-9:
+        return "not reached", interval
+    return "cut", f"[{t0:g}, {horizon:g}) of {interval}"
+
+
 def summary_table(metrics: dict) -> str:
     """Console table: per controller and window the tolerant / strict / certified PTSf rates
     (metrics.py), headline figures, what removed runs from the certified rates, and the checks of
-    the GP's error bound."""
+    the GP's error bound.
+
+    A window the horizon cuts is headed by its simulated part (``w1 [0, 0.3) of [0, 1)``) and
+    its rates are starred (its initially unsafe runs count as not satisfied: Definition 2 needs
+    the window's end); a window that starts after the horizon is ``not reached``. The text only:
+    metrics.json keeps the numbers (None where not reached)."""
     ctrls = metrics["controllers"]
-    described = metrics.get("windows_described") or [
-        f"[{a:g}, {a + b:g})" for a, b in metrics["windows"]
-    ]
+    windows = metrics["windows"]
+    described = metrics.get("windows_described") or [f"[{a:g}, {a + b:g})" for a, b in windows]
+    status = [_window_status(w, d) for w, d in zip(windows, described)]
     head = (
         ["controller"]
-        + [f"w{k + 1} {d.split(' (')[0]} tol/strict/cert" for k, d in enumerate(described)]
+        + [
+            f"w{k + 1} {interval}" + (" tol/strict/cert" if kind != "not reached" else "")
+            for k, (kind, interval) in enumerate(status)
+        ]
         + ["min h (after w1)", "RMSE", "infeas. steps", "max|u|"]
     )
-    rows = [_table_row(name, c) for name, c in ctrls.items()]
+    kinds = [kind for kind, _ in status]
+    rows = [_table_row(name, c, kinds) for name, c in ctrls.items()]
     widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
     fmt = lambda r: "  ".join(s.rjust(w) for s, w in zip(r, widths))  # noqa: E731
     lines = [fmt(head), "  ".join("-" * w for w in widths)] + [fmt(r) for r in rows]
     for name, c in ctrls.items():
         lines += _assumption_lines(name, c)
-    lines += _between_samples_lines(ctrls)
-    cut = [d for d in described if "cut by" in d]
-    if cut:
-        lines.append("windows cut by the horizon: " + ", ".join(cut))
+    lines += _between_samples_lines(ctrls, kinds)
+    lines += _window_notes(status)
     if "gp" in metrics:
         lines += _gp_lines(metrics["gp"])
     return "\n".join(lines)
 
 
-def _table_row(name: str, c: dict) -> list[str]:
+def _window_notes(status: list[tuple[str, str]]) -> list[str]:
+    """What the starred (cut) and ``not reached`` columns mean, when there are any."""
+    lines = []
+    cut = [f"w{k + 1}" for k, (kind, _) in enumerate(status) if kind == "cut"]
+    if cut:
+        lines.append(
+            f"* {', '.join(cut)} cut by the horizon: rates of the simulated part, "
+            "runs that start unsafe count as not satisfied"
+        )
+    missed = [f"w{k + 1}" for k, (kind, _) in enumerate(status) if kind == "not reached"]
+    if missed:
+        lines.append(f"not reached (start after the horizon): {', '.join(missed)}")
+    return lines
+
+
+def _rates_text(triple, kind: str) -> str:
+    """A window's tol/strict/cert cell: ``not reached``, or the rates (starred when cut)."""
+    if kind == "not reached":
+        return "not reached"
+    text = "/".join(_num(r, ".2f") for r in triple)
+    return text + ("*" if kind == "cut" else "")
+
+
+def _table_row(name: str, c: dict, kinds: list[str] | None = None) -> list[str]:
     """One controller's row: tol/strict/cert per window, min h, RMSE, infeasible steps, max|u|."""
     missing = [None] * len(c["ptsf_rate"])
+    kinds = kinds or ["full"] * len(missing)
     rates = [
-        "/".join(_num(r, ".2f") for r in triple)
-        for triple in zip(
-            c["ptsf_rate"],
-            c.get("ptsf_rate_strict", missing),
-            c.get("ptsf_rate_certified", missing),
+        _rates_text(triple, kind)
+        for triple, kind in zip(
+            zip(
+                c["ptsf_rate"],
+                c.get("ptsf_rate_strict", missing),
+                c.get("ptsf_rate_certified", missing),
+            ),
+            kinds,
         )
     ]
     min_h = [v for v in c["min_h"] if v is not None]
@@ -1382,17 +1468,22 @@ def _assumption_lines(name: str, c: dict) -> list[str]:
     return lines
 
 
-def _between_samples_lines(ctrls: dict) -> list[str]:
+def _between_samples_lines(ctrls: dict, kinds: list[str] | None = None) -> list[str]:
     between = {n: c["between_samples"] for n, c in ctrls.items() if "between_samples" in c}
     if not between:
         return []
     substeps = next(iter(between.values()))["substeps"]
-    rates = "; ".join(
-        f"{n} {'/'.join(_num(r, '.2f') for r in b['ptsf_rate_strict'])}" for n, b in between.items()
-    )
-    return [
-        f"between samples ({substeps}x finer re-simulation of the held inputs), strict rates: {rates}"
-    ]
+    lines = [f"between samples ({substeps}x finer re-simulation of the held inputs), strict rates:"]
+    for n, b in between.items():
+        rates = b["ptsf_rate_strict"]
+        cells = [
+            "not reached"
+            if kind == "not reached"
+            else _num(r, ".2f") + ("*" if kind == "cut" else "")
+            for r, kind in zip(rates, kinds or ["full"] * len(rates))
+        ]
+        lines.append(f"  {n}: {' / '.join(cells)}")
+    return lines
 
 
 def _gp_lines(g: dict) -> list[str]:
@@ -1401,13 +1492,15 @@ def _gp_lines(g: dict) -> list[str]:
     verdict = "ok" if g["uniform_coverage_ok"] else "FAILED: the bound's assumption does not hold"
     if g["bound"]["kind"] == "conformal":  # promises coverage at random points, not for all x
         verdict = "not promised by the conformal bound; its check is the pointwise coverage"
+    rmse = ", ".join(f"{v:.3g}" for v in g["test_rmse"])
+    x = [round(v, 3) for v in worst.get("input", [])]
     lines = [
-        f"GP ({g['prior_mean']['kind']} prior mean, {g['bound']['kind']} bound): test RMSE "
-        f"{', '.join(f'{v:.3g}' for v in g['test_rmse'])}; uniform coverage "
-        f"{g['uniform_coverage']:.2f} of runs (required >= {req:.2f}: {verdict}); worst "
-        f"|d - mu|/eta = {worst['value']:.3g} (run {worst['run']}, output {worst['output'] + 1}, "
-        f"x = {[round(v, 3) for v in worst.get('input', [])]}); pointwise "
-        f"{g['pointwise_coverage']:.4f}"
+        f"GP ({g['prior_mean']['kind']} prior mean, {g['bound']['kind']} bound): test RMSE {rmse}; "
+        f"pointwise coverage {g['pointwise_coverage']:.4f}",
+        f"GP uniform coverage: {g['uniform_coverage']:.2f} of runs (required >= {req:.2f}: "
+        f"{verdict})",
+        f"GP worst |d - mu|/eta = {worst['value']:.3g} (run {worst['run']}, output "
+        f"{worst['output'] + 1}, x = {x})",
     ]
     if "trajectory_uniform_coverage" in g:
         tw = g["trajectory_worst_ratio"]

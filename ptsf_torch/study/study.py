@@ -22,6 +22,7 @@ from ptsf_torch.core.integrity import file_sha256
 from ptsf_torch.core.io import atomic_write_json
 from ptsf_torch.core.memory import peak_rss_gib
 from ptsf_torch.core.parallel import worker_count
+from ptsf_torch.core.progress import phase
 from ptsf_torch.core.seeding import seeded
 from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.gp import MultiOutputGP
@@ -124,7 +125,8 @@ class Study:
     def learn(self) -> LearnedGP:
         """Train the GP and its bound into ``setup`` (setup.gp, setup.bound); no report."""
         start = time.perf_counter()
-        learned = self.learner()
+        with phase("GP: data and fit"):
+            learned = self.learner()
         self.setup.gp, self.setup.bound = learned.gp, learned.bound
         self.setup.timings["gp_training"] = time.perf_counter() - start
         return learned
@@ -173,19 +175,8 @@ class Study:
         learned = self.learn()
         start = time.perf_counter()
         q = self.quality
-        report = gp_quality(
-            learned.gp,
-            learned.bound,
-            self.setup.d_true,
-            self.setup.input_map,
-            q.test_points,
-            seeded(q.seed, 5),
-            check_resolution=q.check_resolution,
-            check_points=q.check_points,
-            check_seed=q.seed,
-            keep_map=bool(self.output.figures or self.output.save_arrays),
-            workers=worker_count(self.setup.workers, learned.gp.runs, device=self.setup.x0.device),
-        )
+        with phase("GP: error bound checked (held-out and uniform points)"):
+            report = self._quality(learned)
         bound_map = report.pop("uniform_map", None)
         self.setup.timings["bound_check"] = time.perf_counter() - start
         report["fit_losses"] = learned.losses
@@ -206,3 +197,20 @@ class Study:
             "training_data": {"sha256": learned.gp.data.sha256()},
         }
         return report, bound_map, artifacts
+
+    def _quality(self, learned: LearnedGP) -> dict:
+        """gp_quality of the learned GP and bound with this study's quality options."""
+        q = self.quality
+        return gp_quality(
+            learned.gp,
+            learned.bound,
+            self.setup.d_true,
+            self.setup.input_map,
+            q.test_points,
+            seeded(q.seed, 5),
+            check_resolution=q.check_resolution,
+            check_points=q.check_points,
+            check_seed=q.seed,
+            keep_map=bool(self.output.figures or self.output.save_arrays),
+            workers=worker_count(self.setup.workers, learned.gp.runs, device=self.setup.x0.device),
+        )
