@@ -216,3 +216,67 @@ def test_the_check_in_worker_processes_equals_one_process_bit_for_bit(workers, p
         many = uniform_check(gp, bound, d, imap, workers=workers, **{**pts, **method})
         assert torch.equal(one["per_run"], many["per_run"])
         assert one["coverage"] == many["coverage"] and one["worst"] == many["worst"]
+
+
+def test_fold_keeps_the_first_of_tied_maxima_across_blocks():
+    """Blocks folded in point order with ties to the earlier point: folding the accumulators of
+    three blocks equals one update over all points and the first-occurrence argmax (numpy),
+    with maxima tied inside a block, across two blocks and across all three; folding them in
+    reverse would give the later point."""
+    R, Q, m = 4, 12, 2
+    ratio = torch.zeros(R, Q, m, dtype=F64)
+    ratio[0, [1, 5, 9], 0] = 3.0  # tied in blocks 0, 1 and 2: point 1
+    ratio[0, [6, 10], 1] = 2.0  # tied in blocks 1 and 2, above block 0: point 6
+    ratio[1, :, 0] = 1.0  # every point tied: point 0
+    ratio[1, [8, 11], 1] = 4.0  # tied inside the last block: point 8
+    ratio[2, [2, 7], 0] = 5.0  # blocks 0 and 1, block 2 lower: point 2
+    ratio[2, 11, 1] = 7.0  # a strict maximum in the last block
+    ratio[3] = torch.rand(Q, m, generator=torch.Generator().manual_seed(0), dtype=F64)
+    blocks = [(0, 4), (4, 8), (8, 12)]
+    parts = []
+    for lo, hi in blocks:
+        acc = WorstRatio(R, m, F64, "cpu")
+        for start in range(lo, hi, 3):  # chunks inside the block (the last one shorter)
+            acc.update(ratio[:, start : min(start + 3, hi)], start)
+        parts.append(acc)
+    folded = parts[0]
+    for part in parts[1:]:
+        folded.fold(part)
+    first = torch.from_numpy(ratio.numpy().argmax(axis=1))  # numpy: the first maximum
+    assert torch.equal(folded.index, first)
+    assert torch.equal(folded.value, ratio.amax(1))
+    assert folded.index[:3].tolist() == [[1, 6], [0, 8], [2, 11]]
+    one = WorstRatio(R, m, F64, "cpu")
+    one.update(ratio, 0)
+    assert torch.equal(one.index, first) and torch.equal(one.value, folded.value)
+
+
+class _Wall:
+    """d = +inf for positions q > q_star, 0 elsewhere: every check point past q_star has the
+    same (infinite) ratio, a tie across the worker blocks."""
+
+    def __init__(self, q_star: float):
+        self.q_star = q_star
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        q = x[..., :1]
+        return torch.where(q > self.q_star, torch.inf, 0.0).to(x.dtype)
+
+
+@pytest.mark.parametrize("q_star, block", [(-2.5, 0), (-0.5, 1), (2.0, 2)])
+def test_worker_blocks_give_a_tie_to_the_earliest_point(q_star, block):
+    """5001 grid points in 10 chunks of 512, 3 workers: blocks of chunks 0-3, 4-7, 8-9 (points
+    0-2047, 2048-4095, 4096-5000). With the wall starting in block 0, 1 or 2 (tied infinite
+    ratios in it and every later block) the worst point is the first grid point past q_star,
+    with and without workers; a reversed fold, or ties to the later block, report a later one."""
+    runs = 3
+    gp, bound, imap = _fit(PriorSamples(runs, 4), runs)
+    wall = _Wall(q_star)
+    grid = check_points(gp.data.box, resolution=5001)[0][:, 0]
+    first = int(torch.nonzero(grid > q_star)[0])
+    assert first // 2048 == block
+    for workers in (1, 3):
+        out = uniform_check(gp, bound, wall, imap, resolution=5001, workers=workers)
+        assert out["worst"]["value"] == math.inf and out["worst"]["run"] == 0
+        assert out["worst"]["point"] == first, (workers, out["worst"])
+        assert out["worst"]["input"] == [float(grid[first])]

@@ -289,3 +289,38 @@ def test_second_order_fast_path_equals_generic_autograd_chain(kind, capped):
         out.append(chain.constraint(0.4, x, f, g, mu, eta))
     for a, b in zip(*out):
         assert torch.allclose(a, b, rtol=1e-11, atol=1e-9)
+
+
+def test_phi_cap_uses_the_largest_gain_not_c1():
+    """The cap freezes phi where the *largest* gain reaches the rate limit: c_max phi = kappa/dt
+    or c_max dphi = (kappa/dt)^2 (safety.blowup.cap_time). With c_1 = 2 and c_2 = (1, 5, 1.5, 3)
+    per row c_max = (2, 5, 2, 3): rows 2 and 4 are capped by c_2 (earlier than by c_1), rows 1
+    and 3 by c_1. Checked by the two limits themselves at s_cap and just after it."""
+    dt, kappa = 1e-3, 0.5
+    bar = paper_joint_barrier()
+    chain = BarrierChain(
+        bar,
+        order=2,
+        dof=2,
+        schedule=WindowSchedule([(0.0, T)], ALPHA),
+        gains=GainPolicy(fixed=[2.0], c_last=[1.0, 5.0, 1.5, 3.0]),
+        dt=dt,
+        kappa=kappa,
+    )
+    x = torch.tensor([[0.3, 0.2, 0.1, -0.4], [0.5, 0.4, -0.2, 0.3]], dtype=D)
+    chain.start_window(0, 0.0, x)
+    c1, c2 = chain.gains
+    assert torch.equal(c1, torch.full((2, 4), 2.0, dtype=D))
+    assert torch.equal(c2, torch.tensor([[1.0, 5.0, 1.5, 3.0]] * 2, dtype=D))
+    c_max = torch.tensor([[2.0, 5.0, 2.0, 3.0]] * 2, dtype=D)
+    rate = kappa / dt
+    s = chain.s_cap
+
+    def over(s):
+        return (c_max * phi(s, T, ALPHA) >= rate) | (c_max * dphi(s, T, ALPHA) >= rate**2)
+
+    assert s.shape == (2, 4) and (s > 0).all() and (s < T).all()
+    assert not over(s).any() and over(s + 1e-9).all()
+    # a larger gain reaches the limit earlier: c_2 = 5 caps row 2 before c_1 = 2 caps row 1
+    assert (s[:, 1] < s[:, 3]).all() and (s[:, 3] < s[:, 0]).all()
+    torch.testing.assert_close(s[:, 0], s[:, 2], rtol=0, atol=0)

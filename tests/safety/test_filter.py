@@ -223,3 +223,79 @@ def test_infeasible_2d_row_against_input_bounds_slack_in_original_units():
     assert res.infeasible.tolist() == [True]
     torch.testing.assert_close(res.u, torch.ones(1, 2, dtype=D), rtol=0, atol=1e-7)  # ipm
     torch.testing.assert_close(res.slack, torch.tensor([[13.0, 0.0]], dtype=D), rtol=0, atol=1e-6)
+
+
+SOLVER_PATHS = [
+    pytest.param({"method": "active_set"}, id="active_set"),
+    pytest.param({"method": "layer", "gradient": "layer", "polish": False}, id="layer"),
+]
+
+
+@pytest.mark.parametrize("path", SOLVER_PATHS)
+def test_solver_path_slack_is_in_the_rows_own_units(path):
+    """The solver paths (not the enumeration) report the slack in the rows' own units too.
+
+    1-D: 2 u >= 2 and -3 u >= 3 (norms 2 and 3), rho = 1, u_nom = 1.5: u = u_nom / (1 + 2 rho)
+    = 0.5, slack (2 (1 - u), 3 (1 + u)) = (1, 4.5); the normalised slack would be (0.5, 1.5).
+    2-D: 3 u1 + 4 u2 >= 20 (norm 5) with |u_i| <= 1: u = (1, 1), slack 20 - 7 = 13 (normalised
+    2.6), and a satisfied row -2 u2 >= -10 with zero slack."""
+    A = torch.tensor([[[2.0], [-3.0]]], dtype=D)
+    b = torch.tensor([[2.0, 3.0]], dtype=D)
+    res = SafetyQP(num_inputs=1, num_constraints=2, slack_weight=1.0, **path)(
+        A, b, torch.tensor([[1.5]], dtype=D)
+    )
+    assert res.infeasible.tolist() == [True] and not res.failed.any()
+    torch.testing.assert_close(res.u.detach(), torch.tensor([[0.5]], dtype=D), rtol=0, atol=1e-6)
+    slack = res.slack.detach()
+    torch.testing.assert_close(slack, torch.tensor([[1.0, 4.5]], dtype=D), rtol=0, atol=1e-5)
+    # the reported slack is b - A u of the returned u, in the original units
+    torch.testing.assert_close(slack, b - A[..., 0] * res.u.detach(), rtol=1e-12, atol=1e-12)
+    A = torch.tensor([[[3.0, 4.0], [0.0, -2.0]]], dtype=D)
+    b = torch.tensor([[20.0, -10.0]], dtype=D)
+    qp = SafetyQP(num_inputs=2, num_constraints=2, u_min=-1.0, u_max=1.0, **path)
+    res = qp(A, b, torch.zeros(1, 2, dtype=D))
+    assert res.infeasible.tolist() == [True]
+    slack = res.slack.detach()
+    torch.testing.assert_close(slack, torch.tensor([[13.0, 0.0]], dtype=D), rtol=0, atol=1e-5)
+
+
+def test_active_set_kkt_check_rejects_a_feasible_point_with_a_negative_multiplier():
+    """The KKT acceptance of the solver path's active-set iteration (SafetyQP._active_set, the
+    path of problems too large to enumerate): rows u1 >= 0, u2 >= 0 from u_nom = (1, 1) (the
+    optimum is u_nom, nothing active). The set {row 1} gives u = (0, 1): primal feasible, but
+    its multiplier h_1 - u_nom_1 = -1 < 0: not optimal, must not be accepted; the empty set is.
+    For u_nom = (-1, 1) the set {row 1} is the optimum (multiplier +1) and is accepted. The
+    inconsistent set {u1 >= 1, -u1 >= 1} (pseudo-inverse point u1 = 0 violates both of its own
+    rows) is rejected."""
+    qp = SafetyQP(num_inputs=2, num_constraints=2, method="active_set")
+    G = torch.eye(2, dtype=D).unsqueeze(0)
+    h = torch.zeros(1, 2, dtype=D)
+    one_row = torch.tensor([[True, False]])
+    for u_nom, mask, accepted, u_expected in (
+        ([1.0, 1.0], one_row, False, [0.0, 1.0]),
+        ([1.0, 1.0], torch.zeros(1, 2, dtype=torch.bool), True, [1.0, 1.0]),
+        ([-1.0, 1.0], one_row, True, [0.0, 1.0]),
+    ):
+        u_nom = torch.tensor([u_nom], dtype=D)
+        _, ok, u = qp._active_set(G, h, u_nom, mask, iterations=1)
+        assert ok.tolist() == [accepted]
+        torch.testing.assert_close(u, torch.tensor([u_expected], dtype=D), rtol=0, atol=1e-15)
+    G2 = torch.tensor([[[1.0, 0.0], [-1.0, 0.0]]], dtype=D)
+    h2 = torch.ones(1, 2, dtype=D)
+    both = torch.ones(1, 2, dtype=torch.bool)
+    _, ok, u = qp._active_set(G2, h2, torch.zeros(1, 2, dtype=D), both, iterations=1)
+    assert ok.tolist() == [False] and float(u[0, 0]) == 0.0
+
+
+def test_warm_start_from_a_set_with_a_negative_multiplier_gives_the_optimum():
+    """A warm start from the (primal feasible, non-optimal) set {row 1} of the problem above
+    returns the optimum u = u_nom, not the projection (0, 1): the warm start keeps only sets
+    that pass the KKT check."""
+    qp = SafetyQP(num_inputs=2, num_constraints=2, method="active_set")
+    A = torch.eye(2, dtype=D).unsqueeze(0)
+    b = torch.zeros(1, 2, dtype=D)
+    u_nom = torch.ones(1, 2, dtype=D)
+    qp._last_mask = torch.tensor([[True, False]])
+    res = qp(A, b, u_nom)
+    assert not res.infeasible.any() and not res.active.any()
+    torch.testing.assert_close(res.u, u_nom, rtol=0, atol=1e-15)

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from ptsf_torch.core.exceptions import ConfigError
+from ptsf_torch.core.settings import QP_ACTIVE_TOL
 from ptsf_torch.safety import SafetyQP
 from ptsf_torch.safety.qp_enumerate import EnumeratedQP, enumeration_size, hard_sets
 
@@ -321,3 +322,92 @@ def test_rollouts_with_enumeration_equal_the_solver_path(experiment):
             with torch.no_grad():
                 us.append(rollout(plant, ctrl, setup.x0, horizon, setup.dt).u)
         assert ((us[0] - us[1]).abs() / (1 + us[1].abs())).max() <= 1e-9
+
+
+def test_infeasible_active_rows_include_those_within_the_active_tolerance():
+    """For an infeasible problem ``active`` marks the barrier rows with b_n - A_n u > -tol
+    (violated, tight, or satisfied by less than tol = QP_ACTIVE_TOL) at the relaxed solution.
+    3 u1 + 4 u2 >= 20 with |u_i| <= 1 is infeasible and puts u at the corner (1, 1) (the bounds
+    are hard, so u is exactly 1 there); four unit rows u1 <= 1 + r leave residuals b_n - A_n u
+    = 0, -tol/2, +tol/2 (violated by less than tol, penalised) and -2 tol (not active)."""
+    tol = QP_ACTIVE_TOL
+    A = torch.tensor([[[3.0, 4.0], [-1.0, 0.0], [-1.0, 0.0], [-1.0, 0.0], [0.0, -1.0]]], dtype=D)
+    b = torch.tensor([[20.0, -1.0, -1.0 - tol / 2, -1.0 + tol / 2, -1.0 - 2 * tol]], dtype=D)
+    qp = SafetyQP(num_inputs=2, num_constraints=5, u_min=-1.0, u_max=1.0, method="enumerate")
+    res = qp(A, b, torch.zeros(1, 2, dtype=D))
+    assert res.infeasible.tolist() == [True] and not res.failed.any()
+    assert torch.equal(res.u, torch.ones(1, 2, dtype=D))
+    residual = b - (A @ res.u.unsqueeze(-1)).squeeze(-1)
+    assert (residual[0, 1:4].abs() < tol).all() and residual[0, 4] < -tol
+    assert res.active.tolist() == [[True, True, True, True, False]]
+    torch.testing.assert_close(
+        res.slack, torch.tensor([[13.0, 0.0, 0.0, tol / 2, 0.0]], dtype=D), rtol=1e-8, atol=1e-15
+    )
+
+
+def test_a_nearly_singular_candidate_set_is_skipped_two_inputs():
+    """a u >= b0 twice (the second row 3.7 times the first): after normalisation the two rows
+    agree only to round-off, so the pair's Gram determinant is 2e-16 instead of 0 (sin^2 of
+    their angle far below QP_ENUMERATE_SINGULAR_TOL). Solving that pair gives multipliers of
+    size 1 / det and a point that passes the primal and dual checks without lying on the rows;
+    the singular set must be skipped. Reference: the projection of u_nom onto the half-plane."""
+    a = torch.tensor([1.0, -1.9], dtype=D)
+    b0, f = -1.3, 3.7
+    A = torch.stack([a, f * a]).unsqueeze(0)
+    b = torch.tensor([[b0, f * b0]], dtype=D)
+    u_nom = torch.tensor([[3.8, 2.0]], dtype=D) - 3.0 * a / (a @ a)  # a u_nom = -3 < b0
+    An = A / A.norm(dim=-1, keepdim=True)
+    k00, k11, k01 = (An[0, 0] ** 2).sum(), (An[0, 1] ** 2).sum(), (An[0, 0] * An[0, 1]).sum()
+    assert 0 < float(k00 * k11 - k01**2) < 1e-15  # singular, but not exactly to round-off
+    ref = u_nom + (b0 - a @ u_nom[0]) / (a @ a) * a
+    res = SafetyQP(num_inputs=2, num_constraints=2, method="enumerate")(A, b, u_nom)
+    assert not res.infeasible.any()
+    torch.testing.assert_close(res.u, ref, rtol=0, atol=1e-12)
+    assert res.active.any()
+    residual = (An @ res.u.unsqueeze(-1)).squeeze(-1) - b / A.norm(dim=-1)
+    assert (residual[res.active].abs() < 1e-12).all()  # flagged rows are tight
+
+
+def test_rank_deficient_candidate_sets_with_three_inputs_against_clarabel():
+    """m = 3 (the Cholesky branch of the candidate solve): the third row is a combination of the
+    first two (coplanar normals, an inconsistent or consistent right-hand side) and in a third
+    of the problems the fourth row duplicates the first (scaled): every 3-set containing rows
+    0, 1, 2 (and the duplicate pairs) is singular. The enumeration equals Clarabel."""
+    g = torch.Generator().manual_seed(0)
+    B = 300
+    A = torch.randn(B, 4, 3, generator=g, dtype=D)
+    b = torch.randn(B, 4, generator=g, dtype=D)
+    u_nom = 3 * torch.randn(B, 3, generator=g, dtype=D)
+    A[:, 2] = 0.7 * A[:, 0] + 1.3 * A[:, 1]
+    b[:, 2] = 0.7 * b[:, 0] + 1.3 * b[:, 1]
+    b[B // 2 :, 2] += 0.1 * torch.randn(B - B // 2, generator=g, dtype=D)
+    A[: B // 3, 3], b[: B // 3, 3] = 2.3 * A[: B // 3, 0], 2.3 * b[: B // 3, 0]
+    res = SafetyQP(num_inputs=3, num_constraints=4, method="enumerate")(A, b, u_nom)
+    assert not res.infeasible.any()
+    ref = _projection_reference(A, b, u_nom)
+    solved = torch.isfinite(ref).all(-1)
+    assert solved.sum() >= 0.95 * B  # Clarabel fails on a few of these degenerate problems
+    err = (res.u - ref).abs().amax(-1) / (1 + ref.abs().amax(-1))
+    assert err[solved].max() < 1e-7
+
+
+def _projection_reference(A, b, u_nom):
+    """min ||u - u_nom||^2 s.t. A_n u >= b_n by Clarabel, at tight tolerances and else at its
+    defaults (rank-deficient rows make the tight solve fail at times): ``(B, m)``, NaN where
+    neither solve is optimal."""
+    out = []
+    for i in range(A.shape[0]):
+        scale = np.linalg.norm(A[i].numpy(), axis=1)
+        u = cp.Variable(A.shape[-1])
+        cons = [(A[i].numpy() / scale[:, None]) @ u >= b[i].numpy() / scale]
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(u - u_nom[i].numpy())), cons)
+        for tight in ({"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12}, {}):
+            try:
+                prob.solve(solver="CLARABEL", **tight)
+            except cp.error.SolverError:
+                continue
+            if prob.status == "optimal":
+                break
+        ok = prob.status == "optimal" and u.value is not None
+        out.append(u.value if ok else np.full(A.shape[-1], np.nan))
+    return torch.tensor(np.stack(out))
