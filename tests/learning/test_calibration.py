@@ -98,3 +98,20 @@ def test_scale_gradient_flows_to_the_lengthscale():
     s = conformal_scale(scores_at(gp, bound, d_true, imap, grid), 0.2, clip=True)
     (g,) = torch.autograd.grad(s, ls)
     assert torch.isfinite(g) and float(g.abs()) > 0
+    # its value: d s / d lengthscale with d held fixed (data), against central finite
+    # differences and gradcheck in float64. At the planted d every check point ties for the
+    # maximum (score k_r everywhere: a kink of the max); with d frozen at lengthscale 0.5 and
+    # s evaluated at 0.6 the maximum is at one point and s is smooth (all runs share the data)
+    frozen = d_true(imap.to_state(grid.unsqueeze(0).expand(runs, -1, -1)))
+
+    def scale(value):
+        gp.set_hyperparameters(lengthscale=value)
+        return conformal_scale(scores_at(gp, bound, lambda x: frozen, imap, grid), 0.2, clip=True)
+
+    ls = torch.tensor(0.6, dtype=F64, requires_grad=True)
+    (g,) = torch.autograd.grad(scale(ls), ls)
+    step = 1e-6
+    with torch.no_grad():
+        fd = (scale(ls + step) - scale(ls - step)) / (2 * step)
+    assert abs(float(g - fd)) <= 1e-6 * abs(float(fd)), (float(g), float(fd))
+    assert torch.autograd.gradcheck(scale, (ls,), eps=1e-6, atol=1e-8, rtol=1e-5)

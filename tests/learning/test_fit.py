@@ -53,10 +53,16 @@ def test_fit_recovers_lengthscale(adam_fit):
     assert not gp.model.training
 
 
-def test_lbfgs_reaches_same_optimum(prior_data, adam_fit):
-    gp_adam, _ = adam_fit
+@pytest.fixture(scope="module")
+def lbfgs_fit(prior_data):
     gp = MultiOutputGP(prior_data, kernel="rbf", lengthscale=0.3, signal_std=1.0)
     losses = gp.fit(iterations=10, lr=1.0, optimizer="lbfgs", progress=False)
+    return gp, losses
+
+
+def test_lbfgs_reaches_same_optimum(lbfgs_fit, adam_fit):
+    gp_adam, _ = adam_fit
+    gp, losses = lbfgs_fit
     assert losses[-1] < losses[0]
     torch.testing.assert_close(gp.lengthscale, gp_adam.lengthscale, rtol=1e-2, atol=0)
     torch.testing.assert_close(gp.outputscale, gp_adam.outputscale, rtol=1e-2, atol=0)
@@ -71,15 +77,32 @@ def test_fit_learns_noise_when_asked(prior_data):
     assert ((noise_std - NOISE).abs() <= 0.25 * NOISE).all(), noise_std
 
 
-def test_fit_losses_decrease(adam_fit):
+def assert_adam_converged(losses: list[float], reference: list[float]) -> None:
+    """Adam (lr 0.05, 150 steps) against the L-BFGS optimum of the same loss (strong Wolfe line
+    search, 10 x 20 iterations: its last losses agree to 1e-12, a converged local optimum):
+
+    - the final loss is within 2e-6 of that optimum (measured 0.4e-7 .. 6.3e-7 on the data
+      seeds 42 and 0-6) and not materially below it;
+    - the loss decreases strictly while far from the optimum (first 20 steps; the first rise
+      was measured at steps 21-24: Adam's momentum then overshoots);
+    - no rise exceeds 2 % of the total decrease (measured at most 0.6 %: the overshoots are
+      small), and the last 30 losses lie within 1e-5 of the optimum (measured <= 4e-6 on
+      seeds 42, 0-3)."""
+    best = reference[-1]
+    assert max(reference[-3:]) - min(reference[-3:]) <= 1e-12
+    assert -1e-9 <= losses[-1] - best <= 2e-6, (losses[-1], best)
+    assert all(b < a for a, b in zip(losses[:20], losses[1:21]))
+    drop = losses[0] - best
+    assert drop > 0.5  # the fit has work to do (measured 0.69 .. 0.74)
+    assert max(b - a for a, b in zip(losses[:-1], losses[1:])) <= 0.02 * drop
+    assert max(losses[-30:]) - best <= 1e-5
+
+
+def test_fit_losses_decrease(adam_fit, lbfgs_fit):
     _, losses = adam_fit
     assert len(losses) == 150 and all(isinstance(v, float) for v in losses)
-    assert losses[-1] < losses[0]
     assert losses[-1] <= min(losses) + 1e-6 * abs(min(losses))
-    # decreasing-ish: monotone while far from the optimum (measured: first ~20 steps), then
-    # Adam overshoots briefly; measured 122 of 149 steps non-increasing
-    assert all(b < a for a, b in zip(losses[:15], losses[1:16]))
-    assert sum(b <= a for a, b in zip(losses[:-1], losses[1:])) >= 0.7 * (len(losses) - 1)
+    assert_adam_converged(losses, lbfgs_fit[1])
 
 
 @pytest.mark.parametrize("ard", [False, True])

@@ -116,3 +116,104 @@ def test_without_margin_the_filter_is_unchanged():
         margin=SampledDataMargin(),
     )
     assert ctrl.margin is None
+
+
+class _RecordingQP(SafetyQP):
+    """SafetyQP that records the right-hand side it is given (b + nu)."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.b_given: list[torch.Tensor] = []
+
+    def __call__(self, A, b, u_nom):
+        self.b_given.append(b.clone())
+        return super().__call__(A, b, u_nom)
+
+
+def _stepped_controller(constant, drift_factor):
+    """The _run example with two windows [0, 0.05) and [0.05, 1.05) and a drift margin; the
+    chain's unmargined constraints are recorded with the QP's right-hand sides."""
+    system = IntegratorChain(2, 1)
+    chain = BarrierChain(
+        LinearBarrier([[-1.0]], [1.0]),
+        order=2,
+        dof=1,
+        schedule=WindowSchedule([(0.0, 0.05), (0.05, 1.0)], 400.0),
+        gains=GainPolicy(),
+        dt=DT,
+    )
+    qp = _RecordingQP(num_inputs=1, num_constraints=1)
+    ctrl = SafetyFilterController(
+        system,
+        nominal=lambda t, x: 20 * (1.5 + math.sin(3 * t) - x[..., :1]) - 5 * x[..., 1:2],
+        chain=chain,
+        qp=qp,
+        model=ZeroModel(),
+        margin=SampledDataMargin(constant=constant, drift_factor=drift_factor),
+    )
+    constraints = []
+    plain = chain.constraint
+
+    def recorded(*args, **kwargs):
+        out = plain(*args, **kwargs)
+        constraints.append((out[0].clone(), out[1].clone()))
+        return out
+
+    chain.constraint = recorded
+    return ctrl, qp, constraints, system
+
+
+def _steps(ctrl, system, x, steps):
+    """``steps`` control steps from x (explicit Euler): the windows and inputs of each."""
+    ctrl.reset(0.0, x)
+    windows, inputs = [], []
+    for j in range(steps):
+        t = j * DT
+        u, _ = ctrl(t, x)
+        windows.append(ctrl.chain.window)
+        inputs.append(u.clone())
+        f, g = system.f_and_g(x)
+        x = x + DT * (f + (g @ u.unsqueeze(-1)).squeeze(-1))
+    return windows, inputs
+
+
+def test_the_drift_margin_history_restarts_at_a_window_start_and_a_rollout_start():
+    """In the controller: nu = constant + kappa_d max(0, psi(t_{k-1}, x_{k-1}, u_{k-1}) -
+    psi(t_k, x_k, u_{k-1})) from the previous sample of the same window, recomputed here from
+    the chain's recorded constraints; at the first sample of a window (gains and phi reset,
+    safety.sampled_data) and of a rollout (reset) nu is the constant alone, although the fall
+    across the window start (or from the last rollout) would be positive."""
+    c0, kd = 0.05, 1.0
+    ctrl, qp, constraints, system = _stepped_controller(c0, kd)
+    x0 = torch.tensor([[0.0, 0.0], [0.5, 1.0], [0.9, 0.5]], dtype=D)
+    windows, inputs = _steps(ctrl, system, x0, 9)
+    assert windows == [0] * 5 + [1] * 4
+    nus = [b_given - b for b_given, (_, b) in zip(qp.b_given, constraints)]
+    carried = []
+    for j in range(len(nus)):
+        if j == 0:
+            expected = torch.full_like(nus[0], c0)
+        else:
+            (A0, b0), (A1, b1) = constraints[j - 1], constraints[j]
+            u = inputs[j - 1].unsqueeze(-1)
+            fall = ((A0 @ u).squeeze(-1) - b0) - ((A1 @ u).squeeze(-1) - b1)
+            drift = c0 + kd * fall.clamp_min(0.0)
+            same_window = windows[j] == windows[j - 1]
+            expected = drift if same_window else torch.full_like(nus[j], c0)
+            carried.append(drift)
+        torch.testing.assert_close(nus[j], expected, rtol=1e-12, atol=1e-12)
+    assert (carried[4] > c0 + 1e-3).sum() >= 2  # the window start would get a drift term
+    assert any((d > c0 + 1e-6).any() for d in carried[:4])  # drift terms inside window 0
+    # a new rollout starts a fresh history: after 3 samples of window 0, a restart in window 0
+    # gets the constant alone, although the last sample's history would give a drift term
+    qp.b_given.clear()
+    constraints.clear()
+    _, inputs = _steps(ctrl, system, x0, 3)
+    (A0, b0), u = constraints[-1], inputs[-1].unsqueeze(-1)
+    qp.b_given.clear()
+    constraints.clear()
+    _steps(ctrl, system, x0, 1)
+    (A1, b1) = constraints[0]
+    fall = ((A0 @ u).squeeze(-1) - b0) - ((A1 @ u).squeeze(-1) - b1)
+    assert (fall > 1e-3).any()
+    torch.testing.assert_close(qp.b_given[0] - b1, torch.full_like(b1, c0), rtol=0, atol=1e-12)

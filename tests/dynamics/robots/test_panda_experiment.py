@@ -62,10 +62,21 @@ def test_panda_short_run_reports_torque_limits(compose_cfg, tmp_path):
     OmegaConf.save(compose_cfg(SMALL), tmp_path / ".hydra" / "config.yaml")
     rep = study_report(tmp_path)
     assert rep["u_max"] == [87.0] * 4 + [12.0] * 3
-    for name in ("ptsc", "ptsgpc", "oracle"):
-        frac = rep[name]["torque_limit_active_fraction"]
-        assert 0.0 <= frac <= 1.0 and len(rep[name]["torque_limit_active_fraction_per_joint"]) == 7
-    # the box is a hard constraint of the QP (only barrier rows get slack)
-    u = np.load(tmp_path / "rollouts.npz")["ptsc/u"]
+    # the fractions of (run, step) pairs with some torque on its URDF limit, recomputed from the
+    # saved inputs (a joint is on its limit within 1e-6 max(1, |limit|), sim.metrics); the
+    # values measured on this 2-run, 10-step case: ptsgpc saturates at every step, ptsc and the
+    # oracle at 4 of 20 (joint 6 of one run)
     bounds = np.array([87.0] * 4 + [12.0] * 3)
+    arrays = np.load(tmp_path / "rollouts.npz")
+    measured = {"ptsc": 0.2, "ptsgpc": 1.0, "oracle": 0.2}
+    for name in ("ptsc", "ptsgpc", "oracle"):
+        u = arrays[f"{name}/u"]  # (R, T, 7)
+        on_limit = np.abs(u) >= bounds - 1e-6 * bounds
+        frac = rep[name]["torque_limit_active_fraction"]
+        assert frac == float(on_limit.any(-1).mean()) == measured[name]
+        per_joint = rep[name]["torque_limit_active_fraction_per_joint"]
+        np.testing.assert_allclose(per_joint, on_limit.mean((0, 1)), rtol=1e-15, atol=0)
+        assert rep[name]["torque_limit_active_runs"] == int(on_limit.any((1, 2)).sum())
+    # the box is a hard constraint of the QP (only barrier rows get slack)
+    u = arrays["ptsc/u"]
     assert np.isfinite(u).all() and (np.abs(u) <= bounds * (1 + 1e-9)).all()
