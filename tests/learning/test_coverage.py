@@ -280,3 +280,19 @@ def test_worker_blocks_give_a_tie_to_the_earliest_point(q_star, block):
         assert out["worst"]["value"] == math.inf and out["worst"]["run"] == 0
         assert out["worst"]["point"] == first, (workers, out["worst"])
         assert out["worst"]["input"] == [float(grid[first])]
+
+
+def test_worst_input_from_the_kept_inputs_at_each_runs_worst_point():
+    """summary(worst_inputs=inputs_at_worst(x)) reports the input of the worst run's worst
+    point, as summary(inputs=x) does: here run 2, output 1, point 3 (per-run inputs)."""
+    R, Q, m = 3, 5, 2
+    ratio = torch.zeros(R, Q, m, dtype=F64)
+    ratio[0, 1, 0] = 1.0
+    ratio[2, 3, 1] = 2.0
+    inputs = torch.arange(R * Q * 2, dtype=F64).reshape(R, Q, 2)  # (R, Q, d): per-run inputs
+    acc = WorstRatio(R, m, F64, "cpu")
+    acc.update(ratio, 0)
+    kept = acc.summary(worst_inputs=acc.inputs_at_worst(inputs))["worst"]
+    assert kept == acc.summary(inputs)["worst"]
+    assert kept["run"] == 2 and kept["output"] == 1 and kept["point"] == 3
+    assert kept["input"] == inputs[2, 3].tolist()

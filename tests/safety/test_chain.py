@@ -12,11 +12,13 @@ from ptsf_torch.safety import (
     GainPolicy,
     LinearBarrier,
     WindowSchedule,
+    cap_time,
     dphi,
     paper_joint_barrier,
     phi,
 )
 from ptsf_torch.safety.barriers import Barrier
+from ptsf_torch.safety.blowup import PhiCap
 
 D = torch.float64
 ALPHA, T = 400.0, 1.0
@@ -324,3 +326,55 @@ def test_phi_cap_uses_the_largest_gain_not_c1():
     # a larger gain reaches the limit earlier: c_2 = 5 caps row 2 before c_1 = 2 caps row 1
     assert (s[:, 1] < s[:, 3]).all() and (s[:, 3] < s[:, 0]).all()
     torch.testing.assert_close(s[:, 0], s[:, 2], rtol=0, atol=0)
+
+
+def test_the_cap_is_frozen_from_s_cap_on_inclusive():
+    """At elapsed time exactly s_cap the blow-up is already frozen: dphi = 0 (the fast path's
+    explicit phi), cap_active is True and the constraint equals the one a step later (phi
+    constant, its derivative zero); just before s_cap it is not frozen. With substeps the
+    control rate rises from s_fast on, inclusive. s_cap and s_fast are set to exactly
+    representable times here (the bisection's values are not sample times in general)."""
+    chain = BarrierChain(
+        LinearBarrier([[-1.0]], [1.0]),
+        order=2,
+        dof=1,
+        schedule=WindowSchedule([(0.5, T)], ALPHA),
+        gains=GainPolicy(),
+        dt=1e-3,
+        cap=PhiCap(substeps=4),
+    )
+    x = torch.tensor([[0.2, 0.3]], dtype=D)
+    chain.start_window(0, 0.5, x)
+    chain.s_cap = torch.full((1, 1), 0.25, dtype=D)
+    chain.s_fast = torch.full((1, 1), 0.125, dtype=D)
+    f, g = torch.zeros(1, 1, dtype=D), torch.ones(1, 1, 1, dtype=D)
+    p, dp = chain._phi_explicit(0.75)
+    assert float(dp) == 0.0 and float(p) == float(phi(torch.tensor(0.25, dtype=D), T, ALPHA))
+    assert float(chain._phi_explicit(0.75 - 1e-9)[1]) > 0
+    assert chain.cap_active(0.75).tolist() == [[True]]
+    assert chain.cap_active(0.75 - 1e-9).tolist() == [[False]]
+    _, b_at, _ = chain.constraint(0.75, x, f, g)
+    _, b_after, _ = chain.constraint(0.8, x, f, g)
+    assert torch.equal(b_at, b_after)
+    assert chain.control_substeps(0.625) == 4 and chain.control_substeps(0.625 - 1e-9) == 1
+
+
+def test_substeps_cap_phi_at_the_fine_period_and_switch_at_the_nominal_one():
+    """With PhiCap(substeps=10) the window's cap s_cap is the rate limit at the fine control
+    period dt / 10 and s_fast (where the control rate rises) the limit at the nominal dt."""
+    dt = 1e-3
+    chain = BarrierChain(
+        paper_joint_barrier(),
+        order=2,
+        dof=2,
+        schedule=WindowSchedule([(0.0, T)], ALPHA),
+        gains=GainPolicy(),
+        dt=dt,
+        cap=PhiCap(substeps=10),
+    )
+    x = torch.tensor([[0.3, 0.2, 0.1, -0.4]], dtype=D)
+    chain.start_window(0, 0.0, x)
+    c_max = torch.stack(chain.gains).amax(0)
+    torch.testing.assert_close(chain.s_cap, cap_time(T, ALPHA, c_max, dt / 10), rtol=0, atol=0)
+    torch.testing.assert_close(chain.s_fast, cap_time(T, ALPHA, c_max, dt), rtol=0, atol=0)
+    assert (chain.s_fast < chain.s_cap).all()

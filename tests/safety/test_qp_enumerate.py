@@ -411,3 +411,22 @@ def _projection_reference(A, b, u_nom):
         ok = prob.status == "optimal" and u.value is not None
         out.append(u.value if ok else np.full(A.shape[-1], np.nan))
     return torch.tensor(np.stack(out))
+
+
+def test_relaxed_bound_multiplier_uses_the_pull_towards_u_nom():
+    """u >= 2 with 1.2 <= u <= 1.5 (infeasible), rho = 1, u_nom = 3: the relaxation
+    min (u - 3)^2 + (2 - u)^2 has its free optimum 2.5 above the box and decreases on it, so
+    u = 1.5 (upper bound multiplier -(2 (u - 3) - 2 (2 - u)) = 4 > 0), slack 0.5. At the lower
+    bound the objective's gradient 2 (1.2 - 3) - 2 (2 - 1.2) = -5.2 < 0: not optimal (it would
+    look optimal if the pull 2 (u - u_nom) were taken from 0 instead of u_nom)."""
+    qp = SafetyQP(
+        num_inputs=1, num_constraints=1, u_min=1.2, u_max=1.5, slack_weight=1.0, method="enumerate"
+    )
+    res = qp(
+        torch.ones(1, 1, 1, dtype=D),
+        torch.full((1, 1), 2.0, dtype=D),
+        torch.full((1, 1), 3.0, dtype=D),
+    )
+    assert res.infeasible.tolist() == [True] and not res.failed.any()
+    torch.testing.assert_close(res.u, torch.tensor([[1.5]], dtype=D), rtol=0, atol=1e-15)
+    torch.testing.assert_close(res.slack, torch.tensor([[0.5]], dtype=D), rtol=0, atol=1e-15)
