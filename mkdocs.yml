@@ -17,8 +17,6 @@ markdown_extensions:
       permalink: true
   - pymdownx.superfences
   - pymdownx.highlight
-  - pymdownx.arithmatex:
-      generic: true
 hooks:
   - docs/hooks.py          # writes reference/config.md from conf/ (the config reference)
 plugins:
