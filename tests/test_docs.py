@@ -36,9 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 
 #: appended to every train / feasibility command of a bash block
-SMALL = (
-    "runs=2 sim.horizon=0.1 data.num_points=49 output.figures=false progress=false".split()
-)
+SMALL = "runs=2 sim.horizon=0.1 data.num_points=49 output.figures=false progress=false".split()
 #: a bash block with one of these needs an explicit skip (it installs or submits)
 NEEDS_SKIP = re.compile(r"\bpip install\b|\bsbatch\b|submitit_slurm|\bconda\b")
 COMMAND = re.compile(
@@ -157,9 +155,11 @@ def prepared(block: Block) -> str:
         if old not in code:
             raise ValueError(f"line {block.line}: replace: {old!r} is not in the block")
         code = code.replace(old, new)
-    return shrink_bash(Block(block.lang, code, block.line, overrides=block.overrides)) if (
-        block.lang == "bash"
-    ) else code
+    return (
+        shrink_bash(Block(block.lang, code, block.line, overrides=block.overrides))
+        if (block.lang == "bash")
+        else code
+    )
 
 
 DRIVER = """
@@ -178,9 +178,7 @@ for lang, line, code in blocks:
 
 
 def run_page(page: Page, tmp_path: Path) -> subprocess.CompletedProcess:
-    runnable = [
-        (b.lang, b.line, prepared(b)) for b in page.blocks if b.lang in ("python", "bash")
-    ]
+    runnable = [(b.lang, b.line, prepared(b)) for b in page.blocks if b.lang in ("python", "bash")]
     runnable = [r for r, b in zip(runnable, _executed(page)) if b]
     (tmp_path / ".blocks.json").write_text(json.dumps(runnable))
     (tmp_path / ".driver.py").write_text(DRIVER)
@@ -237,7 +235,10 @@ def test_shrink_appends_the_small_overrides_and_a_run_dir():
     assert out.startswith("python -m ptsf_torch.train +experiment=two_link runs=2 ")
     assert "hydra.run.dir=$PTSF_DOCS_TMP/run_0" in out and "# the paper" not in out
     sweep = shrink_bash(Block("bash", "ptsf-train -m \\\n  seed=0,1\n", 1, overrides=["runs=2"]))
-    assert sweep.strip() == "ptsf-train -m    seed=0,1 runs=2 hydra.sweep.dir=$PTSF_DOCS_TMP/multirun_0"
+    assert (
+        sweep.strip()
+        == "ptsf-train -m    seed=0,1 runs=2 hydra.sweep.dir=$PTSF_DOCS_TMP/multirun_0"
+    )
     assert shrink_bash(Block("bash", "ls outputs\n", 1)) == "ls outputs\n"
 
 

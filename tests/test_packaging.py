@@ -98,8 +98,10 @@ def test_console_scripts_point_at_callables():
 def test_extras():
     extras = _pyproject()["project"]["optional-dependencies"]
     assert any(dep.startswith("pybullet") for dep in extras["robots"])
-    assert "ptsf_torch[robots,sweep]" in extras["test"]  # the tests still get pybullet
-    assert set(extras) == {"robots", "sweep", "test", "all"}
+    assert "ptsf_torch[robots,sweep,docs]" in extras["test"]  # pybullet, launchers, mkdocs
+    assert any(dep.startswith("pytest-xdist") for dep in extras["test"])  # pytest -n 2
+    assert any(dep.startswith("mkdocstrings-python") for dep in extras["docs"])
+    assert set(extras) == {"robots", "sweep", "docs", "test", "all"}
 
 
 def test_command_list_imports_no_hydra():

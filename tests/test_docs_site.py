@@ -1,0 +1,83 @@
+"""The documentation site and the project metadata: the generated config reference covers every
+config file verbatim, every page is in the navigation, the README stays an overview whose set-up
+is the CI's, the version pins agree, CITATION.cff names the paper and the package's version."""
+
+from __future__ import annotations
+
+import importlib.util
+import re
+from pathlib import Path
+
+import yaml
+
+import ptsf_torch
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+
+
+def _hooks():
+    spec = importlib.util.spec_from_file_location("docs_hooks", DOCS / "hooks.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _nav_pages(nav) -> list[str]:
+    out = []
+    for item in nav:
+        value = next(iter(item.values())) if isinstance(item, dict) else item
+        out += _nav_pages(value) if isinstance(value, list) else [value]
+    return out
+
+
+def test_config_reference_holds_every_config_file_verbatim():
+    page = _hooks().render()
+    files = sorted((ROOT / "conf").rglob("*.yaml"))
+    assert len(files) > 30
+    for path in files:
+        assert path.read_text().rstrip() in page, path.relative_to(ROOT)
+    assert "### kernel=matern52" in page and "### experiment=two_link" in page
+
+
+def test_every_page_is_in_the_navigation():
+    config = yaml.safe_load((ROOT / "mkdocs.yml").read_text().replace("!!python", "#"))
+    nav = set(_nav_pages(config["nav"]))
+    pages = {p.relative_to(DOCS).as_posix() for p in DOCS.rglob("*.md")}
+    assert pages - nav == set(), "pages missing from mkdocs.yml nav"
+    assert nav - pages == {"reference/config.md"}  # the generated one
+    assert {"reproducibility.md", "exported_controller.md", "history.md"} <= nav
+
+
+def test_readme_is_an_overview_whose_set_up_is_the_ci():
+    readme = (ROOT / "README.md").read_text()
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert len(readme.splitlines()) <= 200
+    assert "python -m ptsf_torch.train" in readme and "pytest" in readme
+    assert max(len(line) for line in readme.splitlines() if line.startswith("|")) < 200
+    installs = re.findall(r"python -m pip install --quiet (.*)", ci)
+    assert len(installs) == 2
+    for args in installs:  # .ci/run's installs, as the README writes them
+        assert f"pip install {args}" in readme, args
+    assert "mkdocs build --strict" in ci.splitlines()[-1]
+
+
+def test_version_pins_agree():
+    readme = (ROOT / "README.md").read_text()
+    ci = (ROOT / ".ci" / "run").read_text()
+    contributing = (DOCS / "contributing.md").read_text()
+    pins = set(re.findall(r"torch==([0-9.]+)", readme + ci + contributing))
+    assert len(pins) == 1, pins
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    floor = re.search(r'"torch>=([0-9.]+)"', pyproject).group(1)
+    assert tuple(map(int, floor.split("."))) <= tuple(map(int, pins.pop().split(".")))
+    assert '"hydra-core>=1.3.2,<1.4"' in pyproject  # <1.4 also excludes 1.4 pre-releases
+
+
+def test_citation_names_the_paper_and_the_version():
+    cff = yaml.safe_load((ROOT / "CITATION.cff").read_text())
+    assert cff["version"] == ptsf_torch.__version__
+    paper = cff["preferred-citation"]
+    assert paper["title"].startswith("Learning-based Prescribed-Time Safety")
+    names = [f"{a['given-names']} {a['family-names']}" for a in paper["authors"]]
+    assert names[0] == "Tzu-Yuan Huang" and names[-1] == "Sandra Hirche" and len(names) == 7
