@@ -141,7 +141,9 @@ def shrink_bash(block: Block) -> str:
         extra = list(block.overrides if block.overrides is not None else SMALL)
         if kind == "bench" and block.overrides is None:
             extra = ["bench.quick=true"]
-        multirun = re.search(r"\s(-m|--multirun)\b", cmd) is not None
+        tokens = cmd.split()
+        args = tokens[1:] if match["b"] else tokens[4 if tokens[2] == "ptsf_torch" else 3 :]
+        multirun = "-m" in args or "--multirun" in args  # the arguments after the command
         key = "hydra.sweep.dir" if multirun else "hydra.run.dir"
         if f"{key}=" not in cmd:
             extra.append(f"{key}=$PTSF_DOCS_TMP/{'multirun' if multirun else 'run'}_{len(out)}")
@@ -240,6 +242,8 @@ def test_shrink_appends_the_small_overrides_and_a_run_dir():
         == "ptsf-train -m    seed=0,1 runs=2 hydra.sweep.dir=$PTSF_DOCS_TMP/multirun_0"
     )
     assert shrink_bash(Block("bash", "ls outputs\n", 1)) == "ls outputs\n"
+    sub = shrink_bash(Block("bash", "python -m ptsf_torch train -m seed=0,1\n", 1, overrides=[]))
+    assert sub.strip().endswith("seed=0,1 hydra.sweep.dir=$PTSF_DOCS_TMP/multirun_0")
 
 
 def test_directives_need_a_reason_and_a_block(tmp_path):
