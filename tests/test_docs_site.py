@@ -81,3 +81,11 @@ def test_citation_names_the_paper_and_the_version():
     assert paper["title"].startswith("Learning-based Prescribed-Time Safety")
     names = [f"{a['given-names']} {a['family-names']}" for a in paper["authors"]]
     assert names[0] == "Tzu-Yuan Huang" and names[-1] == "Sandra Hirche" and len(names) == 7
+
+
+def test_readme_links_point_at_files():
+    readme = (ROOT / "README.md").read_text()
+    links = re.findall(r"\]\(([^)#]+)\)", readme)
+    assert len(links) >= 10
+    for link in links:
+        assert (ROOT / link).is_file(), link
