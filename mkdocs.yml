@@ -28,6 +28,7 @@ plugins:
           options:
             show_source: false
             show_root_heading: true
+            heading_level: 3
             docstring_style: sphinx
             merge_init_into_class: true
             show_if_no_docstring: false

@@ -89,3 +89,11 @@ def test_readme_links_point_at_files():
     assert len(links) >= 10
     for link in links:
         assert (ROOT / link).is_file(), link
+
+
+def test_api_reference_covers_the_entry_points():
+    api = (DOCS / "reference" / "api.md").read_text()
+    for name, module in ptsf_torch._LAZY.items():
+        assert f"::: {module}.{name}" in api, name
+    for module in ("safety.blowup", "safety.chain", "learning.gp", "sim.metrics", "testing"):
+        assert f"::: ptsf_torch.{module}\n" in api, module
