@@ -1,3 +1,3 @@
 """The version of ptsf_torch, written only here (pyproject.toml reads this file as text)."""
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -85,6 +86,10 @@ def test_license_typed_marker_and_changelog_exist():
     assert (PACKAGE / "py.typed").is_file()
     changelog = (ROOT / "CHANGELOG.md").read_text()
     assert "## 0.1.0" in changelog and "## 0.2.0" in changelog
+    # the newest release heading is the package's version (one version source)
+    releases = re.findall(r"^## (\d+\.\d+\.\d+) - (\d{4}-\d{2}-\d{2}|Unreleased)$", changelog, re.M)
+    dated = [v for v, date in releases if date != "Unreleased"]
+    assert dated and dated[0] == ptsf_torch.__version__, releases[:3]
 
 
 def test_console_scripts_point_at_callables():
