@@ -65,8 +65,11 @@ pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="re
 #: a job scope whose map is pending while this process does other work (sleeps): SIGTERM must
 #: stop the workers itself (stop_all), before the lock is released; argv: the folder
 _SCOPE = """
-    import json, os, sys, time
+    import json, os, signal, sys, time
     from pathlib import Path
+    # Python's own Ctrl-C handler, as in a terminal (a background job of a non-interactive shell,
+    # e.g. a CI runner's, inherits SIGINT ignored and would never see the signal)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     from ptsf_torch.app.jobs import RunFolderLock
     from ptsf_torch.app.signals import JobTerminated, exit_status, stop_on_signals
     from ptsf_torch.core.parallel import map_forked
