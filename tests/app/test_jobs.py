@@ -378,3 +378,26 @@ def test_a_job_that_cannot_take_its_folder_keeps_the_sweep_locked(tmp_path):
         holder.wait()
     callback.on_multirun_end(config=cfg)
     assert not _busy_elsewhere(sweep)
+
+
+def test_a_forked_child_cannot_take_the_lock_its_parent_holds(tmp_path):
+    """A child forked while the lock is held does not inherit it: its own attempt to take the
+    folder is refused naming the parent, not counted as a re-entry of a lock it does not
+    hold (exit codes: 0 refused naming the parent, 1 taken, 2 refused otherwise)."""
+    code = textwrap.dedent(
+        f"""
+        import os
+        from ptsf_torch.app.jobs import RunFolderBusy, RunFolderLock
+        with RunFolderLock({str(tmp_path)!r}):
+            child = os.fork()
+            if child == 0:
+                try:
+                    RunFolderLock({str(tmp_path)!r}).acquire()
+                    os._exit(1)
+                except RunFolderBusy as err:
+                    os._exit(0 if f"pid {{os.getppid()}}" in str(err) else 2)
+            print(os.waitstatus_to_exitcode(os.waitpid(child, 0)[1]), flush=True)
+        """
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.stdout.strip() == "0", proc.stdout + proc.stderr[-2000:]

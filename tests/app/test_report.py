@@ -127,3 +127,17 @@ def test_windows_without_a_rate_print_as_n_a(tmp_path, capsys):
     rows = _rows(tmp_path / "report.csv")
     assert rows[0]["ptsgpc.ptsf_rate_w2"] == "" and rows[1]["ptsgpc.ptsf_rate_w2"] == "0.5"
     assert (tmp_path / "report_sim.horizon.png").is_file()
+
+
+def test_report_csv_escapes_formula_header_cells(tmp_path):
+    """The header row is escaped like the cells: a controller name from metrics.json (and so
+    its columns) starting with = or @ is written with a leading single quote."""
+    metrics = _metrics([1.0, 0.5], complete=True)
+    metrics["controllers"]["=cmd()"] = metrics["controllers"].pop("nominal")
+    metrics["controllers"]["@SUM(1)"] = metrics["controllers"].pop("ptsgpc")
+    _job(tmp_path, "0", ["seed=0"], metrics=metrics)
+    write_report(tmp_path, plots=False)
+    with (tmp_path / "report.csv").open(newline="") as fh:
+        header = next(csv.reader(fh))
+    assert "'=cmd().ptsf_rate_w1" in header and "'@SUM(1).ptsf_rate_w1" in header
+    assert not any(c.startswith(("=", "+", "-", "@", "\t", "\r")) for c in header)

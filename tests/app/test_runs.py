@@ -153,6 +153,9 @@ def test_bad_folders_are_named(tmp_path):
     (tmp_path / "metrics.json").write_text("{not json")
     with pytest.raises(ArtifactError, match="valid JSON"):
         load_run(tmp_path)
+    (tmp_path / "metrics.json").write_text("[1, 2]")  # valid JSON, not a record
+    with pytest.raises(ArtifactError, match="complete: true"):
+        load_run(tmp_path)
     with pytest.raises(ArtifactError, match="rollouts.npz"):
         load_arrays(tmp_path / "rollouts.npz")
 
@@ -458,3 +461,58 @@ def test_a_folder_without_job_config_is_refused(finished, tmp_path):
     (folder / "metrics.json").write_text(json.dumps(metrics))
     with pytest.raises(ArtifactError, match="no job.config"):
         load_run(folder)
+
+
+def test_a_gp_replaced_after_load_run_is_refused_when_the_setup_is_built(finished, tmp_path):
+    """setup() checks gp.pt against its recorded hash again before reading it: a file replaced
+    (edited and resealed) between load_run and the first controller is refused."""
+    folder = _copy(finished["float64"], tmp_path)
+    run = load_run(folder)
+
+    def scale_lengthscales(state):
+        for key in state["model"]:
+            if "lengthscale" in key:
+                state["model"][key] = state["model"][key] * 3.0
+
+    _reseal(folder / "gp.pt", scale_lengthscales)
+    with pytest.raises(ArtifactError, match="not the GP of this run"):
+        run.controller("ptsgpc")
+
+
+@pytest.mark.parametrize("artifacts", [{}, {"gp.pt": {}}, {"gp.pt": {"sha256": "ab"}}])
+def test_an_artifacts_record_without_the_gp_hash_is_refused(finished, tmp_path, artifacts):
+    """An ``artifacts`` entry without gp.pt's 64-digit hash is no unverified old folder (that
+    one has no ``artifacts`` key): refused, naming the key, instead of skipping the check."""
+    folder = _copy(finished["float64"], tmp_path)
+    metrics = json.loads((folder / "metrics.json").read_text())
+    metrics["artifacts"] = artifacts
+    (folder / "metrics.json").write_text(json.dumps(metrics))
+    with pytest.raises(ArtifactError, match=r"artifacts\.gp\.pt\.sha256: expected 64 hex digits"):
+        load_run(folder)
+
+
+def test_a_target_set_on_a_loaded_run_is_refused_when_the_setup_is_built(finished, tmp_path):
+    """``Run.config`` is a public field: setup() checks its targets again, so a node set after
+    load_run cannot instantiate a foreign target (here one that truncates a file)."""
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    run = load_run(_copy(finished["float64"], tmp_path))
+    run.config.robot.masses = {"_target_": "builtins.open", "file": str(victim), "mode": "w"}
+    with pytest.raises(TargetNotAllowed, match=r"robot\.masses: _target_ 'builtins\.open'"):
+        run.controller("ptsgpc")
+    assert victim.read_text() == "precious"
+
+
+def test_a_hydra_config_that_changes_only_a_value_type_is_refused(finished, tmp_path):
+    """An equal value of another type (seed 0 -> 0.0, workers 1 -> true) is another config to
+    Hydra and the library: compared with its type, not by ``==``."""
+    from omegaconf import OmegaConf
+
+    folder = _copy(finished["float64"], tmp_path)
+    (folder / ".hydra").mkdir()
+    record = OmegaConf.to_container(_compose_small("output.array_dtype=float64"))
+    record["seed"] = float(record["seed"])
+    OmegaConf.save(OmegaConf.create(record), folder / ".hydra" / "config.yaml")
+    with pytest.raises(ArtifactError, match="disagrees") as info:
+        load_run(folder)
+    assert "at seed:" in str(info.value)

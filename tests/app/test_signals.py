@@ -178,3 +178,70 @@ def test_a_training_job_stopped_by_sigterm_leaves_no_worker_no_lock_and_no_metri
     assert seconds < 20.0
     error = json.loads((out / "error.json").read_text())
     assert error["error_type"] == "JobTerminated" and "SIGTERM" in error["message"]
+
+
+def test_a_second_sigterm_while_unwinding_is_ignored_and_the_handler_is_restored():
+    """In the main thread: the first SIGTERM raises JobTerminated, a second one while the job
+    unwinds does not interrupt the unwinding, and leaving the scope restores the handler that
+    was installed before it."""
+    from ptsf_torch.app.signals import JobTerminated, stop_on_signals
+
+    seen = []
+    before = signal.signal(signal.SIGTERM, lambda signum, frame: seen.append(signum))
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        unwound = False
+        with pytest.raises(JobTerminated), stop_on_signals():
+            try:
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(5)  # ended by the handler's JobTerminated
+            except JobTerminated:
+                os.kill(os.getpid(), signal.SIGTERM)  # while unwinding: ignored
+                time.sleep(0.05)
+                unwound = True
+                raise
+        assert unwound
+        assert signal.getsignal(signal.SIGTERM) is previous
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+        assert seen == [signal.SIGTERM]
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
+@pytest.mark.parametrize("stop", ["ctrl-c", "sigterm"])
+def test_a_training_job_stopped_by_ctrl_c_or_sigterm_writes_error_json(
+    compose_cfg, tmp_path, monkeypatch, stop
+):
+    """train.main in this process (its Hydra context faked, the study replaced by an
+    interruption): Ctrl-C and SIGTERM are recorded in error.json like an error, so the job
+    counts as failed; KeyboardInterrupt propagates, SIGTERM exits with status 143."""
+    from types import SimpleNamespace
+
+    import torch
+    from hydra.types import RunMode
+
+    import ptsf_torch.app.train as train
+    from ptsf_torch.app.signals import JobTerminated
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt if stop == "ctrl-c" else JobTerminated(signal.SIGTERM)
+
+    hc = SimpleNamespace(
+        runtime=SimpleNamespace(output_dir=str(tmp_path)),
+        overrides=SimpleNamespace(task=["seed=3"]),
+        mode=RunMode.RUN,
+        job=SimpleNamespace(num=0),
+    )
+    monkeypatch.setattr(train, "HydraConfig", SimpleNamespace(get=lambda: hc))
+    monkeypatch.setattr(train, "run", interrupted)
+    cfg = compose_cfg(["seed=3"])
+    with torch.random.fork_rng(), pytest.raises((KeyboardInterrupt, SystemExit)) as info:
+        train.main(cfg)
+    if stop == "ctrl-c":
+        assert info.type is KeyboardInterrupt
+    else:
+        assert info.type is SystemExit and info.value.code == 143
+    error = json.loads((tmp_path / "error.json").read_text())
+    assert error["error_type"] == ("KeyboardInterrupt" if stop == "ctrl-c" else "JobTerminated")
+    assert not (tmp_path / "metrics.json").exists()

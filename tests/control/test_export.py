@@ -239,7 +239,8 @@ def test_non_finite_state_is_flagged_with_the_fallback(loaded, case):
 
 
 def test_fallback_input_is_zero_clipped_to_the_input_bounds():
-    """With input bounds that exclude 0 for joint 2 the fallback is the nearest bound."""
+    """With input bounds that exclude 0 for joint 2 the fallback is the nearest bound (for a
+    non-finite state and for a non-finite t)."""
     cfg, setup, specs = _setup("qp.u_min=[-50,5]", "qp.u_max=[50,60]")
     module = torch.jit.script(ExportedController(setup.controller(specs["ptsc"])))
     bad = setup.x0.clone()
@@ -248,6 +249,9 @@ def test_fallback_input_is_zero_clipped_to_the_input_bounds():
     u, _, _, failed = module(0.5, bad)
     assert failed.tolist() == [True, False]
     assert module.u_fallback.tolist() == [0.0, 5.0] and u[0].tolist() == [0.0, 5.0]
+    for t in (math.nan, math.inf):  # every row failed: the clipped fallback too
+        u, _, _, failed = module(t, setup.x0.clone())
+        assert failed.all() and u.tolist() == [[0.0, 5.0], [0.0, 5.0]]
 
 
 def test_non_finite_time_fails_every_row_and_keeps_the_state(loaded):
@@ -297,6 +301,27 @@ def test_row_non_finite_at_a_window_start_engages_at_its_next_finite_state(loade
     assert torch.equal(module.c1[0], c1_run0) and torch.equal(module.c1[1], expected_c1)
     # the drift margin's history of run 1 is the failed step's constraint: one more failed step
     assert failed == [[False, True], [False, False]]
+
+
+def test_a_pending_row_engages_once_at_its_first_finite_state(loaded):
+    """A row NaN at the window's first step and at the next one stays without gains (it is not
+    engaged from a non-finite state); at its first finite state it gets that state's theorem1
+    gains and keeps them at the later steps of the window (they are not re-chosen per step)."""
+    setup, module = loaded
+    x = setup.x0.clone()
+    bad = x.clone()
+    bad[1, 0] = math.nan
+    later = x.clone()
+    later[1, 2:] = -20.0 * module.normals[0]  # moving towards barrier 0: a larger c_1
+    assert not torch.equal(module.window_gains(later)[1], module.window_gains(x)[1])
+    module.reset()
+    assert module(0.0, bad)[3].tolist() == [False, True]
+    assert module(0.001, bad)[3].tolist() == [False, True] and bool(module.c1[1].isnan().all())
+    module(0.002, x)
+    engaged = module.window_gains(x)[1]
+    assert torch.equal(module.c1[1], engaged)
+    module(0.003, later)
+    assert torch.equal(module.c1[1], engaged) and not module.has_pending
 
 
 def test_after_the_last_window_the_artefact_equals_the_library(default_setup):

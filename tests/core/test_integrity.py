@@ -273,3 +273,20 @@ def test_finetuned_checkpoint_is_sealed(tmp_path):
     torch.save(raw, path)
     with pytest.raises(ArtifactError, match="integrity check failed"):
         load_state(path, what="fine-tuning result")
+
+
+@pytest.mark.parametrize("size", [0, 1, (1 << 20) - 1, 1 << 20, 3 * (1 << 20) + 7])
+def test_file_sha256_hashes_every_byte(tmp_path, size):
+    """file_sha256 reads in 1 MiB chunks: the digest is that of the whole file for sizes
+    around and beyond the chunk, and a change in the last byte changes it."""
+    import hashlib
+
+    from ptsf_torch.core.integrity import file_sha256
+
+    data = random.Random(size).randbytes(size)
+    path = tmp_path / "blob.bin"
+    path.write_bytes(data)
+    assert file_sha256(path) == hashlib.sha256(data).hexdigest()
+    if size:
+        path.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+        assert file_sha256(str(path)) != hashlib.sha256(data).hexdigest()

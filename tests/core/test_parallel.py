@@ -260,3 +260,22 @@ def test_workers_die_with_their_parent_and_do_not_keep_its_folder_lock(tmp_path,
                 os.kill(pid, signal.SIGKILL)
     assert len(workers) == 2 and not alive, f"workers outlived their parent: {alive}"
     assert free, "the folder lock outlived the parent (kept by its workers)"
+
+
+def test_a_worker_ignores_sigint(tmp_path):
+    """Ctrl-C reaches the whole process group; a worker ignores SIGINT (this process stops its
+    workers when its own KeyboardInterrupt unwinds), so a SIGINT to the workers alone does not
+    end their tasks."""
+
+    def task(x):
+        (tmp_path / f"started.{x}").touch()
+        time.sleep(1.0)
+        return x
+
+    pending = map_forked(task, [0, 1], 2)
+    deadline = time.monotonic() + 30
+    while len(list(tmp_path.glob("started.*"))) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    for process, _, _ in pending._workers:
+        os.kill(process.pid, signal.SIGINT)
+    assert sorted(result for _, result in pending) == [0, 1]

@@ -488,5 +488,7 @@ def test_training_data_hash_is_canonical():
         TrainingData(inputs, targets, noise * 2, box),
         TrainingData(inputs, targets, noise, box * 2),
         TrainingData(inputs.expand(2, 2, 2), targets.expand(2, 2, 2), noise, box),
+        # the same bytes as another data set: 2 runs of 1 point each instead of 1 run of 2
+        TrainingData(inputs.reshape(2, 1, 2), targets.reshape(2, 1, 2), noise, box),
     ]
-    assert len({d.sha256() for d in other} | {digest}) == 5
+    assert len({d.sha256() for d in other} | {digest}) == 6
