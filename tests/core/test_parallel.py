@@ -279,3 +279,29 @@ def test_a_worker_ignores_sigint(tmp_path):
     for process, _, _ in pending._workers:
         os.kill(process.pid, signal.SIGINT)
     assert sorted(result for _, result in pending) == [0, 1]
+
+
+def test_a_worker_that_dies_between_tasks_is_named_so(tmp_path):
+    """A worker that sent its item's result and then died (here: a thread its task left
+    behind ends the process with os._exit(9) after the worker found no item left) held no
+    item: the error says "between tasks", not "while running" the item already received."""
+    import threading
+
+    from ptsf_torch.core.exceptions import WorkerError
+
+    def task(x):
+        if x == 0:  # once the other worker holds item 1: none left for this one
+            deadline = time.monotonic() + 10
+            while not (tmp_path / "started.1").exists() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            threading.Thread(target=lambda: (time.sleep(0.3), os._exit(9))).start()
+        else:
+            (tmp_path / "started.1").touch()
+            time.sleep(3.0)
+        return x
+
+    with pytest.raises(WorkerError) as info:
+        list(map_forked(task, [0, 1], 2))
+    text = str(info.value)
+    assert "died between tasks: exit code 9" in text and "while running" not in text, text
+    assert "1 of 2 results are missing" in text
