@@ -179,3 +179,17 @@ def test_a_short_real_sweep_gives_a_non_empty_plot(tmp_path):
     ax = _plot_figure(rows, "safety.alpha", "ptsf_rate_last", _series(rows, "ptsf_rate_last"))
     assert len(ax.axes[0].get_lines()) == 3 and not ax.axes[0].texts
     assert (tmp_path / "report_safety.alpha.png").is_file()
+
+
+def test_report_csv_escapes_formula_header_cells(tmp_path):
+    """The header row is escaped like the cells: a controller name from metrics.json (and so
+    its columns) starting with = or @ is written with a leading single quote."""
+    metrics = _metrics([1.0, 0.5], complete=True)
+    metrics["controllers"]["=cmd()"] = metrics["controllers"].pop("nominal")
+    metrics["controllers"]["@SUM(1)"] = metrics["controllers"].pop("ptsgpc")
+    _job(tmp_path, "0", ["seed=0"], metrics=metrics)
+    write_report(tmp_path, plots=False)
+    with (tmp_path / "report.csv").open(newline="") as fh:
+        header = next(csv.reader(fh))
+    assert "'=cmd().ptsf_rate_w1" in header and "'@SUM(1).ptsf_rate_w1" in header
+    assert not any(c.startswith(("=", "+", "-", "@", "\t", "\r")) for c in header)
