@@ -97,3 +97,41 @@ def test_api_reference_covers_the_entry_points():
         assert f"::: {module}.{name}" in api, name
     for module in ("safety.blowup", "safety.chain", "learning.gp", "sim.metrics", "testing"):
         assert f"::: ptsf_torch.{module}\n" in api, module
+
+
+def _section(page: str, heading: str) -> str:
+    start = page.index(f"\n{heading}\n")
+    end = page.find("\n### ", start + 1)
+    return page[start : end if end >= 0 else len(page)]
+
+
+def test_config_reference_lists_every_target_with_its_parameters():
+    """Every ``_target_`` of conf/ (found by walking each file, not from the hook) has a section
+    with each parameter of its signature, the required ones marked, and none failed to import."""
+    import inspect
+
+    from hydra.utils import get_object
+
+    page = _hooks().render()
+    found = set()
+    for path in (ROOT / "conf").rglob("*.yaml"):
+        found |= set(re.findall(r"^\s*(?:- )?_target_:\s*([\w.]+)", path.read_text(), re.M))
+    assert len(found) >= 15
+    assert {"ptsf_torch.dynamics.robots.urdf_robot", "ptsf_torch.safety.TaskSpaceBarrier"} <= found
+    assert "Not importable" not in page
+    for target in sorted(found):
+        section = _section(page, f"### {target}")
+        for name, param in inspect.signature(get_object(target)).parameters.items():
+            if param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD):
+                continue
+            if param.default is inspect.Parameter.empty:
+                assert (
+                    f"- `{name}`" in section
+                    and "**required**" in section.split(f"- `{name}`", 1)[1].split("\n", 1)[0]
+                ), (target, name)
+            else:
+                assert f"- `{name}`" in section, (target, name)
+    urdf = _section(page, "### ptsf_torch.dynamics.robots.urdf_robot")
+    assert "- `urdf` (`str | Path`): **required**; set in conf/" in urdf
+    assert "- `backend` (`str`): default `'auto'`; set in conf/" in urdf
+    assert "`robot=iiwa7`" in urdf and "URDF arm" in urdf
