@@ -154,6 +154,8 @@ hydra:
   callbacks:         # one run per folder: a second run into a busy folder fails at once (ptsf_torch/jobs.py)
     run_folder_lock:
       _target_: ptsf_torch.app.jobs.RunFolderLockCallback
+    sweep_errors:    # a sweep job's library error printed once, by its log line (jobs.py)
+      _target_: ptsf_torch.app.jobs.SweepErrorCallback
 
 # `python -m ptsf_torch.feasibility`: where the tightened QP of each filter is infeasible, on a
 # 2-D grid of states at chosen times (ptsf_torch/feasibility.py; not used by ptsf_torch.app.train)

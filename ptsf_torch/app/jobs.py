@@ -1,5 +1,5 @@
 """Job bookkeeping of ``ptsf_torch.app.train`` (app layer): provenance, skip_finished, one run per
-folder, stale temporary files and error.json.
+folder, stale temporary files, error.json and a sweep job's error printed once.
 
 - **Provenance**: the package version, a hash of the package's code and configs, the git
   revision and the versions of the numerical libraries (``LIBRARIES``). ``skip_finished``
@@ -11,6 +11,8 @@ folder, stale temporary files and error.json.
   :class:`RunFolderLockCallback` takes the lock in Hydra's ``on_run_start``, before Hydra writes
   ``.hydra/config.yaml``, so the second run cannot overwrite the first one's config either; a
   sweep's folder likewise in ``on_multirun_start``, before multirun.yaml and any job's .hydra/.
+- **Errors printed once**: :class:`SweepErrorCallback` keeps Hydra from repeating, at the end
+  of a sweep, a job's library error that the job's log line already showed.
 - **Debris**: temporary files of ``ptsf_torch.core.io``'s atomic writes (``.<name>.*.tmp``) left by a
   killed run are removed when the next run takes the folder.
 """
@@ -45,6 +47,8 @@ __all__ = [
     "set_aside_previous",
     "clean_stale_temp_files",
     "write_error",
+    "SweepErrorCallback",
+    "note_logged_failure",
 ]
 
 log = logging.getLogger("ptsf_torch")
@@ -397,3 +401,52 @@ class RunFolderLockCallback(_Callback):
 
     def on_job_end(self, config, **kwargs) -> None:
         self._drop("job")
+
+
+# --- a sweep job's error printed once -----------------------------------------------------
+#: job folders of this process whose library error was logged and re-raised as StudyError
+_LOGGED_FAILURES: set[Path] = set()
+_BASIC_SWEEPER = "hydra._internal.core_plugins.basic_sweeper.BasicSweeper"
+
+
+def note_logged_failure(job_dir: Path) -> None:
+    """Record that the job in ``job_dir`` failed with a library error its log line already
+    showed (app.train re-raises it as StudyError; SweepErrorCallback reads this)."""
+    _LOGGED_FAILURES.add(Path(job_dir))
+
+
+class SweepErrorCallback(_Callback):
+    """Hydra callback (conf/config.yaml ``hydra.callbacks``): a sweep job's library error is
+    printed once, by the job's own log line.
+
+    Hydra's basic sweeper runs every job of a batch, then re-raises the first failed job's
+    exception (``JobReturn.return_value``), which Hydra prints a second time with a
+    HYDRA_FULL_ERROR footer. For a job that ran in the sweep's own process (the basic launcher:
+    its log line went to the same console) and failed with a logged PTSFError, ``on_job_end``
+    stores ``SystemExit(1)`` as its return value instead: the job stays failed, the batch's
+    other jobs still run, and the sweep then exits with status 1 after Hydra's line naming the
+    failed job's overrides. Unchanged: a job in another process (joblib, submitit: there
+    Hydra's repeat is the console's only copy), any other error (a bug keeps its traceback),
+    other sweepers, and everything with ``HYDRA_FULL_ERROR`` set."""
+
+    def __init__(self) -> None:
+        self._sweep_pid: int | None = None
+
+    def on_multirun_start(self, config, **kwargs) -> None:
+        self._sweep_pid = os.getpid()
+
+    def on_job_end(self, config, job_return=None, **kwargs) -> None:
+        from hydra.core.utils import JobStatus
+        from omegaconf import OmegaConf
+
+        if job_return is None or job_return.status != JobStatus.FAILED:
+            return
+        job_dir = OmegaConf.select(config, "hydra.runtime.output_dir", default=None)
+        if (
+            self._sweep_pid == os.getpid()
+            and not os.environ.get("HYDRA_FULL_ERROR")
+            and OmegaConf.select(config, "hydra.sweeper._target_") == _BASIC_SWEEPER
+            and job_dir is not None
+            and Path(str(job_dir)) in _LOGGED_FAILURES
+        ):
+            job_return.return_value = SystemExit(1)

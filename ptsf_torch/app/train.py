@@ -26,6 +26,7 @@ from ptsf_torch.app.jobs import (
     clean_stale_temp_files,
     is_finished,
     job_record,
+    note_logged_failure,
     set_aside_previous,
     write_error,
 )
@@ -36,7 +37,7 @@ from ptsf_torch.study.experiment import (
     summary_table,
 )
 
-__all__ = ["run", "main"]
+__all__ = ["run", "main", "StudyError"]
 
 log = logging.getLogger("ptsf_torch")
 
@@ -70,13 +71,14 @@ class StudyError(CompactHydraException):
 
 
 @contextlib.contextmanager
-def _compact_errors(*, single: bool):
+def _compact_errors(*, single: bool, out_dir: Path | None = None):
     """The library's own errors (PTSFError) as one clear line; anything else (a bug) keeps its
     traceback. In a single run (``single``) the error is logged once (write_error's line, or
     here) and the process exits with status 1: Hydra would print it a second time, with its
     overrides and a HYDRA_FULL_ERROR footer (also for a CompactHydraException), unless
     HYDRA_FULL_ERROR is set. In a sweep it is re-raised as StudyError, so that the job counts
-    as failed and the sweep goes on."""
+    as failed and the sweep goes on; a logged one is noted for app.jobs.SweepErrorCallback
+    (``out_dir``: the job's folder), which keeps Hydra from printing it again."""
     try:
         yield
     except PTSFError as err:
@@ -84,6 +86,8 @@ def _compact_errors(*, single: bool):
             if not getattr(err, "_ptsf_logged", False):
                 log.error("%s: %s", type(err).__name__, err)
             raise SystemExit(1) from None
+        if getattr(err, "_ptsf_logged", False) and out_dir is not None:
+            note_logged_failure(out_dir)
         raise StudyError(f"{type(err).__name__}: {err}") from err
 
 
@@ -104,7 +108,7 @@ def main(cfg: DictConfig) -> None:
     overrides = [str(o) for o in hc.overrides.task]
     label = _sweep_label(hc)
     with (
-        _compact_errors(single=label is None),
+        _compact_errors(single=label is None, out_dir=out_dir),
         RunFolderLock(out_dir),
         stop_on_signals(),  # inside the lock: workers stop before it is released
         bars_and_logs(),

@@ -294,6 +294,67 @@ def test_a_hydra_run_logs_its_summary_and_config_errors_in_one_line(tmp_path):
     assert "sim.dt" in (tmp_path / "bad" / "train.log").read_text()
 
 
+def test_a_sweep_prints_a_job_config_error_once(tmp_path):
+    """Before: the job's log line, then Hydra's repeat of the first failure with its
+    HYDRA_FULL_ERROR footer. Both jobs still run, fail (error.json) and the sweep exits 1."""
+    cmd = [sys.executable, "-m", "ptsf_torch.app.train", "-m", *TINY, "sim.dt=-1,-2"]
+    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    proc = subprocess.run(
+        [*cmd, f"hydra.sweep.dir={tmp_path / 'sweep'}"], capture_output=True, text=True, env=env
+    )
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    both = proc.stdout + proc.stderr
+    for value in ("-1", "-2"):
+        message = f"ConfigError: sim.dt: expected a finite number > 0 (got {value})"
+        assert both.count(message) == 1, both[-3000:]
+    assert "HYDRA_FULL_ERROR" not in both and "Traceback" not in both
+    assert proc.stderr.count("Error executing job with overrides") == 1  # names the job
+    for job in ("0", "1"):
+        err = json.loads((tmp_path / "sweep" / job / "error.json").read_text())
+        assert err["error_type"] == "ConfigError"
+    # HYDRA_FULL_ERROR=1 keeps Hydra's full traceback of the first failure
+    full = subprocess.run(
+        [*cmd, f"hydra.sweep.dir={tmp_path / 'full'}"],
+        capture_output=True,
+        text=True,
+        env={**env, "HYDRA_FULL_ERROR": "1"},
+    )
+    assert full.returncode == 1
+    assert "Traceback" in full.stderr and "StudyError: ConfigError: sim.dt" in full.stderr
+
+
+def test_sweep_error_callback_leaves_other_failures_alone(tmp_path, monkeypatch):
+    """Only a logged library error of a job run in the sweep's own process, under the basic
+    sweeper, becomes SystemExit(1); a bug, a job in a launcher's worker process and another
+    sweeper keep their exception."""
+    from hydra.core.utils import JobReturn, JobStatus
+    from omegaconf import OmegaConf
+
+    monkeypatch.delenv("HYDRA_FULL_ERROR", raising=False)
+    job_dir = tmp_path / "0"
+
+    def ended(callback, *, logged=True, sweeper=jobs._BASIC_SWEEPER, error=None):
+        cfg = OmegaConf.create(
+            {"hydra": {"runtime": {"output_dir": str(job_dir)}, "sweeper": {"_target_": sweeper}}}
+        )
+        ret = JobReturn()
+        ret.status, ret.return_value = JobStatus.FAILED, error or train.StudyError("x")
+        monkeypatch.setattr(jobs, "_LOGGED_FAILURES", {job_dir} if logged else set())
+        callback.on_job_end(cfg, ret)
+        return ret._return_value
+
+    callback = jobs.SweepErrorCallback()
+    callback.on_multirun_start(None)
+    assert isinstance(ended(callback), SystemExit) and ended(callback).code == 1
+    assert isinstance(ended(callback, logged=False), train.StudyError)  # e.g. a bug
+    assert isinstance(ended(callback, sweeper="hydra_plugins.optuna.Sweeper"), train.StudyError)
+    worker = jobs.SweepErrorCallback()
+    worker._sweep_pid = os.getpid() + 1  # the callback as pickled into a launcher's worker
+    assert isinstance(ended(worker), train.StudyError)
+    monkeypatch.setenv("HYDRA_FULL_ERROR", "1")
+    assert isinstance(ended(callback), train.StudyError)
+
+
 def _snapshot(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
 
