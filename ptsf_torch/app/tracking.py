@@ -122,9 +122,10 @@ def _require_tensorboard():
         from torch.utils.tensorboard import SummaryWriter
         from torch.utils.tensorboard.summary import hparams
     except ImportError as err:
+        missing = f"{type(err).__name__}: {err.name or err}"
         raise TrackingUnavailable(
-            "TensorBoardCallback: expected the package 'tensorboard' (install it with "
-            f'pip install "ptsf_torch[tracking]") (got ImportError: {err})'
+            "TensorBoardCallback: expected the tensorboard package, the tracking extra: "
+            f'pip install "ptsf_torch[tracking]" (got {missing})'
         ) from None
     return SummaryWriter, Summary, hparams
 

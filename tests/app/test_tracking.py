@@ -128,6 +128,7 @@ def test_both_spellings_keep_the_run_folder_lock(override):
     callbacks = OmegaConf.to_container(cfg.hydra.callbacks)
     assert callbacks["tensorboard"]["_target_"] == "ptsf_torch.app.tracking.TensorBoardCallback"
     assert callbacks["run_folder_lock"]["_target_"] == "ptsf_torch.app.jobs.RunFolderLockCallback"
+    assert callbacks["sweep_errors"]["_target_"] == "ptsf_torch.app.jobs.SweepErrorCallback"
 
 
 def _job_folder(tmp_path: Path, tracked_run: Path, **changes) -> Path:
@@ -223,8 +224,9 @@ def test_hyperparameters_parse_the_overrides():
 
 def test_missing_tensorboard_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)
-    with pytest.raises(TrackingUnavailable, match=r'pip install "ptsf_torch\[tracking\]"'):
+    with pytest.raises(TrackingUnavailable, match=r'pip install "ptsf_torch\[tracking\]"') as err:
         TensorBoardCallback()
+    assert str(err.value).startswith("TensorBoardCallback: expected the tensorboard package")
     monkeypatch.setitem(sys.modules, "tensorboard.compat.proto.summary_pb2", None)
     with pytest.raises(ImportError, match="tensorboard"):
         TensorBoardCallback()
