@@ -466,16 +466,18 @@ class MultiOutputGP(torch.nn.Module):
             if mean.estimate == "data_mean":
                 mean.constant.copy_(y.mean(-1))
             else:
-                shared = self._shared()
-                ls, os_, noise, alpha = self._hyper_tensors(
-                    shared, not shared and self._runs_shared()
-                )
-                a1 = self._solve_ones(shared, ls, os_, noise, alpha)  # A^-1 1, (Rk, mk, N)
-                den = a1.sum(-1)  # 1^T A^-1 1
-                num = (a1 * y).sum(-1)  # 1^T A^-1 y (A symmetric), (R, m)
+                num, den = self._ml_mean_terms(y)
                 mean.constant.copy_(num / den)
                 self.prior_mean_std = den.rsqrt().expand(self.runs, self.num_outputs).clone()
         self._cache = None
+
+    def _ml_mean_terms(self, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """1^T A^-1 y and 1^T A^-1 1 of the ``ml`` constant mean for the targets ``y (R, m, N)``
+        (A = K + sigma_n^2 I; a model with another A overrides this)."""
+        shared = self._shared()
+        ls, os_, noise, alpha = self._hyper_tensors(shared, not shared and self._runs_shared())
+        a1 = self._solve_ones(shared, ls, os_, noise, alpha)  # A^-1 1, (Rk, mk, N)
+        return (a1 * y).sum(-1), a1.sum(-1)  # (A symmetric), (R, m)
 
     # ------------------------------------------------------------------------------ posterior
     def _hyper_key(self):

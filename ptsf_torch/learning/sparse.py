@@ -138,29 +138,19 @@ class SparseGP(MultiOutputGP):
         return (quad + logdet + N * math.log(2 * math.pi) + trace) / (2 * N)
 
     # ----------------------------------------------------------------------------- posterior
-    def estimate_prior_mean(self) -> None:
-        """An estimated constant prior mean: ``data_mean`` as for the exact GP; ``ml`` by the
-        maximiser of the collapsed bound over c (its trace term does not depend on c):
-        c = 1^T A^-1 y / 1^T A^-1 1 with A = Q_XX + sigma_n^2 I, by Woodbury in O(N M^2)."""
-        mean = self.prior_mean
-        if mean.kind != "constant" or mean.estimate == "fixed":
-            return
-        with torch.no_grad():
-            y = self.data.targets.permute(0, 2, 1)  # (R, m, N)
-            if mean.estimate == "data_mean":
-                mean.constant.copy_(y.mean(-1))
-            else:
-                _, P, b = self._data_statistics()
-                noise = self.noise
-                eye = torch.eye(P.shape[-1], dtype=P.dtype, device=P.device)
-                LA = torch.linalg.cholesky(eye + P / noise[..., None, None])
-                c = torch.linalg.solve_triangular(LA, b, upper=False)  # (R, m, M, 2)
-                N = y.shape[-1]
-                num = (y.sum(-1) - (c[..., 0] * c[..., 1]).sum(-1) / noise) / noise
-                den = (N - c[..., 1].pow(2).sum(-1) / noise) / noise
-                mean.constant.copy_(num / den)
-                self.prior_mean_std = den.rsqrt()
-        self._cache = None
+    def _ml_mean_terms(self, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """1^T A^-1 y and 1^T A^-1 1 of the ``ml`` constant mean (the maximiser of the collapsed
+        bound over c; its trace term does not depend on c) with A = Q_XX + sigma_n^2 I, by
+        Woodbury in O(N M^2)."""
+        _, P, b = self._data_statistics()
+        noise = self.noise
+        eye = torch.eye(P.shape[-1], dtype=P.dtype, device=P.device)
+        LA = torch.linalg.cholesky(eye + P / noise[..., None, None])
+        c = torch.linalg.solve_triangular(LA, b, upper=False)  # (R, m, M, 2)
+        N = y.shape[-1]
+        num = (y.sum(-1) - (c[..., 0] * c[..., 1]).sum(-1) / noise) / noise
+        den = (N - c[..., 1].pow(2).sum(-1) / noise) / noise
+        return num, den
 
     def posterior_cache(self) -> dict[str, torch.Tensor]:
         """w = sigma_n^-2 L_Z^-T L_A^-T L_A^-1 b (mean weights), L_Z and L_A^-1 L_Z^-1."""
