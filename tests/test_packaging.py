@@ -103,10 +103,12 @@ def test_console_scripts_point_at_callables():
 def test_extras():
     extras = _pyproject()["project"]["optional-dependencies"]
     assert any(dep.startswith("pybullet") for dep in extras["robots"])
-    assert "ptsf_torch[robots,sweep,docs]" in extras["test"]  # pybullet, launchers, mkdocs
+    # pybullet, launchers, tensorboard, mkdocs
+    assert "ptsf_torch[robots,sweep,tracking,docs]" in extras["test"]
     assert any(dep.startswith("pytest-xdist") for dep in extras["test"])  # pytest -n 2
     assert any(dep.startswith("mkdocstrings-python") for dep in extras["docs"])
-    assert set(extras) == {"robots", "sweep", "docs", "test", "all"}
+    assert any(dep.startswith("tensorboard") for dep in extras["tracking"])
+    assert set(extras) == {"robots", "sweep", "tracking", "docs", "test", "all"}
 
 
 def test_command_list_imports_no_hydra():
