@@ -541,48 +541,63 @@ class MultiOutputGP(torch.nn.Module):
         return ls, os_, noise, alpha
 
     def posterior_cache(self) -> dict[str, torch.Tensor]:
-        """Cholesky factor, alpha = (K + sigma_n^2 I)^-1 y and (cached mode) W = L^-1."""
+        """The posterior's factorisation for the current hyperparameters: the Kronecker form
+        of a shared grid (``kron``), one Kronecker form per (run, output) on a shared grid
+        (``kron_batch``), else the dense Cholesky factor with alpha = (K + sigma_n^2 I)^-1 y
+        and (cached mode) W = L^-1."""
         if self._cache_valid():
             return self._cache
         key = self._hyper_key()
         shared = self._shared()
         ls, os_, noise, alpha = self._hyper_tensors(shared, not shared and self._runs_shared())
-        X = self.data.inputs.unsqueeze(1)  # (Ri, 1, N, d)
-        if (
+        cache = self._shared_kronecker_cache(shared, ls, os_, noise)
+        if cache is None:
+            batched = self._batched_kronecker(ls, os_, noise, self.residual_targets())
+            if batched is not None:
+                cache = {
+                    "kron_batch": batched,
+                    "shared": False,
+                    "outputscale": os_,
+                    "alpha": batched.alpha.reshape(self.runs, self.num_outputs, -1),
+                }
+        if cache is None:
+            cache = self._dense_cache(shared, ls, os_, noise, alpha)
+        self._cache, self._cache_key = cache, key
+        return cache
+
+    def _shared_kronecker_cache(self, shared: bool, ls, os_, noise) -> dict | None:
+        """The exact Kronecker posterior where every GP shares the grid inputs and the
+        hyperparameters (``structure="auto"``, rbf, outside autograd), else None."""
+        if not (
             self.structure == "auto"
             and shared
             and self.kernel_name == "rbf"
             and not torch.is_grad_enabled()
         ):
-            axes = grid_axes(self.data.inputs[0])
-            if axes is not None:
-                kron = KroneckerPosterior(
-                    axes,
-                    ls.reshape(-1).expand(X.shape[-1]),
-                    os_.reshape(()),
-                    noise.reshape(()),
-                    self.residual_targets().permute(0, 2, 1),
-                    GP_JITTER,
-                )
-                cache = {
-                    "kron": kron,
-                    "shared": True,
-                    "lambda_min": kron.lambda_min,
-                    "outputscale": os_,
-                    "alpha": kron.alpha.flatten(2),
-                }
-                self._cache, self._cache_key = cache, key
-                return cache
-        batched = self._batched_kronecker(ls, os_, noise, self.residual_targets())
-        if batched is not None:
-            cache = {
-                "kron_batch": batched,
-                "shared": False,
-                "outputscale": os_,
-                "alpha": batched.alpha.reshape(self.runs, self.num_outputs, -1),
-            }
-            self._cache, self._cache_key = cache, key
-            return cache
+            return None
+        axes = grid_axes(self.data.inputs[0])
+        if axes is None:
+            return None
+        kron = KroneckerPosterior(
+            axes,
+            ls.reshape(-1).expand(self.data.inputs.shape[-1]),
+            os_.reshape(()),
+            noise.reshape(()),
+            self.residual_targets().permute(0, 2, 1),
+            GP_JITTER,
+        )
+        return {
+            "kron": kron,
+            "shared": True,
+            "lambda_min": kron.lambda_min,
+            "outputscale": os_,
+            "alpha": kron.alpha.flatten(2),
+        }
+
+    def _dense_cache(self, shared: bool, ls, os_, noise, alpha) -> dict:
+        """Dense Cholesky factor L of K + (sigma_n^2 + jitter) I ``(Rk, mk, N, N)``, alpha and
+        the scaled inputs (shared or per run) for the posterior's kernel rows."""
+        X = self.data.inputs.unsqueeze(1)  # (Ri, 1, N, d)
         K = kernel_matrix(self.kernel_name, X, X, ls, os_, alpha)  # (Rk, mk, N, N)
         N = K.shape[-1]
         eye = torch.eye(N, dtype=K.dtype, device=K.device)
@@ -606,7 +621,6 @@ class MultiOutputGP(torch.nn.Module):
             self._cache_scaled_inputs(cache)
         if self.variance_mode == "cached":
             cache["W"] = torch.linalg.solve_triangular(L, eye.expand_as(L), upper=False)
-        self._cache, self._cache_key = cache, key
         return cache
 
     def _batched_kronecker(self, ls, os_, noise, targets) -> BatchedKroneckerPosterior | None:
