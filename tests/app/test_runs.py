@@ -405,16 +405,18 @@ def test_a_gp_from_another_run_is_refused(finished, other_run, tmp_path):
     assert f"records {recorded['gp.pt']['sha256']}" in str(info.value)
 
 
+def _scale_lengthscales(state: dict) -> None:
+    """An edit of a saved GP state: every lengthscale x 3."""
+    for key in state["model"]:
+        if "lengthscale" in key:
+            state["model"][key] = state["model"][key] * 3.0
+
+
 def test_a_gp_edited_and_resealed_is_refused(finished, tmp_path):
     """The seal is a plain SHA-256 of the content: anyone recomputes it after an edit."""
     folder = _copy(finished["float64"], tmp_path)
 
-    def scale_lengthscales(state):
-        for key in state["model"]:
-            if "lengthscale" in key:
-                state["model"][key] = state["model"][key] * 3.0
-
-    _reseal(folder / "gp.pt", scale_lengthscales)
+    _reseal(folder / "gp.pt", _scale_lengthscales)
     with pytest.raises(ArtifactError, match="not the GP of this run"):
         load_run(folder)
 
@@ -469,12 +471,7 @@ def test_a_gp_replaced_after_load_run_is_refused_when_the_setup_is_built(finishe
     folder = _copy(finished["float64"], tmp_path)
     run = load_run(folder)
 
-    def scale_lengthscales(state):
-        for key in state["model"]:
-            if "lengthscale" in key:
-                state["model"][key] = state["model"][key] * 3.0
-
-    _reseal(folder / "gp.pt", scale_lengthscales)
+    _reseal(folder / "gp.pt", _scale_lengthscales)
     with pytest.raises(ArtifactError, match="not the GP of this run"):
         run.controller("ptsgpc")
 
