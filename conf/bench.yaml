@@ -12,7 +12,7 @@ bench:
   latency_steps: 1500      # item 1: control steps of one robot, timed one by one
   batch_sizes: [1, 10, 100, 1000]
   throughput_steps: 200    # item 2: steps per batch size
-  exported_step: true      # item 3 (issue 19): the TorchScript artefact's single-robot step
+  exported_step: true      # item 3: the TorchScript artefact's single-robot step
   full_experiment: true    # item 3: the two-link experiment in a child process
   experiment_overrides: ["+experiment=two_link", "progress=false"]
   gp_sizes: [900, 2500, 10000]
@@ -28,21 +28,20 @@ bench:
   gp_scale:                 # GP at scale (app/bench_gp_scale.py: Kronecker vs dense fit, sgpr at
                             # 10k / 50k scattered 14-D points, posterior step cost): minutes, off
     enabled: false          # unless enabled (or alone: python -m ptsf_torch.app.bench_gp_scale)
-  finetune:                 # item 8 (issue 14): the default fine-tuning run, in a child process
+  finetune:                 # item 8: the default fine-tuning run, in a child process
     enabled: true
     overrides: ["+experiment=two_link_finetune", "progress=false"]
-    target_s: 120.0         # the issue's target on the 2-core development machine
-  targets:                  # issue 19's (second round; the first round's were 1 ms, 2 ms, 60 s,
-                            # 10x and 100k/s: README "First round")
+    target_s: 120.0         # the target on the 2-core development machine
+  targets:                  # the step, experiment, memory and start-up targets
     step_median_ms: 0.25
     step_p99_ms: 1.0
     experiment_s: 10.0
     experiment_speedup: 30.0
     throughput_r1000: 400000.0
     peak_memory_gib: 4.0
-    import_s: 2.0           # issue 19: start-up on this 2-core machine
+    import_s: 2.0           # start-up on this 2-core machine
     help_s: 3.0
-  robot_dynamics:           # issue 15: one batched M, C, G call per backend and robot (conf/robot)
+  robot_dynamics:           # one batched M, C, G call per backend and robot (conf/robot)
     enabled: true
     robots: [iiwa7, panda, planar3, two_link_urdf]
     backends: [autograd, pinocchio]   # pinocchio also times pinocchio_loop (all terms in a Python loop)

@@ -134,7 +134,7 @@ metrics:
   fine_substeps: 10  # re-check every filter's rates between samples on a 10x finer grid of the
                      # held inputs (metrics.json <ctrl>.between_samples); 0 or 1: off
 
-health:             # checks of the trained GP before any rollout (ptsf_torch/health.py): uniform bound
+health:             # checks of the trained GP before any rollout (ptsf_torch/learning/health.py): uniform bound
                      # coverage >= 1 - m delta, a marginal-likelihood fit that did not diverge or hit a
                      # constraint bound, a finite posterior
   on_failure: raise  # raise: stop with the failed checks | warn: run anyway, failed checks marked in
@@ -151,7 +151,7 @@ output:
 hydra:
   job:
     chdir: false
-  callbacks:         # one run per folder: a second run into a busy folder fails at once (ptsf_torch/jobs.py)
+  callbacks:         # one run per folder: a second run into a busy folder fails at once (ptsf_torch/app/jobs.py)
     run_folder_lock:
       _target_: ptsf_torch.app.jobs.RunFolderLockCallback
     sweep_errors:    # a sweep job's library error printed once, by its log line (jobs.py)

@@ -8,10 +8,10 @@
 # inside at t = 1 (window 1 [0, 1): get out). Then it lowers the flange below the table
 # (t > ~1.4 s) and drives q4 past its shrunk limit -1.84 (t > ~2.5 s) (window 2 [1, 4), checked
 # up to the 3 s horizon: stay safe).
-# Sizes for 100 runs on the 2-core machine (issue 15): Pinocchio dynamics (robot/iiwa7.yaml),
+# Sizes for 100 runs on the 2-core machine: Pinocchio dynamics (robot/iiwa7.yaml),
 # control period 4 ms (750 steps over the 3 s horizon), 200 GP points, 5 Adam steps of the
 # marginal likelihood. Where the time goes, what was measured and the PTSf rates: README
-# ("Real robots at scale"). Before issue 15: 3 runs at dt = 2 ms took ~10 min (URDFArm dynamics).
+# ("Real robots at scale").
 defaults:
   - override /robot: iiwa7
   - override /uncertainty: iiwa7

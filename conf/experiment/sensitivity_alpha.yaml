@@ -11,6 +11,6 @@ hydra:
     params:
       safety.alpha: 0,100,400,1600
 
-# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/health.py)
+# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/learning/health.py)
 health:
   on_failure: warn

@@ -11,6 +11,6 @@ hydra:
     params:
       data.num_points: 100,400,900,2500
 
-# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/health.py)
+# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/learning/health.py)
 health:
   on_failure: warn

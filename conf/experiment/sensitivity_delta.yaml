@@ -11,6 +11,6 @@ hydra:
     params:
       bound.delta: 0.001,0.01,0.1,0.4
 
-# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/health.py)
+# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/learning/health.py)
 health:
   on_failure: warn

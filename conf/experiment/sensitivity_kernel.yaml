@@ -11,6 +11,6 @@ hydra:
     params:
       kernel: rbf,matern32,matern52,rq
 
-# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/health.py)
+# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/learning/health.py)
 health:
   on_failure: warn

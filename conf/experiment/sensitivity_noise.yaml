@@ -11,6 +11,6 @@ hydra:
     params:
       data.noise_std: 0.001,0.01,0.1
 
-# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/health.py)
+# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/learning/health.py)
 health:
   on_failure: warn

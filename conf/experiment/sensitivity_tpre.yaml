@@ -12,6 +12,6 @@ hydra:
     params:
       safety.windows: "[[0.0,0.5],[0.5,3.0]],[[0.0,1.0],[1.0,3.0]],[[0.0,1.5],[1.5,3.0]],[[0.0,2.0],[2.0,3.0]]"
 
-# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/health.py)
+# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/learning/health.py)
 health:
   on_failure: warn

@@ -1,6 +1,6 @@
 # @package _global_
-# Closed-loop fine-tuning of the kernel hyperparameters (issues 5, 14), measured as the excess
-# over the oracle (ptsf_torch/finetune.py): cost of PTSGPC minus cost of the oracle (exact d,
+# Closed-loop fine-tuning of the kernel hyperparameters, measured as the excess
+# over the oracle (ptsf_torch/study/finetune.py): cost of PTSGPC minus cost of the oracle (exact d,
 # eta = 0) on the same run, over the loss window.
 #
 # Why this task (and not the paper's): in the paper's setting (900 grid points, reference far

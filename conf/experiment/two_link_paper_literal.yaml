@@ -19,6 +19,6 @@ safety:
     drift_factor: 0.0
 
 # the paper's zero-mean GP fails the uniform bound check (coverage 0.11 < 0.98): reproduce it
-# anyway, the failed check marked in metrics.json and the console table (ptsf_torch/health.py)
+# anyway, the failed check marked in metrics.json and the console table (ptsf_torch/learning/health.py)
 health:
   on_failure: warn

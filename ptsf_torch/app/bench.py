@@ -5,7 +5,7 @@ Measures on the current machine, in one run:
 1. control-step latency of one robot (GP mean + variance with the configured data set, error
    bound, barrier chain, QP filter): median and p99 over ``latency_steps`` steps of a rollout;
 2. batched throughput of the same step (robot-steps per second) for each of ``batch_sizes``;
-   then the exported controller's step (issue 19, ``bench.exported_step``; bench_export):
+   then the exported controller's step (``bench.exported_step``; bench_export):
    the TorchScript artefact of the single-robot filter in the closed loop, with the library's
    step in the same run;
 3. wall time, phases and peak memory of the full two-link experiment (a child process);
@@ -15,17 +15,17 @@ Measures on the current machine, in one run:
    time, one cvxpy solve per step, the exact GP posterior recomputed per step with a dense
    solve), measured on ``baseline_steps`` steps and extrapolated to the full experiment, with
    the speed-up ratios measured in the same run;
-6. the cost of the guarantee features (issue 13): the single-robot step and the batched step at
+6. the cost of the guarantee features: the single-robot step and the batched step at
    R = 100 with the paper's filter (Theorem 1 gains, no margin), with the sampled-data margin,
    and with the margin plus the feasibility-aware gains (an LP per run at each window start),
    each measured in the same run;
-7. robot dynamics (issue 15, ``bench.robot_dynamics``): batched M, C, G per backend and robot;
-8. streaming memory (issue 18, opt-in: ``bench.streaming.enabled=true``, alone with
+7. robot dynamics (``bench.robot_dynamics``): batched M, C, G per backend and robot;
+8. streaming memory (opt-in: ``bench.streaming.enabled=true``, alone with
    ``bench.streaming.only=true``): peak RSS and wall of the two-link experiment as child
    processes for 250 runs unbatched and 2000 and 10000 runs with ``sim.batch_size=250``
    (``bench.streaming.horizon=...`` shortens ``sim.horizon``), and the ratio of the largest
    study's peak to the first one's;
-9. fine-tuning (issue 14, ``bench.finetune``): wall time of the default fine-tuning run.
+9. fine-tuning (``bench.finetune``): wall time of the default fine-tuning run.
 
 Items run in this order and are numbered as they run (``k/N``; disabled ones are left out).
 ``bench.quick=true`` is a seconds-long smoke mode (tiny sizes, the full experiment at 2 runs x
@@ -282,7 +282,7 @@ def _in_child(fn, *args):
 
 
 def startup_times(repeats: int) -> dict:
-    """Item 0 (issue 19): wall seconds of ``python -c "import ptsf_torch"`` and of
+    """Item 0: wall seconds of ``python -c "import ptsf_torch"`` and of
     ``python -m ptsf_torch.train --help`` in fresh processes, the median of ``repeats`` each."""
 
     def wall(cmd: list[str]) -> float:
@@ -605,7 +605,7 @@ def _items(cfg: DictConfig, quick: bool, streaming: dict) -> list:
             put("guarantees", lambda: guarantee_costs(cfg, steps_lat, steps_thr)),
         ),
         (
-            "robot dynamics (issue 15)",
+            "robot dynamics",
             put("robot_dynamics", lambda: robot_dynamics_item(b.get("robot_dynamics"), quick)),
         ),
     ]

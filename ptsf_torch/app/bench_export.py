@@ -1,4 +1,4 @@
-"""Benchmark item "exported controller step" (issue 19, items 1 and 3): the TorchScript artefact
+"""Benchmark item "exported controller step": the TorchScript artefact
 of the single-robot PTSGPC filter (ptsf_torch.control.export), loaded from disk and run in the closed loop
 of the default experiment, one step timed at a time; in the same run the fused library controller
 (ptsf_torch.control.fused: window starts on the library path, the rest one scripted call) and the library

@@ -1,5 +1,5 @@
-"""Benchmark item 8 (issue 14): the default fine-tuning run, timed end to end in a child
-process (``python -m ptsf_torch.train +experiment=two_link_finetune``), against the issue's
+"""Benchmark item 8: the default fine-tuning run, timed end to end in a child
+process (``python -m ptsf_torch.train +experiment=two_link_finetune``), against its
 target (``bench.finetune.target_s``, 120 s on the 2-core development machine).
 
 What makes it fast (ptsf_torch.study.finetune, finetune_run): every set of runs is one batch (the

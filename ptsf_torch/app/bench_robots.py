@@ -6,7 +6,7 @@ Pinocchio's C++ batch loop ``rneaInParallel``, M by a Python loop over ``crba``)
 ``pinocchio_loop`` (every term by a Python loop over single-state Pinocchio calls, the
 alternative the shipped backend was chosen against). Each entry is the median of ``repeats``
 calls at random states (no autograd graph) with the torch thread count of ``bench.threads``.
-The acceptance ratio: autograd / pinocchio at R = 100 on the iiwa (issue 15: >= 50x).
+The acceptance ratio: autograd / pinocchio at R = 100 on the iiwa (target: >= 50x).
 """
 
 from __future__ import annotations

@@ -305,7 +305,7 @@ def _check_memory(cfg: DictConfig, robot, barrier, specs: dict, d_in: int) -> No
 
 def _probe_barrier(barrier, robot, q: torch.Tensor) -> None:
     """The barrier must evaluate on this robot's joint coordinates ``(1, m)`` to finite values
-    ``(1, d_h)`` (a barrier built for another arm used to fail as a raw IndexError later)."""
+    ``(1, d_h)`` (a barrier built for another arm would otherwise fail as a raw IndexError later)."""
     name = type(robot).__name__
     try:
         with torch.no_grad():

@@ -361,7 +361,7 @@ def _check_known_keys(cfg) -> None:
 
 
 def _check_finite(node, path: str = "") -> None:
-    """No NaN or infinity anywhere in the config (a NaN window start used to switch the filter
+    """No NaN or infinity anywhere in the config (a NaN window start would switch the filter
     off silently): every numeric leaf, lists and nested sections included."""
     from omegaconf import OmegaConf
 
@@ -442,7 +442,7 @@ def _check_names(cfg) -> None:
 
 
 #: image formats matplotlib's Agg, PDF, PS and SVG backends write (checked before any work:
-#: a wrong one used to fail after the rollouts, leaving no metrics.json)
+#: a wrong one would otherwise fail after the rollouts, leaving no metrics.json)
 FIGURE_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff", "webp")
 #: Python ints torch generators accept after seeded()'s mapping (numpy SeedSequence accepts any)
 SEED_LIMIT = 2**63 - 1

@@ -222,7 +222,7 @@ def sampled_data_constant(setup: MonteCarloSetup) -> float:
 
 def make_chain(setup: MonteCarloSetup) -> BarrierChain:
     """A fresh chain, built exactly as ``MonteCarloSetup.controller`` builds a filter's
-    (``MonteCarloSetup.chain``: with the study's phi cap, which this tool used to leave out)."""
+    (``MonteCarloSetup.chain``: with the study's phi cap)"""
     return setup.chain()
 
 

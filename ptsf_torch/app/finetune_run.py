@@ -407,7 +407,7 @@ def _run_finetune(cfg: DictConfig, out_dir: Path) -> dict:
 
 
 def _acceptance(before: dict, after: dict, calibration: dict) -> dict:
-    """Issue 14's criteria, measured: half the excess closed, no window's strict PTSf rate
+    """The fine-tuning acceptance criteria, measured: half the excess closed, no window's strict PTSf rate
     lower, the calibration runs' uniform coverage >= 1 - m delta."""
     ratio = (
         after["excess_over_oracle"] / before["excess_over_oracle"]

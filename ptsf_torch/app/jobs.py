@@ -4,7 +4,7 @@ folder, stale temporary files, error.json and a sweep job's error printed once.
 - **Provenance**: the package version, a hash of the package's code and configs, the git
   revision and the versions of the numerical libraries (``LIBRARIES``). ``skip_finished``
   re-uses a finished job only if its config *and* its provenance are unchanged, and says which
-  one changed when it re-runs (a code fix or a library upgrade used to keep old results).
+  one changed when it re-runs (so a code fix or a library upgrade never keeps old results).
 - **One run per folder**: :class:`RunFolderLock` holds an exclusive ``fcntl`` lock on
   ``<dir>/.ptsf.lock`` (released by the kernel if the process dies, so a killed run never
   leaves a stale lock); a second run into a busy folder fails at once with the holder's pid.

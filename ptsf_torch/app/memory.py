@@ -1,7 +1,7 @@
 """Memory estimate of a Monte Carlo study, checked before any allocation.
 
 A config such as ``sim.horizon=1e6``, ``bound.test_points=1e8`` or ``data.num_points=1e5`` with
-uniform sampling used to end in a raw allocator error (or a swapping machine) after minutes of
+uniform sampling would otherwise end in a raw allocator error (or a swapping machine) after minutes of
 work. :func:`estimate_study_bytes` gives the dominant allocations from the sizes alone, and
 :func:`check_fits` refuses a study whose estimate exceeds the machine's memory, naming the
 config keys of the largest term.

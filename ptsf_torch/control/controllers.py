@@ -124,7 +124,7 @@ class SafetyFilterController:
     @property
     def dt(self) -> float:
         """The sampling period the filter was built for (its BarrierChain's ``dt``: the gain
-        ceiling kappa / dt and the phi cap depend on it); simulate.rollout requires its dt."""
+        ceiling kappa / dt and the phi cap depend on it); sim.rollout.rollout requires its dt."""
         return self.chain.dt
 
     def reset(self, t0: float, x0: torch.Tensor) -> None:
@@ -196,7 +196,7 @@ class SafetyFilterController:
         return self.chain.cap.substeps
 
     def control_substeps(self, t: float) -> int:
-        """Updates in the step starting at ``t`` (simulate.rollout asks before the step)."""
+        """Updates in the step starting at ``t`` (sim.rollout.rollout asks before the step)."""
         k = self.chain.schedule.index(t)
         return self.chain.control_substeps(t) if k == self.chain.window and k >= 0 else 1
 

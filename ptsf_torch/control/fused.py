@@ -1,4 +1,4 @@
-"""The fused control step (issue 19, item 1): a SafetyFilterController whose steps inside a window
+"""The fused control step: a SafetyFilterController whose steps inside a window
 run as one TorchScript call of the exported controller (ptsf_torch.control.export).
 
 Window starts (and steps before the first window) keep the library's Python step: the gain policy

@@ -13,7 +13,6 @@ __all__ = [
     "ValueRangeError",
     "NonFiniteError",
     "SimulationError",
-    "SolverError",
     "ArtifactError",
     "WorkerError",
     "expected",
@@ -42,10 +41,6 @@ class NonFiniteError(PTSFError, ValueError):
 
 class SimulationError(PTSFError, RuntimeError):
     """A rollout produced a non-finite quantity; the message names run, time and quantity."""
-
-
-class SolverError(PTSFError, RuntimeError):
-    """The QP solver returned no usable solution."""
 
 
 class ArtifactError(PTSFError, ValueError):

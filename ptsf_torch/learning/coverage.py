@@ -45,7 +45,7 @@ __all__ = [
 #: a full grid is used up to this GP input dimension (301^3 = 27M points is the practical limit)
 GRID_MAX_DIM = 3
 
-#: runs per chunk of uniform_check for more runs (issue 18): the posterior on one 301-point
+#: runs per chunk of uniform_check for more runs: the posterior on one 301-point
 #: slab of the grid and its ratios are ~10 tensors (R, 301, m), 0.5 GB for 10000 runs at once
 #: (measured), ~50 MB per chunk of 1000
 RUN_CHUNK = 1000

@@ -335,24 +335,12 @@ class OnlineGPModel:
         self._step = 0
         self.generator = torch.Generator().manual_seed(self.seed)
         self.added = 0
-        self._covered, self._queried = 0, 0
-
-    @property
-    def trajectory_coverage(self) -> float | None:
-        """Fraction of (run, step) queries with |d - mu| <= eta for every output, as the model
-        stood at that step (only tracked when ``d_true`` is given)."""
-        return self._covered / self._queried if self._queried else None
 
     def __call__(self, x: torch.Tensor):
         mean, var = self.online.posterior(self.input_map(x).unsqueeze(1))
         mean, var = mean.squeeze(1), var.squeeze(1)
         gamma = self.online.gamma(self.bound)
         eta = math.sqrt(self.bound.beta) * var.sqrt() + gamma.to(var)
-        if self.d_true is not None:
-            with torch.no_grad():
-                ok = ((self.d_true(x) - mean).abs() <= eta).all(-1)
-            self._covered += int(ok.sum())
-            self._queried += ok.numel()
         return mean, eta
 
     def measurement(

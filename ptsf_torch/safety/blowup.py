@@ -34,7 +34,7 @@ kinds:
   the exact derivative of the phi the chain uses, instead of clipping each independently);
 - ``substeps`` (with ``relative``): a faster control rate near the window end. Once the relative
   cap at the nominal period dt is reached, the controller runs ``substeps`` times per dt
-  (simulate.rollout asks the controller), and the cap moves to kappa substeps / dt: phi follows
+  (sim.rollout.rollout asks the controller), and the cap moves to kappa substeps / dt: phi follows
   the blow-up further towards T_pre, by the stated factor in the rate c phi.
 
 **Windows.** A schedule [(t0_1, T_1), (t0_2, T_2), ...] of non-overlapping windows

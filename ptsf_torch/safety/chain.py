@@ -286,7 +286,8 @@ class BarrierChain:
 
 def _check_gain_lengths(gains: GainPolicy, order: int, rows: int) -> None:
     """c_n: one number or one per barrier row; fixed c_1..c_{n-1}: one number or n - 1 of them
-    (a wrong length used to fail as a raw broadcast error at the first window start)."""
+    (a wrong length would otherwise fail as a raw broadcast error at the first window
+    start)."""
     c_last = torch.as_tensor(gains.c_last, dtype=torch.float64)
     if c_last.ndim > 1 or (c_last.ndim == 1 and c_last.numel() not in (1, rows)):
         raise ConfigError(

@@ -29,7 +29,7 @@ after the first window's end (the first window may start unsafe by design); ``mi
 within each window's checked times.
 
 **Faulted runs** (``sim.on_fault=isolate``: a run whose input or state turned non-finite is frozen,
-see simulate.rollout): such a run counts as *not satisfied* (every barrier violated, all three
+see sim.rollout.rollout): such a run counts as *not satisfied* (every barrier violated, all three
 rates) in every window whose checked interval reaches its fault time (windows completed before
 the fault keep their result), so rates keep the denominator R and stay comparable across
 controllers. Its frozen trajectory is excluded from ``min_h``, ``min_h_per_window``,
@@ -37,7 +37,7 @@ controllers. Its frozen trajectory is excluded from ``min_h``, ``min_h_per_windo
 index, time and cause; ``qp_infeasible_steps`` counts every flagged step of the recorded arrays
 (faulted runs too).
 
-**Two steps** (issue 18: memory bounded by ``sim.batch_size``, not by the number of runs): every
+**Two steps** (memory bounded by ``sim.batch_size``, not by the number of runs): every
 metric is computed as (1) a per-run reduction of the records (:func:`window_reduction`,
 :func:`reduce_rollout`: small tensors with the runs as leading dim, e.g. per window and run the
 satisfied flags and the minimum h), which :func:`concat_reductions` joins across consecutive
@@ -339,7 +339,7 @@ def _diagnostics_reduction(ro: Rollout, h: torch.Tensor, schedule) -> list[dict 
 def concat_reductions(parts: list[dict]) -> dict:
     """The reduction of consecutive run batches (in run order) as the reduction of all their
     runs: tensors concatenated along the runs, ``runs`` added, ``faults`` renumbered to global
-    run indices and sorted by (time, run) as :func:`simulate.rollout` sorts them; every other
+    run indices and sorted by (time, run) as :func:`sim.rollout.rollout` sorts them; every other
     entry (sizes, None) must agree between the parts."""
     if len(parts) == 1:
         return parts[0]

@@ -125,7 +125,7 @@ class MonteCarloSetup:
     timings: dict[str, float] = field(default_factory=dict)
     #: simulate the runs in chunks of this many (None: all in one batch); see run_controllers
     batch_size: int | None = None
-    #: simulate.rollout's on_fault: "raise" | "isolate"
+    #: sim.rollout.rollout's on_fault: "raise" | "isolate"
     on_fault: str = "raise"
     #: SampledDataMargin options (constant, drift_factor) of every filter; None: no margin
     sampled_data: dict | None = None

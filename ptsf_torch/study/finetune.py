@@ -1,5 +1,5 @@
 """End-to-end fine-tuning of kernel hyperparameters through the differentiable closed loop,
-measured as the **excess over the oracle** (issue 14).
+measured as the **excess over the oracle**.
 
 **Cost of a run** (same x0, same d for every controller), over the loss window [a, b) of the
 sample times t_k = k dt, as a time average (K = number of steps in the window):

@@ -77,7 +77,7 @@ class Manipulator(ControlAffineSystem):
 
         Where M is singular or not positive definite (a degenerate model or state), f and g are
         NaN for that batch entry only: one bad run never raises for the whole batch (the rollout
-        reports or isolates the run, see simulate.rollout ``on_fault``)."""
+        reports or isolates the run, see sim.rollout.rollout ``on_fault``)."""
         check_last_dim("x", x, self.state_dim)
         q, dq = self.split(x)
         M, C, G = self.dynamics_terms(q, dq)

@@ -1,4 +1,4 @@
-"""The true plant of the two-link arm with a sinusoidal d as TorchScript (issue 19: the rollouts'
+"""The true plant of the two-link arm with a sinusoidal d as TorchScript (the rollouts'
 RK4 step and the between-samples re-check evaluate it 4 and 40 times per control step).
 
     x' = [dq, M^-1 (u - C - G) + d(x)],   d(x) = sin(q) S^T + cos(q) C^T + c + offset

@@ -171,7 +171,7 @@ class URDFArm(Manipulator):
         # A link counts if it has mass or a rotational inertia: URDF gives mass and inertia tensor
         # independently, and pybullet (like other rigid-body libraries) keeps the inertia of a
         # zero-mass link (franka_panda's panda_link8: mass 0, I = 0.1 * eye(3)). Dropping such
-        # links made M differ from pybullet's by 0.2 on the panda (tests/robots/test_iiwa.py).
+        # links made M differ from pybullet's by 0.2 on the panda (tests/dynamics/robots/test_iiwa.py).
         links = [link for link in model.links if _has_inertia(link)]
         if not any(link.inertial.mass > 0 for link in links):
             raise ConfigError(expected("urdf", "links with <inertial> mass > 0", "none"))
