@@ -41,6 +41,12 @@ COMMANDS: dict[str, tuple[str, str, bool, str]] = {
         True,
         "map where the tightened QPs are feasible (Hydra app)",
     ),
+    "collect": (
+        "ptsf-collect",
+        "ptsf_torch.collect",
+        True,
+        "write excitation logs from an experiment's MuJoCo plant (Hydra app)",
+    ),
 }
 
 

@@ -27,6 +27,7 @@ __all__ = [
     "Controller",
     "Fault",
     "Rollout",
+    "SteppedPlant",
     "rollout",
     "concat_rollouts",
     "initial_states",
@@ -35,6 +36,21 @@ __all__ = [
 ]
 
 ON_FAULT = ("raise", "isolate")
+
+
+class SteppedPlant(Protocol):
+    """A true plant that advances the state itself (another simulator, e.g.
+    sim.mujoco_plant.MujocoPlant) instead of being integrated by :data:`INTEGRATORS`:
+    ``step(x (R, m*n), u (R, m), dt) -> x (R, m*n)`` under u held over dt. :func:`rollout`
+    calls ``reset(t0, x0)`` first; ``fine_states()`` (optional) returns the states it passed
+    between the samples ``(R, T, s - 1, m*n)`` (or None), kept as ``Rollout.derived["x_fine"]``
+    for the between-samples re-check."""
+
+    def reset(self, t0: float, x0: torch.Tensor) -> None: ...
+
+    def step(self, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor: ...
+
+    def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor: ...
 
 
 class Controller(Protocol):
@@ -118,10 +134,15 @@ def integrator_step(
 ) -> torch.Tensor:
     """One step of ``x' = dynamics(x, u)`` with ``u`` held constant; ``x (..., mn)``;
     ``method`` a key of :data:`INTEGRATORS`. A plant with a ``<method>_step(x, u, dt)`` (e.g.
-    robots.two_link_plant's scripted RK4, the same operations) takes the step itself."""
+    robots.two_link_plant's scripted RK4, the same operations) takes the step itself; a
+    :class:`SteppedPlant` (``step(x, u, dt)``, e.g. sim.mujoco_plant's) takes every step, with
+    its own integrator whatever ``method``."""
     step = INTEGRATORS.get(method)
     if step is None:
         raise ConfigError(expected("method", f"one of {sorted(INTEGRATORS)}", method))
+    own = getattr(dynamics, "step", None)  # a simulator that advances the state itself
+    if own is not None:
+        return own(x, u, dt)
     fused = getattr(dynamics, f"{method}_step", None)  # a plant's own (scripted) step
     return fused(x, u, dt) if fused is not None else step(dynamics, x, u, dt)
 
@@ -210,6 +231,8 @@ def rollout(
     record = _Record(x0, steps, keep_graph)
     guard = _FaultGuard(x0, isolate=on_fault == "isolate")
     controller.reset(t0, x0)
+    if getattr(plant, "step", None) is not None:  # a SteppedPlant: its own state (a delay line)
+        plant.reset(t0, x0)
     max_sub = int(getattr(controller, "max_substeps", 1))
 
     def control(t: float, x: torch.Tensor):
@@ -230,7 +253,12 @@ def rollout(
             x = guard.state(x, x_next, t + dt)
             record.state(k + 1, x)
     x_rec, u_rec, info_rec = record.finish()
-    return Rollout(t=t_grid, x=x_rec, u=u_rec, info=guard.finish(info_rec), faults=guard.sorted())
+    out = Rollout(t=t_grid, x=x_rec, u=u_rec, info=guard.finish(info_rec), faults=guard.sorted())
+    fine = getattr(plant, "fine_states", None)
+    x_fine = fine() if fine is not None else None
+    if x_fine is not None:
+        out.derived["x_fine"] = x_fine
+    return out
 
 
 def _check_rollout_inputs(controller, x0: torch.Tensor, horizon: float, dt: float, on_fault):

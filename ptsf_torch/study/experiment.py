@@ -39,6 +39,7 @@ from ptsf_torch.core.io import _atomic
 from ptsf_torch.core.memory import peak_rss_gib
 from ptsf_torch.core.parallel import map_forked, worker_count
 from ptsf_torch.core.progress import phase
+from ptsf_torch.core.seeding import seeded
 from ptsf_torch.dynamics.systems import ControlAffineSystem, Plant, plant_for
 from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.coverage import WorstRatio, bound_ratio, uniform_check
@@ -183,9 +184,28 @@ class MonteCarloSetup:
         (dynamics.systems.plant_for; ``exact``: bit-identical to Plant only, for the
         closed-loop rollouts), else :class:`Plant`."""
         d_true = self.d_true if d_true is None else d_true
+        own = getattr(d_true, "true_plant", None)  # d of another simulator (sim.mujoco_plant)
+        if own is not None:
+            plant = own(self.dt)
+            self._check_fine_substeps(plant)
+            return plant
         if not self.fused_step:
             return Plant(self.system, d_true)
         return plant_for(self.system, d_true, exact=exact)
+
+    def _check_fine_substeps(self, plant) -> None:
+        """A plant that records its own substeps (sim.rollout.SteppedPlant) gives the
+        between-samples re-check its states: ``fine_substeps`` must be its substeps per dt."""
+        s = getattr(plant, "substeps", None)
+        if s is not None and self.fine_substeps > 1 and self.fine_substeps != s:
+            raise ConfigError(
+                expected(
+                    "metrics.fine_substeps",
+                    f"{s} (the plant's own steps per control period, whose states the "
+                    "between-samples re-check uses) or 0",
+                    self.fine_substeps,
+                )
+            )
 
     def simulated_controller(self, spec: ControllerSpec):
         """:meth:`controller` as the study's (gradient-free) rollouts run it: fused where
@@ -300,6 +320,7 @@ def _simulate(
         ro.derived["between"], timings["between_samples"] = _timed_between(
             setup, ro, ro.derived["h"], name=name
         )
+    ro.derived.pop("x_fine", None)  # used; not copied back from the worker
     return ro, timings
 
 
@@ -623,20 +644,27 @@ def _between_samples(setup: MonteCarloSetup, ro: Rollout, h: torch.Tensor) -> di
     chunk = R if subset is None else min(setup.batch_size or R, BETWEEN_SAMPLES_CHUNK)
     u_all = ro.info.get("u_sub", ro.u)  # the inputs actually held (several per step near T)
     fault_time = ro.info.get("fault_time")
+    x_fine = ro.derived.get("x_fine")  # the plant's own substep states (sim.rollout.SteppedPlant)
     parts = []
     for i in range(0, R, chunk):
         idx = slice(i, min(i + chunk, R))
         d = setup.d_true if chunk >= R else subset(torch.arange(idx.start, idx.stop))
         ft = None if fault_time is None else fault_time[idx]
-        parts.append(_between_samples_chunk(setup, d, ro.t, ro.x[idx], u_all[idx], h[idx], ft))
+        mid = None if x_fine is None else x_fine[idx]
+        parts.append(_between_samples_chunk(setup, d, ro.t, ro.x[idx], u_all[idx], h[idx], ft, mid))
     return concat_reductions(parts)
 
 
-def _between_samples_chunk(setup, d_true, t, x, u, h, fault_time) -> dict:
-    """:func:`_between_samples` of one chunk of runs ``x (R', T+1, n)``, ``h (R', T+1, d_h)``."""
+def _between_samples_chunk(setup, d_true, t, x, u, h, fault_time, x_fine=None) -> dict:
+    """:func:`_between_samples` of one chunk of runs ``x (R', T+1, n)``, ``h (R', T+1, d_h)``;
+    ``x_fine (R', T, s - 1, n)``: the states the plant itself passed between the samples (a
+    SteppedPlant's record: used as they are, end error 0), else the held inputs re-integrated."""
     s = setup.fine_substeps
-    plant = setup.plant(d_true, exact=False)  # e.g. the fused panda plant (round-off)
-    x_mid, end_error = between_samples(plant, x, u, setup.dt, s, setup.method)
+    if x_fine is not None:
+        x_mid, end_error = x_fine, torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)
+    else:
+        plant = setup.plant(d_true, exact=False)  # e.g. the fused panda plant (round-off)
+        x_mid, end_error = between_samples(plant, x, u, setup.dt, s, setup.method)
     m = setup.system.block_dim
     with torch.no_grad():  # (R', T, s - 1, d_h)
         h_mid = torch.cat(
@@ -683,6 +711,36 @@ def _between_samples_summary(red: dict, t: torch.Tensor, setup: MonteCarloSetup)
         "min_h_between_samples_after_w1": float(after.amin()) if after.numel() else None,
         "integrator_end_error_max": float(end_error.amax()) if end_error.numel() else 0.0,
     }
+
+
+#: states of the plant record's misspecification check: every PLANT_CHECK_STRIDE-th step of the
+#: first PLANT_CHECK_RUNS runs of one controller (a few hundred mj_forward calls per input)
+PLANT_CHECK_RUNS, PLANT_CHECK_STRIDE = 8, 25
+
+
+def plant_record(setup: MonteCarloSetup, rollouts) -> dict | None:
+    """metrics.json ``plant`` for a study whose true plant is another simulator (``d_true``
+    with ``describe`` and ``misspecification``, sim.mujoco_plant): what it is (kind, version,
+    timestep, effects) and how far the library's d(x) is from the true d(x, u) on states the
+    loop visited (``controller``'s rollout, the nominal law's where there is one), the inputs
+    it applied and inputs uniform in the QP's torque box. None for the library's own plant."""
+    describe = getattr(setup.d_true, "describe", None)
+    check = getattr(setup.d_true, "misspecification", None)
+    if describe is None or check is None:
+        return None
+    names = list(rollouts)
+    name = "nominal" if "nominal" in names else names[0]
+    ro = rollouts[name]
+    runs = slice(0, min(PLANT_CHECK_RUNS, ro.runs))
+    x = ro.x[runs, :-1:PLANT_CHECK_STRIDE]
+    u = ro.u[runs, ::PLANT_CHECK_STRIDE]
+    lo, hi = setup.qp_kwargs.get("u_min"), setup.qp_kwargs.get("u_max")
+    box = None
+    if lo is not None and hi is not None:
+        box = tuple(torch.as_tensor(b, dtype=x.dtype).expand(x.shape[-1] // 2) for b in (lo, hi))
+    with torch.no_grad():
+        report = check(x, u, u_box=box, generator=seeded(0, 7))
+    return {**describe(), "misspecification": {"controller": name, **report}}
 
 
 def _gp_controllers(rollouts, specs: dict | None) -> list[str]:

@@ -28,7 +28,13 @@ from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.gp import MultiOutputGP
 from ptsf_torch.learning.health import enforce, gp_health
 from ptsf_torch.sim.rollout import Rollout
-from ptsf_torch.study.experiment import MonteCarloSetup, gp_quality, run_controllers, write_results
+from ptsf_torch.study.experiment import (
+    MonteCarloSetup,
+    gp_quality,
+    plant_record,
+    run_controllers,
+    write_results,
+)
 
 __all__ = ["LearnedGP", "OutputOptions", "QualityOptions", "Results", "Study"]
 
@@ -158,6 +164,9 @@ class Study:
             animation=o.animation,
             array_dtype=o.array_dtype,
         )
+        plant = plant_record(self.setup, rollouts)  # another simulator's plant (sim.mujoco_plant)
+        if plant is not None:
+            metrics["plant"] = plant
         metrics["timings_s"]["total"] = time.perf_counter() - start
         rss = peak_rss_gib()
         metrics["peak_rss_gib"] = None if math.isnan(rss) else rss  # NaN: not measurable here

@@ -1,0 +1,20 @@
+# @package _global_
+# experiment/iiwa7 with MuJoCo as the true plant (uncertainty/iiwa7_mujoco) and the GP learned
+# from MuJoCo's logs (`python -m ptsf_torch.collect +experiment=iiwa7_mujoco` first). The
+# MuJoCo d depends on dq (damping, friction): the GP input is the 14-D state.
+defaults:
+  - iiwa7
+  - override /uncertainty: iiwa7_mujoco
+  - _self_
+
+experiment_name: iiwa7_mujoco
+
+metrics:
+  fine_substeps: 8
+
+data:
+  input: state
+  box: [[-0.8, 0.8], [0.3, 1.6], [-0.6, 0.6], [-2.2, -0.8], [-0.6, 0.6], [0.2, 1.6], [-0.8, 0.8],
+        [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0]]
+  source: logs
+  path: logs/iiwa7_mujoco

@@ -1,0 +1,20 @@
+# @package _global_
+# experiment/panda (barriers, reference, nominal PD, windows) with MuJoCo as the true plant
+# (uncertainty/panda_mujoco: damping, friction loss, armature, a 1 kg payload) and the GP learned
+# from logs MuJoCo wrote: first `python -m ptsf_torch.collect +experiment=panda_mujoco` (writes
+# logs/panda_mujoco/*.npz), then `python -m ptsf_torch.train +experiment=panda_mujoco`.
+# The between-samples re-check uses MuJoCo's own substep states (metrics.fine_substeps = sim.dt /
+# timestep = 8).
+defaults:
+  - panda
+  - override /uncertainty: panda_mujoco
+  - _self_
+
+experiment_name: panda_mujoco
+
+metrics:
+  fine_substeps: 8
+
+data:
+  source: logs                 # learning/logs.py: (x, d) pairs from the collected logs
+  path: logs/panda_mujoco      # collect.output_dir of the collect command
