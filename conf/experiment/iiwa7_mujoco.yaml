@@ -10,7 +10,7 @@ defaults:
 experiment_name: iiwa7_mujoco
 
 metrics:
-  fine_substeps: 8
+  fine_substeps: 4
 
 data:
   input: state

@@ -4,7 +4,7 @@
 # from logs MuJoCo wrote: first `python -m ptsf_torch.collect +experiment=panda_mujoco` (writes
 # logs/panda_mujoco/*.npz), then `python -m ptsf_torch.train +experiment=panda_mujoco`.
 # The between-samples re-check uses MuJoCo's own substep states (metrics.fine_substeps = sim.dt /
-# timestep = 8).
+# timestep = 4).
 defaults:
   - panda
   - override /uncertainty: panda_mujoco
@@ -13,7 +13,7 @@ defaults:
 experiment_name: panda_mujoco
 
 metrics:
-  fine_substeps: 8
+  fine_substeps: 4
 
 data:
   source: logs                 # learning/logs.py: (x, d) pairs from the collected logs

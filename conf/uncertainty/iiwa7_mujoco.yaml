@@ -6,7 +6,7 @@
 model:
   _target_: ptsf_torch.sim.mujoco_plant.MujocoUncertainty
   robot: ${robot}
-  timestep: 0.0005
+  timestep: 0.001      # sim.dt = 0.004: 4 MuJoCo RK4 steps per control period
   integrator: RK4
   joint_limits: false
   effects:

@@ -11,7 +11,7 @@
 model:
   _target_: ptsf_torch.sim.mujoco_plant.MujocoUncertainty
   robot: ${robot}
-  timestep: 0.0005     # MuJoCo's own step [s]; sim.dt must be a multiple (0.004 / 0.0005 = 8)
+  timestep: 0.001      # MuJoCo's own step [s]; sim.dt must be a multiple (0.004 / 0.001 = 4)
   integrator: RK4      # RK4 | Euler | implicit | implicitfast
   joint_limits: false  # true: MuJoCo's joint-limit constraints (the nominal model has none)
   effects:

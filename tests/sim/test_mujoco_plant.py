@@ -95,6 +95,30 @@ def test_effects_act_as_they_should(iiwa):
     np.testing.assert_allclose(G_mj, G_pin, rtol=0, atol=1e-11)
     G_nom = iiwa.dynamics_terms(torch.tensor(q), torch.tensor(zero))[2].numpy()
     assert np.abs(G_mj - G_nom).max() > 1.0  # 1.5 kg at the flange: N m on the shoulder
+    # independently: the payload's G is d/dq of m g z_p(q), z_p the height of the point
+    # payload_com in the flange frame (nominal kinematics, central differences)
+    height = _point_height(iiwa, "lbr_iiwa_link_7", np.array(effects["payload_com"]))
+    eps, grad = 1e-6, np.empty_like(q)
+    for i in range(7):
+        step = np.zeros(7)
+        step[i] = eps
+        grad[:, i] = [(height(qb + step) - height(qb - step)) / (2 * eps) for qb in q]
+    np.testing.assert_allclose(G_mj - G_nom, 1.5 * 9.81 * grad, rtol=0, atol=1e-6)
+
+
+def _point_height(robot, link: str, offset: np.ndarray):
+    """q -> world z of ``offset`` in ``link``'s frame (the robot's own Pinocchio model)."""
+    import pinocchio as pin
+
+    model, data = robot.engine.model, robot.engine.data
+    frame = model.getFrameId(link)
+
+    def height(qb: np.ndarray) -> float:
+        pin.framesForwardKinematics(model, data, qb)
+        placement = data.oMf[frame]
+        return float((placement.translation + placement.rotation @ offset)[2])
+
+    return height
 
 
 def test_d_true_formula(panda):
