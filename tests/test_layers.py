@@ -22,6 +22,7 @@ ENTRY = (
     "ptsf_torch.bench",
     "ptsf_torch.report",
     "ptsf_torch.feasibility",
+    "ptsf_torch.collect",
 )
 
 

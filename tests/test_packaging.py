@@ -40,14 +40,14 @@ def test_listing_names_every_command_and_script():
     for name, (script, *_rest) in COMMANDS.items():
         line = next(ln for ln in out.stdout.splitlines() if ln.strip().startswith(name + " "))
         assert script in line
-    assert set(COMMANDS) == {"train", "report", "bench", "feasibility"}
+    assert set(COMMANDS) == {"train", "report", "bench", "feasibility", "collect"}
     assert _run("--help").stdout == out.stdout
 
 
 def test_unknown_command_exits_2_with_the_choices():
     out = _run("tarin")
     assert out.returncode == 2
-    assert "unknown command 'tarin' (expected one of train, report, bench, feasibility)" in (
+    assert "unknown command 'tarin' (expected one of train, report, bench, feasibility, collect)" in (
         out.stderr
     )
     assert "ptsf-train" in out.stderr  # the list comes with it
@@ -103,12 +103,13 @@ def test_console_scripts_point_at_callables():
 def test_extras():
     extras = _pyproject()["project"]["optional-dependencies"]
     assert any(dep.startswith("pybullet") for dep in extras["robots"])
-    # pybullet, launchers, tensorboard, mkdocs
-    assert "ptsf_torch[robots,sweep,tracking,docs]" in extras["test"]
+    # pybullet, launchers, tensorboard, mkdocs, mujoco
+    assert "ptsf_torch[robots,sweep,tracking,docs,mujoco]" in extras["test"]
+    assert any(dep.startswith("mujoco") for dep in extras["mujoco"])
     assert any(dep.startswith("pytest-xdist") for dep in extras["test"])  # pytest -n 2
     assert any(dep.startswith("mkdocstrings-python") for dep in extras["docs"])
     assert any(dep.startswith("tensorboard") for dep in extras["tracking"])
-    assert set(extras) == {"robots", "sweep", "tracking", "docs", "test", "all"}
+    assert set(extras) == {"robots", "sweep", "tracking", "docs", "mujoco", "test", "all"}
 
 
 def test_command_list_imports_no_hydra():
