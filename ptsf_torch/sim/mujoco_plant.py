@@ -382,20 +382,24 @@ class MujocoPlant:
 
 @dataclass
 class _Spread:
-    """Running statistics of |d(x, u) - d(x)| / |d(x)| (norms over the joints)."""
+    """|d(x, u) - d(x)| (norms over the joints, rad/s^2) at many states, against the scale of d:
+    the RMS of |d(x)| over the same states (a per-state ratio is meaningless where d(x) = 0,
+    e.g. armature alone: d(x) = qacc at u = C + G = 0)."""
 
-    ratios: list = field(default_factory=list)
+    gaps: list = field(default_factory=list)
 
-    def add(self, diff: torch.Tensor, ref: torch.Tensor) -> None:
-        self.ratios.append(diff.norm(dim=-1) / ref.norm(dim=-1).clamp_min(1e-12))
+    def add(self, diff: torch.Tensor) -> None:
+        self.gaps.append(diff.norm(dim=-1).flatten().double())
 
-    def summary(self) -> dict:
-        r = torch.cat([v.flatten() for v in self.ratios]).double()
-        return {
+    def summary(self, scale: float) -> dict:
+        r = torch.cat(self.gaps)
+        out = {
             "median": float(r.median()),
             "p95": float(torch.quantile(r, 0.95)),
             "max": float(r.max()),
         }
+        rel = {f"relative_{k}": v / scale if scale > 0 else math.inf for k, v in out.items()}
+        return {**out, **rel}
 
 
 class MujocoUncertainty:
@@ -501,23 +505,25 @@ class MujocoUncertainty:
     ) -> dict:
         """How far the library's d(x) is from the true d(x, u) (module docstring):
 
-        - ``along``: |d_along(x_k, u_k) - d(x_k)| / |d(x_k)| on recorded ``x (R, T, 2m)``, ``u
-          (R, T, m)`` (the inputs the loop applied, delay included);
-        - ``over_u``: |d(x, u') - d(x)| / |d(x)| for ``samples`` inputs u' uniform in ``u_box``
-          (the torque limits) at each state (skipped without a box).
+        - ``along``: |d_along(x_k, u_k) - d(x_k)| on recorded ``x (R, T, 2m)``, ``u (R, T, m)``
+          (the inputs the loop applied, delay included);
+        - ``over_u``: |d(x, u') - d(x)| for ``samples`` inputs u' uniform in ``u_box`` (the
+          torque limits) at each state (skipped without a box).
 
-        Each as median, 95th percentile and max over the states (norms over the joints)."""
+        Each as median, 95th percentile and max over the states (norms over the joints,
+        rad/s^2) and the same divided by ``d_rms``, the RMS of |d(x)| over the states."""
         d_x = self(x)
+        scale = float(d_x.norm(dim=-1).pow(2).mean().sqrt())
         along = _Spread()
-        along.add(self.d_along(x, u) - d_x, d_x)
-        out = {"along": along.summary(), "states": int(d_x[..., 0].numel())}
+        along.add(self.d_along(x, u) - d_x)
+        out = {"d_rms": scale, "along": along.summary(scale), "states": int(d_x[..., 0].numel())}
         if u_box is not None:
             lo, hi = (b.to(dtype=x.dtype) for b in u_box)
             over = _Spread()
             for _ in range(samples):
                 r = torch.rand(*x.shape[:-1], self.m, generator=generator, dtype=x.dtype)
-                over.add(self.d_true(x, lo + (hi - lo) * r) - d_x, d_x)
-            out["over_u"] = over.summary()
+                over.add(self.d_true(x, lo + (hi - lo) * r) - d_x)
+            out["over_u"] = over.summary(scale)
             out["over_u_samples"] = samples
         return out
 

@@ -141,7 +141,11 @@ def test_d_true_formula(panda):
     viscous = -torch.linalg.solve(M, (torch.tensor(b) * x[:, 7:]).unsqueeze(-1)).squeeze(-1)
     torch.testing.assert_close(damped(x), viscous, rtol=1e-7, atol=1e-8)
     spread = damped.misspecification(x.unsqueeze(0), u.unsqueeze(0))["along"]
-    assert spread["max"] < 1e-6  # damping alone: d does not depend on u
+    assert spread["max"] < 1e-9  # damping alone: d does not depend on u
+    armature = MujocoUncertainty(panda, effects=dict(armature=0.1))
+    assert armature(x).abs().max() < 1e-9  # u = C + G: no acceleration, with or without it
+    report = armature.misspecification(x.unsqueeze(0), u.unsqueeze(0))
+    assert report["along"]["median"] > 1.0  # but d(x, u) = ((M + A)^-1 - M^-1)(u - C - G)
 
 
 def _pd_rollout(robot, plant, dt: float, steps: int):
