@@ -12,7 +12,7 @@ model:
   effects:
     damping: [0.5, 0.5, 0.1, 0.1, 0.003, 0.002, 0.0003]
     frictionloss: [0.3, 0.3, 0.1, 0.1, 0.003, 0.002, 0.0003]
-    armature: [0.1, 0.1, 0.03, 0.03, 0.001, 0.001, 0.0001]
+    armature: [0.02, 0.02, 0.005, 0.005, 0.0001, 0.0001, 0.00001]
     payload_mass: 1.0
     payload_com: [0.0, 0.0, 0.05]
     payload_link: null  # null: the last moving link (lbr_iiwa_link_7, the flange)

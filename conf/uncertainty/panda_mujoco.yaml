@@ -17,7 +17,7 @@ model:
   effects:
     damping: [1.0, 1.0, 0.5, 0.5, 0.2, 0.2, 0.1]
     frictionloss: [0.3, 0.3, 0.2, 0.2, 0.1, 0.1, 0.05]
-    armature: [0.1, 0.1, 0.1, 0.1, 0.02, 0.02, 0.02]
+    armature: [0.02, 0.02, 0.02, 0.02, 0.005, 0.005, 0.005]
     payload_mass: 1.0
     payload_com: [0.0, 0.0, 0.05]
     payload_link: panda_grasptarget
