@@ -2,7 +2,8 @@
 # the nominal Pinocchio model (fingers locked, visuals/collisions stripped, gravity and joint
 # order matched, MuJoCo's joint limits off) plus effects the nominal model lacks:
 # - joint damping b [N m s/rad] (qfrc = -b dq) and friction loss [N m] (MuJoCo's dry friction);
-# - armature [kg m^2] (rotor inertia on M's diagonal; M(q_d(0)) diagonal ~0.6-2.5);
+# - armature [kg m^2] (rotor inertia on M's diagonal; diag M(q_d(0)) = 2.3, 3.6, 2.2, 1.7, 0.81,
+#   0.74, 0.60: ~1% of it);
 # - a 1 kg point payload 5 cm beyond the grasp target;
 # - delay: control steps between command and applied torque (0 here).
 # d(x) = qacc_MuJoCo(x, C + G) (the acceleration at the torque that holds the nominal model
