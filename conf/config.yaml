@@ -55,11 +55,24 @@ reference:           # q_d,j(t) = amplitude_j sin(frequency_j t + phase_j) + off
 # nominal: the config group conf/nominal/ (linear_feedback: the paper's PD; cascaded_pd)
 
 data:
-  num_points: 900    # 30 x 30 grid
-  sampling: grid     # grid | uniform
+  source: function   # function (y = d(x) + eps from the uncertainty's formula) | logs (y estimated
+                     # from logged trajectories (t, q, dq, u): data.path, docs/logs.md)
+  path: null         # logs: a .npz / .csv file, a folder of them or a list of files; a relative
+                     # path is taken from the folder the command was started in
+  num_points: 900    # 30 x 30 grid; logs: measurements selected from the logs' samples
+  sampling: grid     # grid | uniform (data.source=function)
   box: null          # GP input domain [[lo, hi], ...]; null: a URDF robot's joint limits, else [-2 pi, 2 pi]
-  noise_std: 0.01    # measurement noise std per output
+                     # (logs: null is the bounding box of the selected GP inputs)
+  noise_std: 0.01    # measurement noise std per output; logs: null estimates it from the logs
+                     # (metrics.json data_source records the estimate with either)
   input: x1          # x1 (joint positions) | state
+  selection: random  # logs: random (uniform without replacement, seeded) | farthest (farthest-point
+                     # in the GP input space: even coverage, not i.i.d.; not with gp.model=sgpr)
+  acceleration:      # logs: qdd from dq by a Savitzky-Golay derivative per segment (learning/log_data.py)
+    method: savgol
+    window: 31       # odd number of samples; the first and last window // 2 of a segment are dropped
+    order: 3         # polynomial order (1 <= order < window): exact for dq of degree <= order
+    gap_factor: 3.0  # a sample spacing > gap_factor x the median spacing splits a segment
 
 gp:
   model: exact       # exact (Lemma 1 bound; Kronecker algebra on a grid) | sgpr (sparse, for large

@@ -27,6 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 from ptsf_torch._version import __version__
 from ptsf_torch.app.config import plain, validate_top_level
 from ptsf_torch.app.jobs import provenance
+from ptsf_torch.app.log_source import check_log_source, log_training_data
 from ptsf_torch.control.controllers import ControllerSpec
 from ptsf_torch.core.exceptions import ConfigError, ShapeError, expected
 from ptsf_torch.core.seeding import seeded
@@ -50,10 +51,11 @@ def build(cfg: DictConfig) -> Study:
     """Config -> :class:`Study` (typed; trains nothing). ``study.run(out_dir)`` runs it."""
     setup, specs = build_setup(cfg)
     needs_gp = any(s.model == "gp" for s in specs.values())
+    meta = _meta(cfg, setup)
     return Study(
         setup=setup,
         controllers=specs,
-        learner=(lambda: train_gp(cfg, setup)) if needs_gp else None,
+        learner=(lambda: train_gp(cfg, setup, record=meta)) if needs_gp else None,
         quality=QualityOptions(
             test_points=cfg.bound.test_points,
             check_resolution=cfg.bound.check_resolution,
@@ -69,7 +71,7 @@ def build(cfg: DictConfig) -> Study:
             animation=cfg.output.animation,
             array_dtype=cfg.output.array_dtype,
         ),
-        meta=_meta(cfg, setup),
+        meta=meta,
     )
 
 
@@ -151,6 +153,7 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict[str, ControllerS
     with config_path("data"):
         input_map = InputMap(cfg.data.input, m, robot.state_dim)
     _check_learning_config(cfg, m, input_map.dim)
+    _check_data_source(cfg, robot)
     _check_memory(cfg, robot, barrier, specs, input_map.dim)
     d_true, x0 = _runs(cfg, family, reference, order=n, kw=kw)
     setup = MonteCarloSetup(
@@ -294,7 +297,7 @@ def _check_memory(cfg: DictConfig, robot, barrier, specs: dict, d_in: int) -> No
         gp=any(s.model == "gp" for s in specs.values()),
         d_in=d_in,
         points=cfg.data.num_points,
-        dense=cfg.data.sampling != "grid",
+        dense=cfg.data.sampling != "grid" or _data_source(cfg) != "function",
         test_points=cfg.bound.test_points,
         check_points=res**d_in if d_in <= 3 else cfg.bound.check_points,
         inducing=None if _gp_kind(cfg) == "exact" else int(cfg.gp.inducing_points),
@@ -349,7 +352,7 @@ def _check_learning_config(cfg: DictConfig, m: int, d_in: int) -> None:
     d_in (config.validate_values did types and ranges): cheap, before any GP is trained."""
     with config_path("bound"):
         check_delta(cfg.bound.delta, m)
-    if cfg.data.sampling == "grid":
+    if _data_source(cfg) == "function" and cfg.data.sampling == "grid":
         k = round(cfg.data.num_points ** (1.0 / d_in))
         if k**d_in != cfg.data.num_points:
             raise ConfigError(
@@ -401,7 +404,17 @@ def _check_gp_model_config(cfg: DictConfig) -> None:
     kind = _gp_kind(cfg)
     if kind == "exact":
         return
-    if cfg.data.sampling != "uniform":
+    selection = OmegaConf.select(cfg, "data.selection", default="random")
+    if _data_source(cfg) == "logs" and selection != "random":
+        raise ConfigError(
+            expected(
+                "data.selection",
+                f"random with gp.model={kind} and data.source=logs (its split-conformal bound "
+                "needs exchangeable measurements)",
+                selection,
+            )
+        )
+    if _data_source(cfg) == "function" and cfg.data.sampling != "uniform":
         raise ConfigError(
             expected(
                 "data.sampling",
@@ -479,9 +492,11 @@ def _check_bound_config(cfg: DictConfig, m: int) -> None:
         )
 
 
-def train_gp(cfg: DictConfig, setup: MonteCarloSetup) -> LearnedGP:
-    """The GP of ``kernel``/``gp`` on ``data`` (per run, from setup.d_true) and its ``bound``;
-    a ``gp.cache_dir`` hit skips the fit. Phases: data, model, fit (or cache), bound."""
+def train_gp(cfg: DictConfig, setup: MonteCarloSetup, *, record: dict | None = None) -> LearnedGP:
+    """The GP of ``kernel``/``gp`` on ``data`` (``data.source``: DATA_SOURCES) and its
+    ``bound``; a ``gp.cache_dir`` hit skips the fit. Phases: data, model, fit (or cache), bound.
+    ``record``: a dict (the study's metrics.json meta) that receives ``data_source``, the
+    provenance of data that are not the formula's (logs: files, filter, counts, noise)."""
     log.info(
         "GP: %d run(s) x %d points (%s) x %d outputs",
         cfg.runs,
@@ -489,7 +504,9 @@ def train_gp(cfg: DictConfig, setup: MonteCarloSetup) -> LearnedGP:
         cfg.data.sampling,
         setup.system.block_dim,
     )
-    data = _training_data(cfg, setup)
+    data, provenance = DATA_SOURCES[_data_source(cfg)](cfg, setup)
+    if record is not None and provenance is not None:
+        record["data_source"] = provenance
     if _gp_kind(cfg) != "exact":
         return _train_scalable_gp(cfg, setup, data)
     gp = _gp_model(cfg, data, dtype=setup.x0.dtype, device=setup.x0.device)
@@ -554,12 +571,13 @@ def default_box(setup: MonteCarloSetup) -> list[list[float]]:
     return box
 
 
-def _training_data(cfg: DictConfig, setup: MonteCarloSetup):
-    """``data``: noisy measurements of d per run on the GP input box (learning.data)."""
+def _function_data(cfg: DictConfig, setup: MonteCarloSetup):
+    """``data.source: function``: noisy measurements of d per run on the GP input box
+    (learning.data); no provenance beyond the config."""
     box = cfg.data.box if cfg.data.box is not None else default_box(setup)
     box = OmegaConf.to_container(box) if not isinstance(box, list) else box
     with config_path("data"):
-        return make_dataset(
+        data = make_dataset(
             setup.d_true,
             cfg.runs,
             setup.input_map,
@@ -570,6 +588,36 @@ def _training_data(cfg: DictConfig, setup: MonteCarloSetup):
             seeded(cfg.seed, 3),
             setup.x0.dtype,
             setup.x0.device,
+        )
+    return data, None
+
+
+#: ``data.source`` -> (cfg, setup) -> (TrainingData, metrics.json ``data_source`` or None)
+DATA_SOURCES = {"function": _function_data, "logs": log_training_data}
+
+
+def _data_source(cfg: DictConfig) -> str:
+    return OmegaConf.select(cfg, "data.source", default="function")
+
+
+def _check_data_source(cfg: DictConfig, robot) -> None:
+    """``data.source`` and the keys that belong to one source only: the logs are read and
+    validated now (app.log_source), before any work; the formula needs a noise std."""
+    source = _data_source(cfg)
+    path = plain(OmegaConf.select(cfg, "data.path", default=None))
+    if source == "logs":
+        check_log_source(cfg, robot)
+        return
+    if path is not None:
+        raise ConfigError(expected("data.path", "null unless data.source=logs", path))
+    if cfg.data.noise_std is None:
+        raise ConfigError(
+            expected(
+                "data.noise_std",
+                "a number >= 0 (or one per output) with data.source=function; null (estimate "
+                "it) needs data.source=logs",
+                None,
+            )
         )
 
 

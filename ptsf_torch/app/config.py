@@ -129,7 +129,10 @@ RANGES: dict[str, _Range] = {
     "sim.workers": _Range(lo=1, integer=True, nullable=True),
     "initial_state.spread": _NONNEG,
     "data.num_points": _Range(lo=1, integer=True),
-    "data.noise_std": _Range(lo=0, listable=True),
+    "data.noise_std": _Range(lo=0, listable=True, nullable=True),  # null: data.source=logs
+    "data.acceleration.window": _Range(lo=3, integer=True),
+    "data.acceleration.order": _Range(lo=1, integer=True),
+    "data.acceleration.gap_factor": _Range(lo=1, lo_open=True),
     "gp.iterations": _Range(lo=0, integer=True),
     "gp.lr": _POS,
     "gp.noise_std": _Range(lo=0, lo_open=True, listable=True, nullable=True),
@@ -201,7 +204,10 @@ CHOICES: dict[str, tuple] = {
     "dtype": TORCH_DTYPES,
     "sim.method": tuple(INTEGRATORS),
     "sim.on_fault": ("raise", "isolate"),
+    "data.source": ("function", "logs"),  # app.compose.DATA_SOURCES
     "data.sampling": ("grid", "uniform"),
+    "data.selection": ("random", "farthest"),  # learning.log_data.SELECTIONS
+    "data.acceleration.method": ("savgol",),
     "data.input": ("x1", "state"),
     "gp.optimizer": ("adam", "lbfgs"),
     "gp.variance_mode": ("exact", "cached"),
