@@ -41,6 +41,7 @@ nav:
       - Your own robot, barrier, uncertainty, nominal law, model: guides/own-parts.md
       - Sweeps and Slurm: guides/sweeps.md
       - Fine-tuning the kernel: guides/finetuning.md
+      - Training data from robot logs: logs.md
       - Export and deployment: exported_controller.md
       - Plot a saved run: guides/plotting.md
   - Paper reproduction: paper.md

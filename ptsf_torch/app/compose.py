@@ -27,7 +27,12 @@ from omegaconf import DictConfig, OmegaConf
 from ptsf_torch._version import __version__
 from ptsf_torch.app.config import plain, validate_top_level
 from ptsf_torch.app.jobs import provenance
-from ptsf_torch.app.log_source import check_log_source, log_training_data
+from ptsf_torch.app.log_source import (
+    LOG_KEYS,
+    check_log_settings,
+    check_log_source,
+    log_training_data,
+)
 from ptsf_torch.control.controllers import ControllerSpec
 from ptsf_torch.core.exceptions import ConfigError, ShapeError, expected
 from ptsf_torch.core.seeding import seeded
@@ -592,8 +597,14 @@ def _function_data(cfg: DictConfig, setup: MonteCarloSetup):
     return data, None
 
 
+def _log_data(cfg: DictConfig, setup: MonteCarloSetup):
+    """``data.source: logs``: measurements of d from logged trajectories (app.log_source)."""
+    with config_path("data", **LOG_KEYS):
+        return log_training_data(cfg, setup)
+
+
 #: ``data.source`` -> (cfg, setup) -> (TrainingData, metrics.json ``data_source`` or None)
-DATA_SOURCES = {"function": _function_data, "logs": log_training_data}
+DATA_SOURCES = {"function": _function_data, "logs": _log_data}
 
 
 def _data_source(cfg: DictConfig) -> str:
@@ -606,7 +617,9 @@ def _check_data_source(cfg: DictConfig, robot) -> None:
     source = _data_source(cfg)
     path = plain(OmegaConf.select(cfg, "data.path", default=None))
     if source == "logs":
-        check_log_source(cfg, robot)
+        check_log_settings(cfg)
+        with config_path("data", **LOG_KEYS):
+            check_log_source(cfg, robot)
         return
     if path is not None:
         raise ConfigError(expected("data.path", "null unless data.source=logs", path))

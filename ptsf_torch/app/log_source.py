@@ -1,8 +1,9 @@
 """``data.source: logs``: the GP's training data from logged trajectories (learning.log_data).
 
 The config keys (``data.path``, ``data.acceleration``, ``data.selection``, ``data.noise_std``,
-``data.box``, ``data.num_points``) become the library's arguments here; a library error comes
-back with the key it came from (``window: ...`` -> ``data.acceleration.window: ...``). A
+``data.box``, ``data.num_points``) become the library's arguments here; app.compose calls these
+functions inside ``config_path("data", **LOG_KEYS)``, so that a library error comes back with
+the key it came from (``window: ...`` -> ``data.acceleration.window: ...``). A
 relative ``data.path`` is resolved against the folder the command was started in (Hydra's
 original working directory; this project's Hydra does not change into the run folder).
 """
@@ -22,10 +23,10 @@ from ptsf_torch.learning.log_data import (
 )
 from ptsf_torch.learning.logs import TrajectoryLog, read_logs
 
-__all__ = ["check_log_source", "log_paths", "log_training_data"]
+__all__ = ["LOG_KEYS", "check_log_settings", "check_log_source", "log_paths", "log_training_data"]
 
-#: library argument -> the config section that holds it
-_KEYS = {
+#: library argument -> the config section that holds it (app.compose.config_path)
+LOG_KEYS = {
     "window": "data.acceleration",
     "order": "data.acceleration",
     "gap_factor": "data.acceleration",
@@ -73,20 +74,12 @@ def _filter(cfg: DictConfig) -> AccelerationFilter:
 
 def read_configured_logs(cfg: DictConfig, dof: int) -> list[TrajectoryLog]:
     """The logs of ``data.path``, read and validated for a robot of ``dof`` joints."""
-    from ptsf_torch.app.compose import config_path
-
-    with config_path("data", **_KEYS):
-        return read_logs(log_paths(cfg.data.path), dof=dof)
+    return read_logs(log_paths(cfg.data.path), dof=dof)
 
 
-def check_log_source(cfg: DictConfig, system) -> None:
-    """Before any work: the filter settings, the logs themselves (every file read and
-    validated) and the settings that only make sense with one logged robot: a per-run offset of
-    d (``uncertainty.offset_width``) would give every run a d other than the logged one."""
-    from ptsf_torch.app.compose import config_path
-
-    with config_path("data", **_KEYS):
-        filt = _filter(cfg)
+def check_log_settings(cfg: DictConfig) -> None:
+    """The settings that only make sense with one logged robot: a per-run offset of d
+    (``uncertainty.offset_width``) would give every run a d other than the logged one."""
     width = OmegaConf.select(cfg, "uncertainty.offset_width", default=0.0)
     if width not in (0, 0.0, None):
         raise ConfigError(
@@ -97,31 +90,32 @@ def check_log_source(cfg: DictConfig, system) -> None:
                 width,
             )
         )
-    logs = read_configured_logs(cfg, system.block_dim)
-    with config_path("data", **_KEYS):
-        check_window(logs, filt)
+
+
+def check_log_source(cfg: DictConfig, system) -> None:
+    """Before any work: the filter settings and the logs themselves (every file read and
+    validated, the window no longer than the longest piece)."""
+    filt = _filter(cfg)
+    check_window(read_configured_logs(cfg, system.block_dim), filt)
 
 
 def log_training_data(cfg: DictConfig, setup):
     """(TrainingData, metrics.json ``data_source``) from the logs of ``data.path``."""
-    from ptsf_torch.app.compose import config_path
     from ptsf_torch.core.seeding import seeded
 
     logs = read_configured_logs(cfg, setup.system.block_dim)
-    box = plain(cfg.data.box)
-    with config_path("data", **_KEYS):
-        data, source = training_data_from_logs(
-            logs,
-            system=setup.system,
-            input_map=setup.input_map,
-            num_points=cfg.data.num_points,
-            runs=cfg.runs,
-            seed=int(seeded(cfg.seed, 3).initial_seed()),
-            selection=OmegaConf.select(cfg, "data.selection", default="random"),
-            filter=_filter(cfg),
-            noise_std=plain(cfg.data.noise_std),
-            box=box,
-            dtype=setup.x0.dtype,
-            device=setup.x0.device,
-        )
+    data, source = training_data_from_logs(
+        logs,
+        system=setup.system,
+        input_map=setup.input_map,
+        num_points=cfg.data.num_points,
+        runs=cfg.runs,
+        seed=int(seeded(cfg.seed, 3).initial_seed()),
+        selection=OmegaConf.select(cfg, "data.selection", default="random"),
+        filter=_filter(cfg),
+        noise_std=plain(cfg.data.noise_std),
+        box=plain(cfg.data.box),
+        dtype=setup.x0.dtype,
+        device=setup.x0.device,
+    )
     return data, source.as_dict()
