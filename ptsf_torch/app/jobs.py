@@ -166,6 +166,24 @@ def _changes(recorded: dict, job: dict) -> list[str]:
     return out
 
 
+def _data_file_changes(source) -> list[str]:
+    """The training data files recorded in metrics.json ``data_source`` (data.source=logs)
+    whose bytes changed or that are gone: the same config then holds other data."""
+    from ptsf_torch.core.integrity import file_sha256
+
+    out = []
+    files = source.get("files") if isinstance(source, dict) else None
+    for entry in files if isinstance(files, list) else []:
+        path = entry.get("path") if isinstance(entry, dict) else None
+        try:
+            now = file_sha256(path) if path else None
+        except OSError:
+            now = None
+        if now is None or now != entry.get("sha256"):
+            out.append(f"data file {path}")
+    return out
+
+
 def is_finished(cfg, out_dir: Path, job: dict) -> bool:
     """True (and a log line) if skip_finished is on and out_dir holds a complete metrics.json
     (``"complete": true``) of this config and provenance; otherwise a log line says what
@@ -184,6 +202,7 @@ def is_finished(cfg, out_dir: Path, job: dict) -> bool:
     except (OSError, ValueError, AttributeError):
         return False
     changes = _changes(recorded, job) if saved.get("complete") is True else ["incomplete"]
+    changes += _data_file_changes(saved.get("data_source"))
     if changes:
         log.info("skip_finished: re-running %s (changed: %s)", out_dir, "; ".join(changes))
         return False

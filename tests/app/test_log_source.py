@@ -57,6 +57,24 @@ def test_a_tiny_train_run_learns_from_logs(compose_cfg, log_dir, tmp_path):
     assert saved["gp"]["uniform_coverage"] > 0.9 and saved["controllers"]["oracle"]["ptsf_rate"]
 
 
+def test_skip_finished_reruns_a_job_whose_log_files_changed(compose_cfg, tmp_path):
+    from ptsf_torch.app.jobs import is_finished, job_record
+    from ptsf_torch.core.integrity import file_sha256
+
+    log = write_log(tmp_path / "arm.npz", two_link_log(segments=1, seconds=0.2))
+    cfg = compose_cfg([*TINY, "data.source=logs", f"data.path={log}"])
+    job = job_record(cfg, [])
+    source = {"files": [{"path": str(log), "sha256": file_sha256(log), "samples": 100}]}
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.json").write_text(
+        json.dumps({"job": job, "complete": True, "data_source": source})
+    )
+    assert is_finished(cfg, out, job)
+    write_log(log, two_link_log(segments=1, seconds=0.2, seed=1))  # same path, other data
+    assert not is_finished(cfg, out, job)
+
+
 def test_a_relative_path_is_taken_from_the_launch_folder(compose_cfg, log_dir, monkeypatch):
     monkeypatch.chdir(log_dir.parent)
     cfg = compose_cfg([*TINY, "data.source=logs", f"data.path=[{log_dir.name}/arm.npz]"])

@@ -152,6 +152,10 @@ def test_wrong_or_missing_arrays_and_columns_are_refused(tmp_path):
         match=r"^path\[.*\]: expected arrays \['t', 'q', 'dq', 'u'\].*missing \['dq'\], unknown \['qd'\]",
     ):
         read_logs(_npz(tmp_path, **arrays))
+    arrays = _arrays()
+    arrays["qdd"] = arrays["q"]  # a typo of qdd_true: refused, not ignored
+    with pytest.raises(ArtifactError, match=r"missing \[\], unknown \['qdd'\]"):
+        read_logs(_npz(tmp_path, "typo.npz", **arrays))
     (tmp_path / "cols.csv").write_text("t,q_0,q_1,dq_0,dq_1,u_0\n0,0,0,0,0,0\n0.1,0,0,0,0,0\n")
     with pytest.raises(ArtifactError, match=r"expected columns t, q_0\.\.q_\{n-1\}"):
         read_logs(tmp_path / "cols.csv")
