@@ -9,6 +9,8 @@ from ptsf_torch.learning.kernels import (
     lipschitz_constant,
     make_gpytorch_kernel,
 )
+from ptsf_torch.learning.log_data import training_data_from_logs
+from ptsf_torch.learning.logs import TrajectoryLog, read_logs, write_log
 from ptsf_torch.learning.online import OnlineGP, OnlineGPModel
 
 __all__ = [
@@ -26,4 +28,8 @@ __all__ = [
     "make_gpytorch_kernel",
     "OnlineGP",
     "OnlineGPModel",
+    "TrajectoryLog",
+    "read_logs",
+    "write_log",
+    "training_data_from_logs",
 ]

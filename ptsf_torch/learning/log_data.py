@@ -17,7 +17,7 @@ Per segment of each log (learning.logs), in phases:
    the mean of u[k-1] and u[k]: the zero-order hold applies u[k-1] before t_k and u[k] after
    it, and the filter's qdd is a local average centred at t_k; u[k] alone would bias y by
    ``g (u[k] - u[k-1]) / 2`` (on the simulated two-link log of tests/learning/test_logs.py:
-   RMS error of y 0.21, 0.43 rad/s^2 with u[k] against 0.002, 0.004 with the mean, measured).
+   RMS error of y 0.15, 0.30 rad/s^2 with u[k] against 0.0010, 0.0026 with the mean, measured).
 5. **noise** of y per output: the dq noise std from the MAD of third differences of dq
    (robust; a smooth motion's third difference at the sampling rate is negligible), times the
    filter's noise gain ``||h||_2 / dt`` (h the derivative weights at unit spacing): the white
@@ -29,10 +29,15 @@ Per segment of each log (learning.logs), in phases:
    space, scaled per dimension by its std, from a seeded start: covers the visited region
    evenly where a trajectory lingers, not i.i.d.).
 
-The defaults (window 31, order 3) are for logs at 250-1000 Hz of arm motions below ~5 Hz: a
-cubic fit is exact for dq up to degree 3 (the estimate's bias starts with the fifth derivative
-of q times (window dt)^4), and 31 samples cut the derivative's noise gain to ~0.04 / dt^1
-x the dq noise; see docs/logs.md for the numbers measured on a simulated two-link log.
+The defaults (window 31, order 3) are for logs at 250-1000 Hz of arm motions below ~5 Hz. A
+cubic fit is exact for dq of degree <= 3 (the derivative's bias starts with the fifth
+derivative of q times (window dt)^4); order 2 gives the same derivative as a straight line
+(symmetric window) and is biased. On the simulated two-link log (500 Hz, 0.2-0.9 Hz motion,
+dq noise 1e-3 rad/s; RMS of y - d per output, measured): order 3 with window 21 / 31 / 51:
+bias 0.0011-0.0028 / 0.0010-0.0026 / 0.0009-0.0023, noise 0.045 / 0.025 / 0.012; order 2,
+window 31: bias 0.047-0.073. Window 31 (62 ms at 500 Hz, 124 ms at 250 Hz) keeps the noise gain
+``||h|| = 0.0504`` (x the dq noise / dt) with room for faster motions than the test's, where a
+longer window's bias grows as its span^4.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -151,19 +157,11 @@ class LogDataSource:
         return asdict(self)
 
 
-class LogDataset(tuple):
+class LogDataset(NamedTuple):
     """``(data, source)``: the :class:`TrainingData` and its :class:`LogDataSource`."""
 
-    def __new__(cls, data: TrainingData, source: LogDataSource):
-        return super().__new__(cls, (data, source))
-
-    @property
-    def data(self) -> TrainingData:
-        return self[0]
-
-    @property
-    def source(self) -> LogDataSource:
-        return self[1]
+    data: TrainingData
+    source: LogDataSource
 
 
 def log_measurements(
@@ -246,8 +244,9 @@ def training_data_from_logs(
     selected inputs. ``seed`` drives the selection."""
     if selection not in SELECTIONS:
         raise ValueRangeError(expected("selection", f"one of {list(SELECTIONS)}", selection))
-    if not (isinstance(num_points, int) and not isinstance(num_points, bool) and num_points >= 1):
-        raise ValueRangeError(expected("num_points", "an integer >= 1", num_points))
+    for name, value in (("num_points", num_points), ("runs", runs)):
+        if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+            raise ValueRangeError(expected(name, "an integer >= 1", value))
     if input_map.block_dim != system.block_dim or input_map.state_dim != system.state_dim:
         raise ShapeError(
             expected(
@@ -272,25 +271,32 @@ def training_data_from_logs(
         sigma.to(device),
         box_t.to(device),
     )
-    source = LogDataSource(
+    chosen = {"method": selection, "seed": seed, "points": num_points, "pool": pool}
+    source = _provenance(logs, meas, filter, chosen, sigma, given=noise_std is not None)
+    return LogDataset(data, source)
+
+
+def _provenance(logs, meas: LogMeasurements, filt, chosen: dict, sigma, *, given: bool):
+    """The :class:`LogDataSource` record of training data built from ``logs``."""
+    rms = None
+    if meas.d_true is not None:
+        rms = np.sqrt(np.mean((meas.y - meas.d_true) ** 2, axis=0)).tolist()
+    return LogDataSource(
         kind="logs",
         files=[{"path": log.source, "sha256": log.sha256, "samples": log.samples} for log in logs],
         filter={
-            "method": filter.method,
-            "window": filter.window,
-            "order": filter.order,
-            "gap_factor": filter.gap_factor,
+            "method": filt.method,
+            "window": filt.window,
+            "order": filt.order,
+            "gap_factor": filt.gap_factor,
         },
         samples=meas.counts,
-        selection={"method": selection, "seed": seed, "points": num_points, "pool": pool},
+        selection=chosen,
         noise_std_estimated=meas.noise_std.tolist(),
         noise_std_used=sigma.tolist(),
-        noise_std_from="estimated" if noise_std is None else "given",
-        y_minus_d_true_rms=None
-        if meas.d_true is None
-        else np.sqrt(np.mean((meas.y - meas.d_true) ** 2, axis=0)).tolist(),
+        noise_std_from="given" if given else "estimated",
+        y_minus_d_true_rms=rms,
     )
-    return LogDataset(data, source)
 
 
 def _check_logs(logs: Sequence[TrajectoryLog], system) -> None:

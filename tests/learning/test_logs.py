@@ -273,7 +273,7 @@ def test_pipeline_recovers_the_known_d_of_a_noise_free_log(clean_log):
     err = m.y - paper_d()(torch.as_tensor(m.states)).numpy()
     rms, worst = np.sqrt((err**2).mean(0)), np.abs(err).max(0)
     # measured: RMS 0.0010, 0.0026 and max 0.0064, 0.016 rad/s^2 (d itself is up to ~40); the
-    # hold's u[k] instead of the mean of u[k-1], u[k] (a mutant) gives RMS 0.21, 0.43
+    # hold's u[k] instead of the mean of u[k-1], u[k] (a mutant) gives RMS 0.15, 0.30
     assert (rms < 0.005).all() and (worst < 0.05).all(), (rms, worst)
     np.testing.assert_allclose(m.d_true, paper_d()(torch.as_tensor(_at_kept(clean_log))).numpy())
 
