@@ -31,7 +31,15 @@ from ptsf_torch.core.exceptions import (
 )
 from ptsf_torch.core.integrity import file_sha256
 
-__all__ = ["TrajectoryLog", "read_logs", "write_log", "LOG_SUFFIXES", "MAX_ABS_Q", "MAX_ABS_DQ"]
+__all__ = [
+    "TrajectoryLog",
+    "read_logs",
+    "write_log",
+    "LOG_SUFFIXES",
+    "MAX_ABS_Q",
+    "MAX_ABS_DQ",
+    "DQ_RATE_FACTOR",
+]
 
 LOG_SUFFIXES = (".npz", ".csv")
 #: |q| above this [rad or m] is refused: a joint angle in degrees (or a length in mm) is likelier
@@ -39,6 +47,9 @@ LOG_SUFFIXES = (".npz", ".csv")
 MAX_ABS_Q = 100.0
 #: |dq| above this [rad/s or m/s] is refused: 1000 rad/s is ~10^4 rpm, no arm joint moves so fast
 MAX_ABS_DQ = 1000.0
+#: dq must be the time derivative of q to within this factor either way (the least-squares ratio
+#: of q's finite differences to dq, per joint): a mix of degrees and radians is a factor 57
+DQ_RATE_FACTOR = 10.0
 #: a median sample spacing at or above this [s] is refused: it suggests t in milliseconds (and
 #: at 1 Hz no acceleration of an arm can be estimated)
 MAX_MEDIAN_DT = 1.0
@@ -56,7 +67,7 @@ class TrajectoryLog:
 
     Validated on construction: shapes, finite values, integer segment ids each one contiguous
     block, ``t`` strictly increasing within a segment, plausible units (:data:`MAX_ABS_Q`,
-    :data:`MAX_ABS_DQ`, :data:`MAX_MEDIAN_DT`)."""
+    :data:`MAX_ABS_DQ`, :data:`MAX_MEDIAN_DT`) and dq the rate of q (:data:`DQ_RATE_FACTOR`)."""
 
     t: np.ndarray
     q: np.ndarray
@@ -83,6 +94,7 @@ class TrajectoryLog:
                 self._check_finite(name)
         self._check_time()
         self._check_units()
+        self._check_dq_is_the_rate_of_q()
 
     @property
     def dof(self) -> int:
@@ -175,6 +187,9 @@ class TrajectoryLog:
                 )
             )
 
+    def _check_dq_is_the_rate_of_q(self) -> None:
+        _check_rate(self)
+
     def _check_units(self) -> None:
         for name, limit, unit in (("q", MAX_ABS_Q, "rad or m"), ("dq", MAX_ABS_DQ, "rad/s, m/s")):
             arr = getattr(self, name)
@@ -188,6 +203,37 @@ class TrajectoryLog:
                 raise ValueRangeError(
                     expected(self._name(name), form, f"{arr[k, j]:g} at sample {k}, joint {j}")
                 )
+
+
+def _rate_ratio(t, q, dq, same) -> np.ndarray:
+    """Per joint, the least-squares factor a in ``(q[k+1] - q[k]) / (t[k+1] - t[k]) = a *
+    (dq[k] + dq[k+1]) / 2`` over the intervals within a segment (``same``); NaN for a joint
+    that does not move (no dq)."""
+    fd = (np.diff(q, axis=0) / np.diff(t)[:, None])[same]
+    mid = (0.5 * (dq[1:] + dq[:-1]))[same]
+    den = np.sum(mid**2, axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, np.sum(fd * mid, axis=0) / den, np.nan)
+
+
+def _check_rate(log: TrajectoryLog) -> None:
+    same = np.diff(log.segment) == 0
+    if not same.any():
+        return
+    ratio = _rate_ratio(log.t, log.q, log.dq, same)
+    bad = np.flatnonzero(
+        np.isfinite(ratio) & ((ratio > DQ_RATE_FACTOR) | (ratio < 1 / DQ_RATE_FACTOR))
+    )
+    if bad.size:
+        j = int(bad[0])
+        raise ValueRangeError(
+            expected(
+                log._name("dq"),
+                f"the time derivative of q (finite differences of q / dq within a factor "
+                f"{DQ_RATE_FACTOR:g}; 57.3 or 1/57.3: degrees and radians mixed)",
+                f"ratio {ratio[j]:.3g} at joint {j}",
+            )
+        )
 
 
 def read_logs(

@@ -46,7 +46,11 @@ def _small_log(T: int = 50, n: int = 2, **changes) -> TrajectoryLog:
     t = 0.002 * np.arange(T)
     q = np.stack([np.sin(t + j) for j in range(n)], 1)
     arrays = dict(
-        t=t, q=q, dq=np.cos(q), u=0.1 * q, segment=np.repeat([3, 7], [T // 2, T - T // 2])
+        t=t,
+        q=q,
+        dq=np.stack([np.cos(t + j) for j in range(n)], 1),
+        u=0.1 * q,
+        segment=np.repeat([3, 7], [T // 2, T - T // 2]),
     )
     arrays.update(changes)
     return TrajectoryLog(**arrays)
@@ -76,7 +80,9 @@ def test_csv_round_trip_and_a_hand_written_csv(tmp_path):
     log = _small_log()
     (back,) = read_logs(write_log(tmp_path / "run.csv", log))
     _assert_same(log, back, truths=False)  # 17 significant digits: exact
-    text = "# t [s], q [rad], dq [rad/s], u [N m]\nt,q_0,dq_0,u_0\n0,0.1,0,1\n# mid\n0.01,0.2,1,2\n"
+    text = (
+        "# t [s], q [rad], dq [rad/s], u [N m]\nt,q_0,dq_0,u_0\n0,0.1,9,1\n# mid\n0.01,0.2,11,2\n"
+    )
     (tmp_path / "hand.csv").write_text(text)
     (hand,) = read_logs(tmp_path / "hand.csv")
     assert hand.dof == 1 and hand.q[:, 0].tolist() == [0.1, 0.2] and (hand.segment == 0).all()
@@ -190,6 +196,12 @@ def test_units_that_look_like_degrees_or_milliseconds_are_refused(tmp_path):
     arrays["q"] = np.degrees(arrays["q"]) * 150  # up to ~8600 deg
     with pytest.raises(ValueRangeError, match=r"\.q: expected \|q\| <= 100 .*suggest degrees"):
         read_logs(_npz(tmp_path, **arrays))
+    arrays = _arrays()
+    arrays["dq"] = np.degrees(arrays["dq"])  # deg/s with q in rad: |dq| < 1000 but 57 x q's rate
+    with pytest.raises(
+        ValueRangeError, match=r"\.dq: expected the time derivative of q .*ratio 0\.0175 at joint 0"
+    ):
+        read_logs(_npz(tmp_path, "degs.npz", **arrays))
     arrays = _arrays()
     arrays["t"] = arrays["t"] * 1000.0  # ms: 2 per sample
     with pytest.raises(ValueRangeError, match=r"\.t: expected seconds .*\(milliseconds\?\)"):
