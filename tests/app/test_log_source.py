@@ -146,3 +146,11 @@ def test_bad_log_settings_are_refused_before_any_work(
 def test_logs_source_needs_a_path(compose_cfg):
     with pytest.raises(ConfigError, match=r"^data\.path: expected a log file \(\.npz / \.csv\)"):
         build_setup(compose_cfg([*TINY, "data.source=logs"]))
+
+
+def test_sgpr_with_logs_needs_the_random_selection(compose_cfg, log_dir):
+    logs = [*TINY, "data.source=logs", f"data.path={log_dir}", "gp.model=sgpr"]
+    logs += ["data.num_points=1200", "gp.calibration_points=200", "gp.inducing_points=64"]
+    build_setup(compose_cfg([*logs, "data.selection=random"]))  # data.sampling=grid: not used
+    with pytest.raises(ConfigError, match=r"^data\.selection: expected random with gp\.model=sgpr"):
+        build_setup(compose_cfg([*logs, "data.selection=farthest"]))
