@@ -27,6 +27,7 @@ gradients when fine-tuning.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -37,6 +38,7 @@ from ptsf_torch.core.checks import check_finite, check_positive
 from ptsf_torch.core.exceptions import ConfigError, ShapeError, ValueRangeError, expected
 from ptsf_torch.core.progress import progress as progress_bar
 from ptsf_torch.core.settings import GP_JITTER, GP_MAX_CHOLESKY_SIZE, GP_NOISE_LOWER_BOUND
+from ptsf_torch.learning import kronecker_mll
 from ptsf_torch.learning.data import TrainingData
 from ptsf_torch.learning.kernels import (
     check_kernel,
@@ -396,7 +398,8 @@ class MultiOutputGP(torch.nn.Module):
             range(iterations), desc="GP marginal likelihood", disable=not progress, leave=False
         )
         axes = self.ml_grid_axes()
-        with gpytorch.settings.max_cholesky_size(GP_MAX_CHOLESKY_SIZE):
+        threads = kronecker_mll.one_thread() if axes is not None else contextlib.nullcontext()
+        with gpytorch.settings.max_cholesky_size(GP_MAX_CHOLESKY_SIZE), threads:
             for _ in bar:
 
                 def closure():

@@ -30,11 +30,17 @@ hyperparameters are ordinary autograd.
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 
 import torch
 
-__all__ = ["kronecker_neg_mll", "rbf_axis_kernels"]
+__all__ = ["kronecker_neg_mll", "rbf_axis_kernels", "is_centrosymmetric", "axis_eigh", "one_thread"]
+
+#: an axis counts as mirror-symmetric (u_a + u_{n-1-a} the same for every a) to this many
+#: units of round-off of its largest coordinate
+_MIRROR_ULPS = 8
 
 
 def _outer(vectors: list[torch.Tensor]) -> torch.Tensor:
@@ -60,12 +66,57 @@ def _modes(T: torch.Tensor, mats: list[torch.Tensor], skip: int | None = None) -
     return T
 
 
+@contextlib.contextmanager
+def one_thread() -> Iterator[None]:
+    """torch's intra-op threads set to 1 inside the block (restored after). The fit's work is
+    eigendecompositions and products of n_i x n_i matrices (n_i ~ 100), too small for a second
+    thread to pay for its synchronisation: with another process on the second core a two-thread
+    LAPACK call waits on it (a 100-step fit at N = 10,000 measured 2.8 s on one thread, 26-138 s
+    on two, docs/performance.md)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def is_centrosymmetric(u: torch.Tensor) -> bool:
+    """True for an axis ``u (n,)`` of even length that is its own mirror image about its
+    midpoint (u_a + u_{n-1-a} constant to round-off: an evenly spaced grid): then every
+    stationary 1-D kernel matrix on it is centrosymmetric (K = J K J, J the exchange matrix)."""
+    n = u.shape[-1]
+    if n < 2 or n % 2:
+        return False
+    pair = u + u.flip(-1)
+    tol = _MIRROR_ULPS * torch.finfo(u.dtype).eps * float(u.abs().max().clamp_min(1.0))
+    return bool((pair - pair[0]).abs().max() <= tol)
+
+
+def axis_eigh(K: torch.Tensor, mirror: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eigenvalues ``(B, n)`` and orthonormal eigenvectors ``(B, n, n)`` of the symmetric
+    ``K (B, n, n)``. With ``mirror`` (K centrosymmetric, n = 2h, :func:`is_centrosymmetric`)
+    K = [[A, C], [J C J, J A J]] splits into A + C J (eigenvectors [x; J x] / sqrt 2) and
+    A - C J ([x; -J x] / sqrt 2): two h x h eigenproblems in one batched call, a quarter of
+    the flops of the full one (the order of the eigenvalues is not ascending)."""
+    if not mirror:
+        return torch.linalg.eigh(K)
+    h = K.shape[-1] // 2
+    A, CJ = K[..., :h, :h], K[..., :h, h:].flip(-1)
+    lam, V = torch.linalg.eigh(torch.cat([A + CJ, A - CJ]))
+    B = K.shape[0]
+    Vp, Vm = V[:B] * math.sqrt(0.5), V[B:] * math.sqrt(0.5)
+    Q = torch.cat([torch.cat([Vp, Vm], -1), torch.cat([Vp.flip(-2), -Vm.flip(-2)], -1)], -2)
+    return torch.cat([lam[:B], lam[B:]], -1), Q
+
+
 class _KroneckerNegMLL(torch.autograd.Function):
-    """loss (B,) from r (B, n_1..n_d), s2 (B,), noise (B,), K_1..K_d (B, n_i, n_i)."""
+    """loss (B,) from r (B, n_1..n_d), s2 (B,), noise (B,), the axes' mirror flags (a tuple
+    of bools, :func:`axis_eigh`) and K_1..K_d (B, n_i, n_i)."""
 
     @staticmethod
-    def forward(ctx, r, s2, noise, *Ks):
-        lams, Qs = zip(*(torch.linalg.eigh(K) for K in Ks))
+    def forward(ctx, r, s2, noise, mirrors, *Ks):
+        lams, Qs = zip(*(axis_eigh(K, m) for K, m in zip(Ks, mirrors)))
         lam = _outer(list(lams))
         grid = (-1, *([1] * len(Ks)))
         S = s2.reshape(grid) * lam + noise.reshape(grid)
@@ -92,12 +143,12 @@ class _KroneckerNegMLL(torch.autograd.Function):
         grid = (-1, *([1] * d))
         c = g / (2 * N)
         inv_S = 1.0 / S
-        alpha = _modes(at, list(Qs))
-        grad_r = (g / N).reshape(grid) * alpha
+        alpha = _modes(at, list(Qs)) if ctx.needs_input_grad[0] else None
+        grad_r = (g / N).reshape(grid) * alpha if ctx.needs_input_grad[0] else None
         at2 = at.pow(2)
         grad_noise = c * (inv_S.sum(dims) - at2.sum(dims))
         lam = _outer(list(lams))
-        grad_s2 = c * (lam * inv_S - lam * at2).sum(dims)
+        grad_s2 = c * (lam * (inv_S - at2)).sum(dims)
         grads_K = []
         for i in range(d):
             others = _outer([torch.ones_like(v) if j == i else v for j, v in enumerate(lams)])
@@ -107,7 +158,7 @@ class _KroneckerNegMLL(torch.autograd.Function):
             Wi = torch.movedim(at * others, 1 + i, 1).reshape(at.shape[0], n_i, -1)
             M = torch.diag_embed(w) - Wi @ Ti.mT
             grads_K.append((c * s2).reshape(-1, 1, 1) * (Qs[i] @ M @ Qs[i].mT))
-        return grad_r, grad_s2, grad_noise, *grads_K
+        return grad_r, grad_s2, grad_noise, None, *grads_K
 
 
 def rbf_axis_kernels(axes: list[torch.Tensor], lengthscale: torch.Tensor) -> list[torch.Tensor]:
@@ -134,4 +185,5 @@ def kronecker_neg_mll(
     shape = tuple(len(a) for a in axes)
     B = residual.shape[0]
     Ks = rbf_axis_kernels(axes, lengthscale)
-    return _KroneckerNegMLL.apply(residual.reshape(B, *shape), outputscale, noise, *Ks)
+    mirrors = tuple(is_centrosymmetric(u) for u in axes)
+    return _KroneckerNegMLL.apply(residual.reshape(B, *shape), outputscale, noise, mirrors, *Ks)

@@ -146,3 +146,50 @@ def test_batched_kronecker_posterior_equals_dense_per_gp_hyperparameters():
         torch.testing.assert_close(
             _log_det_regularised(kron), _log_det_regularised(dense), rtol=1e-10, atol=0
         )
+
+
+def test_mirror_split_eigh_is_an_eigendecomposition_and_keeps_the_loss():
+    """An evenly spaced axis is centrosymmetric: axis_eigh's two half-size problems give an
+    orthonormal Q and eigenvalues with Q diag(lam) Q^T = K, and the loss and its gradient equal
+    the full eigh's (the mirror flag off) to round-off; an uneven or odd axis is not split."""
+    import ptsf_torch.learning.kronecker_mll as km
+
+    u = torch.linspace(-2 * math.pi, 2 * math.pi, 40, dtype=F64)
+    assert km.is_centrosymmetric(u) and km.is_centrosymmetric(torch.linspace(0.0, 1.0, 30))
+    assert not km.is_centrosymmetric(torch.linspace(0.0, 1.0, 31, dtype=F64))
+    assert not km.is_centrosymmetric(torch.cat([u[:-1], u[-1:] + 0.1]))
+    K = km.rbf_axis_kernels([u], torch.tensor([[0.3], [0.9], [2.0]], dtype=F64))[0]
+    lam, Q = km.axis_eigh(K, True)
+    eye = torch.eye(40, dtype=F64).expand(3, -1, -1)
+    torch.testing.assert_close(Q.mT @ Q, eye, rtol=0, atol=1e-12)
+    torch.testing.assert_close(Q @ torch.diag_embed(lam) @ Q.mT, K, rtol=0, atol=1e-12)
+    gp = _grid_gp(n=1600, runs=2)
+    axes = gp.ml_grid_axes()
+    split_value, split_grads, _ = _value_and_grads(gp, axes)
+    real = km.is_centrosymmetric
+    try:
+        km.is_centrosymmetric = lambda u: False
+        full_value, full_grads, _ = _value_and_grads(gp, axes)
+    finally:
+        km.is_centrosymmetric = real
+    torch.testing.assert_close(split_value, full_value, rtol=1e-12, atol=0)
+    for a, b in zip(split_grads, full_grads):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10 * float(b.abs().max()))
+
+
+def test_grid_fit_runs_on_one_thread_and_restores_the_count():
+    """fit() on the Kronecker path holds torch at one intra-op thread (n_i x n_i work) and
+    gives the caller's thread count back."""
+    import ptsf_torch.learning.kronecker_mll as km
+
+    seen = []
+    real = km.kronecker_neg_mll
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        km.kronecker_neg_mll = lambda *a, **k: seen.append(torch.get_num_threads()) or real(*a, **k)
+        _grid_gp(n=100, runs=1).fit(iterations=2, progress=False)
+        assert seen == [1, 1] and torch.get_num_threads() == 2
+    finally:
+        km.kronecker_neg_mll = real
+        torch.set_num_threads(before)
