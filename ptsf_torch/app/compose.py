@@ -508,7 +508,6 @@ def _train_scalable_gp(cfg: DictConfig, setup: MonteCarloSetup, data) -> Learned
     with ``gp.optimize`` fitted) on the others, and its error bound is the split-conformal one
     of those held-out points (learning.calibration.point_conformal_bound): Lemma 1 holds for
     the exact posterior only. The GP cache (gp.cache_dir) holds exact GPs only."""
-    from ptsf_torch.learning.calibration import point_conformal_bound
     from ptsf_torch.learning.data import TrainingData
 
     n_cal = int(cfg.gp.calibration_points)
@@ -524,9 +523,7 @@ def _train_scalable_gp(cfg: DictConfig, setup: MonteCarloSetup, data) -> Learned
     fit_data = TrainingData(data.inputs[:, :keep], data.targets[:, :keep], data.noise_std, data.box)
     gp = _gp_model(cfg, fit_data, dtype=setup.x0.dtype, device=setup.x0.device)
     losses = _fit(gp, cfg) if cfg.gp.optimize else []
-    bound = point_conformal_bound(
-        gp, data.inputs[:, keep:], data.targets[:, keep:], float(cfg.bound.delta)
-    )
+    bound = _held_out_bound(cfg, gp, data)
     log.info(
         "GP %s: %d inducing points, %d fit + %d calibration points per run; conformal scale "
         "mean %.4g",
@@ -537,6 +534,26 @@ def _train_scalable_gp(cfg: DictConfig, setup: MonteCarloSetup, data) -> Learned
         float(bound.scale.mean()),
     )
     return LearnedGP(gp=gp, bound=bound, losses=losses, fitted=bool(cfg.gp.optimize))
+
+
+def _held_out_bound(cfg: DictConfig, gp, data) -> ErrorBound:
+    """The split-conformal bound of ``gp`` on the last ``gp.calibration_points`` measurements
+    of each run of ``data`` (the ones its fit did not see)."""
+    from ptsf_torch.learning.calibration import point_conformal_bound
+
+    keep = data.num_points - int(cfg.gp.calibration_points)
+    return point_conformal_bound(
+        gp, data.inputs[:, keep:], data.targets[:, keep:], float(cfg.bound.delta)
+    )
+
+
+def saved_gp_bound(cfg: DictConfig, setup: MonteCarloSetup, gp) -> ErrorBound:
+    """The error bound of a GP read back from a run folder, as the run computed it: for the
+    exact GP :func:`error_bound`, for ``gp.model`` other than exact the conformal bound of the
+    held-out measurements, drawn again from the config's data seed (the same points)."""
+    if _gp_kind(cfg) == "exact":
+        return error_bound(cfg, gp)
+    return _held_out_bound(cfg, gp, _training_data(cfg, setup))
 
 
 def default_box(setup: MonteCarloSetup) -> list[list[float]]:

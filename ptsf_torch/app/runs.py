@@ -167,7 +167,7 @@ class Run:
         config's targets are checked again (``config`` is a public field) and gp.pt against
         its recorded hash before it is read."""
         if self._setup is None:
-            from ptsf_torch.app.compose import build_setup, error_bound
+            from ptsf_torch.app.compose import build_setup, saved_gp_bound
             from ptsf_torch.learning.gp import MultiOutputGP
 
             check_targets(self.config, source=f"run folder {self.path}")
@@ -177,7 +177,7 @@ class Run:
                 _check_gp_file(gp_path, self.metrics)
                 setup.gp = MultiOutputGP.load(gp_path, device=setup.x0.device)
                 _check_training_data(gp_path, setup.gp, self.metrics)
-                setup.bound = error_bound(self.config, setup.gp)
+                setup.bound = saved_gp_bound(self.config, setup, setup.gp)
             self._setup, self._specs = setup, specs
         return self._setup
 

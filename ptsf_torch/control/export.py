@@ -622,11 +622,15 @@ def _check_supported(controller) -> None:
         gp = controller.model.gp
         with torch.no_grad():
             cache = gp.posterior_cache()
-        checks.append(("gp", "kron" in cache and gp.input_dim == 2, "a Kronecker (2-D grid) GP"))
+        form = "kronecker" if "kron" in cache else "sparse" if cache.get("sparse") else "dense"
+        kind = f"{type(gp).__name__} (gp.model={gp.gp_model}, {form} posterior, {gp.input_dim}-D)"
+        ok = "kron" in cache and gp.input_dim == 2
+        checks.append(("gp", ok, "an exact Kronecker (2-D grid) GP", kind))
         checks.append(("gp.prior_mean", gp.prior_mean.function is None, "a constant prior mean"))
-    for name, ok, what in checks:
+    for name, ok, what, *got in checks:
         if not ok:
-            raise ConfigError(expected(name, f"{what} (export_controller)", "something else"))
+            found = got[0] if got else "something else"
+            raise ConfigError(expected(name, f"{what} (export_controller)", found))
 
 
 def export_controller(controller, path: str | Path, *, run: int | None = None) -> Path:

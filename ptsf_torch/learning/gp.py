@@ -181,6 +181,9 @@ class MultiOutputGP(torch.nn.Module):
             (R, ..., m)`` of the GP input.
     """
 
+    #: the ``gp.model`` name of this class (learning.sparse.GP_MODELS), saved in :meth:`state`
+    gp_model = "exact"
+
     def __init__(
         self,
         data: TrainingData,
@@ -981,7 +984,17 @@ class MultiOutputGP(torch.nn.Module):
             "noise_std": self.data.noise_std.detach().cpu(),
             "box": self.data.box.detach().cpu(),
             "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+            "gp_model": self.gp_model,
+            **self._model_state(),
         }
+
+    def _model_state(self) -> dict:
+        """What a subclass saves beyond the constructor arguments and the state dict (tensors
+        and builtins; :meth:`_restore_model_state` reads it back). None for the exact GP."""
+        return {}
+
+    def _restore_model_state(self, state: dict, device: str | torch.device) -> None:
+        """Read back :meth:`_model_state` after the state dict is loaded."""
 
     def save(self, path: str | Path) -> None:
         """Write :meth:`state` with its integrity hash, atomically."""
@@ -1030,6 +1043,7 @@ class MultiOutputGP(torch.nn.Module):
                 what=what,
             )
         _check_mean_function(state, mean_function)
+        model_cls = cls._saved_model_class(state, path, what)
         names = cls._checked_state_keys(state, path, what)
         kwargs = {name: state[name] for name in names}
         model_state = {k: v.to(device) for k, v in state["model"].items()}
@@ -1041,9 +1055,10 @@ class MultiOutputGP(torch.nn.Module):
                     R, m, dtype=tensors["targets"].dtype, device=device
                 )
             data = TrainingData(**tensors)
-            gp = cls(data, **kwargs, mean_function=mean_function, _estimate_mean=False)
+            gp = model_cls(data, **kwargs, mean_function=mean_function, _estimate_mean=False)
             gp.model.load_state_dict(model_state)
             gp.model.eval()
+            gp._restore_model_state(state, device)
             if state.get("prior_mean_std") is not None:
                 gp.prior_mean_std = state["prior_mean_std"].to(device)
         except (PTSFError, TypeError, ValueError, RuntimeError, LookupError, AttributeError) as err:
@@ -1055,6 +1070,20 @@ class MultiOutputGP(torch.nn.Module):
                 what=what,
             ) from None
         return gp
+
+    @classmethod
+    def _saved_model_class(cls, state: dict, path: str | Path, what: str) -> type[MultiOutputGP]:
+        """The class of the saved ``gp_model`` (learning.sparse.GP_MODELS; a state written
+        before the key existed is an exact GP), refused unless it is ``cls`` or a subclass."""
+        from ptsf_torch.core.integrity import artifact_error
+        from ptsf_torch.learning.sparse import GP_MODELS
+
+        kind = state.get("gp_model", "exact")
+        model_cls = GP_MODELS.get(kind) if isinstance(kind, str) else None
+        if model_cls is None or not issubclass(model_cls, cls):
+            wanted = [k for k, c in GP_MODELS.items() if issubclass(c, cls)]
+            raise artifact_error(path, expected("gp_model", f"one of {wanted}", kind), what=what)
+        return model_cls
 
     @classmethod
     def _checked_state_keys(cls, state: dict, path: str | Path, what: str) -> list[str]:

@@ -37,7 +37,7 @@ import math
 
 import torch
 
-from ptsf_torch.core.exceptions import ConfigError, expected
+from ptsf_torch.core.exceptions import ConfigError, ShapeError, expected
 from ptsf_torch.core.settings import GP_JITTER
 from ptsf_torch.learning.data import TrainingData
 from ptsf_torch.learning.gp import MultiOutputGP
@@ -56,6 +56,8 @@ class SparseGP(MultiOutputGP):
     """SGPR with ``inducing_points`` (M) inducing inputs per run; the other arguments are
     :class:`MultiOutputGP`'s (kernel any of the registry's; ``structure`` and ``variance_mode``
     do not apply). ``posterior(x)`` returns the same shapes as the exact GP's."""
+
+    gp_model = "sgpr"
 
     def __init__(
         self, data: TrainingData, *args, inducing_points: int = 512, seed: int = 0, **kwargs
@@ -214,8 +216,6 @@ class SparseGP(MultiOutputGP):
         return mean, var.transpose(1, 2).reshape(R, *inner, m)
 
     def _check_query(self, x: torch.Tensor) -> None:
-        from ptsf_torch.core.exceptions import ShapeError
-
         if x.ndim < 2 or x.shape[-1] != self.input_dim or x.shape[0] not in (1, self.runs):
             raise ShapeError(
                 expected(
@@ -238,6 +238,22 @@ class SparseGP(MultiOutputGP):
             new.inducing = self.inducing[idx.to(self.inducing.device)]
         new._cache = None
         return new
+
+    def _model_state(self) -> dict:
+        """The inducing inputs ``(1 or R, M, d)`` as they are (a reloaded model does not
+        depend on the seeded draw reproducing them)."""
+        return {"inducing": self.inducing.detach().cpu()}
+
+    def _restore_model_state(self, state: dict, device: str | torch.device) -> None:
+        Z = state.get("inducing")
+        if not (isinstance(Z, torch.Tensor) and Z.shape == self.inducing.shape):
+            got = tuple(Z.shape) if isinstance(Z, torch.Tensor) else type(Z).__name__
+            raise ShapeError(
+                expected("inducing", f"a tensor of shape {tuple(self.inducing.shape)}", got)
+            )
+        self.inducing = Z.to(device=device, dtype=self.inducing.dtype)
+        self._stats = None
+        self._cache = None
 
     def _constructor_kwargs(self) -> dict:
         return {

@@ -120,3 +120,32 @@ def test_too_few_calibration_points_and_bad_inducing_count_are_refused():
             SparseGP(data, **KW, inducing_points=bad)
     assert set(GP_MODELS) == {"exact", "sgpr"}
     assert math.isfinite(float(gp.neg_mll().sum().detach()))
+
+
+def test_saved_sgpr_reloads_and_predicts_identically(tmp_path):
+    """save() / MultiOutputGP.load (torch.load weights_only=True, sealed) rebuild the SparseGP
+    with its fitted hyperparameters, ml mean and its own inducing inputs (saved, not redrawn
+    from the seed): the reloaded posterior is bit-identical."""
+    from ptsf_torch.core.exceptions import ArtifactError
+
+    gp = SparseGP(_data(), **KW, inducing_points=25)
+    gp.fit(iterations=3, lr=0.05, progress=False)
+    gp.inducing = gp.inducing + 0.01  # not the seeded draw any more: must come from the file
+    gp.invalidate()
+    gp._stats = None
+    path = tmp_path / "gp.pt"
+    gp.save(path)
+    back = MultiOutputGP.load(path)
+    assert type(back) is SparseGP and back.num_inducing == 25
+    assert torch.equal(back.inducing, gp.inducing)
+    xq = -2 + 4 * torch.rand(2, 7, 3, generator=torch.Generator().manual_seed(5), dtype=F64)
+    with torch.no_grad():
+        (m1, v1), (m2, v2) = gp.posterior(xq), back.posterior(xq)
+    assert torch.equal(m1, m2) and torch.equal(v1, v2)
+    assert torch.equal(back.prior_mean.constant, gp.prior_mean.constant)
+    assert SparseGP.load(path).num_inducing == 25
+    exact_path = tmp_path / "exact.pt"
+    MultiOutputGP(_data(), **KW).save(exact_path)
+    assert type(MultiOutputGP.load(exact_path)) is MultiOutputGP
+    with pytest.raises(ArtifactError, match=r"gp_model: expected one of \['sgpr'\]"):
+        SparseGP.load(exact_path)
