@@ -66,6 +66,8 @@ gp:
                      # scattered data: data.sampling=uniform; split-conformal bound, learning/sparse.py)
   inducing_points: 512    # sgpr: M inducing inputs per run (a seeded subset of the data)
   calibration_points: 1000  # sgpr: measurements per run held out for the conformal bound
+  fit_points: null   # sgpr: gp.optimize fits the hyperparameters on a seeded subsample of this
+                     # many points per run (O(fit_points M^2) per step); null: all of them
   optimize: false    # false: the paper's fixed hyperparameters (kernel group)
   iterations: 100
   lr: 0.05

@@ -605,6 +605,7 @@ def _gp_model(cfg: DictConfig, data, *, dtype, device):
             **make_gp.keywords,
             inducing_points=int(cfg.gp.inducing_points),
             seed=int(cfg.seed),
+            fit_points=OmegaConf.select(cfg, "gp.fit_points", default=None),
         )
     mean = cfg.gp.mean
     function = None

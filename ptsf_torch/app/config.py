@@ -135,6 +135,7 @@ RANGES: dict[str, _Range] = {
     "gp.noise_std": _Range(lo=0, lo_open=True, listable=True, nullable=True),
     "gp.inducing_points": _Range(lo=1, integer=True),
     "gp.calibration_points": _Range(lo=1, integer=True),
+    "gp.fit_points": _Range(lo=1, integer=True, nullable=True),
     "bound.delta": _Range(lo=0, hi=1, lo_open=True, hi_open=True),
     "bound.tau": _POS,
     "bound.safety_factor": _Range(lo=1),

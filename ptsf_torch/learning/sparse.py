@@ -52,6 +52,20 @@ INDUCING_JITTER = 1e-8
 DATA_BLOCK_ELEMENTS = 2**24
 
 
+def _seeded_subsets(inputs: torch.Tensor, k: int, g: torch.Generator) -> torch.Tensor:
+    """Sorted indices ``(1 or R, k)`` of k of the N points of ``inputs (1 or R, N, d)`` per
+    run, drawn without replacement from ``g``."""
+    Ri, N, _ = inputs.shape
+    idx = torch.stack([torch.randperm(N, generator=g)[:k] for _ in range(Ri)])
+    return idx.sort(-1).values.to(inputs.device)
+
+
+def _gather(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``values (R, N, c)`` at the points ``idx (1 or R, k)`` of each run: ``(R, k, c)``."""
+    idx = idx.expand(values.shape[0], -1) if values.shape[0] != idx.shape[0] else idx
+    return torch.gather(values, 1, idx.unsqueeze(-1).expand(-1, -1, values.shape[-1]))
+
+
 class SparseGP(MultiOutputGP):
     """SGPR with ``inducing_points`` (M) inducing inputs per run; the other arguments are
     :class:`MultiOutputGP`'s (kernel any of the registry's; ``structure`` and ``variance_mode``
@@ -60,18 +74,30 @@ class SparseGP(MultiOutputGP):
     gp_model = "sgpr"
 
     def __init__(
-        self, data: TrainingData, *args, inducing_points: int = 512, seed: int = 0, **kwargs
+        self,
+        data: TrainingData,
+        *args,
+        inducing_points: int = 512,
+        seed: int = 0,
+        fit_points: int | None = None,
+        **kwargs,
     ) -> None:
-        if not (isinstance(inducing_points, int) and inducing_points >= 1):
-            raise ConfigError(expected("inducing_points", "an integer >= 1", inducing_points))
+        for name, value, allow_none in (
+            ("inducing_points", inducing_points, False),
+            ("fit_points", fit_points, True),
+        ):
+            if not (allow_none and value is None) and not (isinstance(value, int) and value >= 1):
+                what = "an integer >= 1" + (" or null (all points)" if allow_none else "")
+                raise ConfigError(expected(name, what, value))
         M = min(inducing_points, data.num_points)
         g = torch.Generator().manual_seed(int(seed))
-        Ri, N, d = data.inputs.shape
-        idx = torch.stack([torch.randperm(N, generator=g)[:M] for _ in range(Ri)])
-        idx = idx.sort(-1).values.to(data.inputs.device)
-        inducing = torch.gather(data.inputs, 1, idx.unsqueeze(-1).expand(-1, -1, d))
+        inducing = _gather(data.inputs, _seeded_subsets(data.inputs, M, g))
         # plain attributes, set before Module.__init__ (the constructor estimates the mean)
         self.num_inducing, self.seed, self.inducing = M, int(seed), inducing
+        self.fit_points = fit_points
+        self._fit_index = None
+        if fit_points is not None and fit_points < data.num_points:
+            self._fit_index = _seeded_subsets(data.inputs, fit_points, g)
         super().__init__(data, *args, **kwargs)
 
     # ------------------------------------------------------------------ marginal likelihood
@@ -85,12 +111,13 @@ class SparseGP(MultiOutputGP):
         jitter = INDUCING_JITTER * os_.unsqueeze(-1).unsqueeze(-1) + GP_JITTER
         return torch.linalg.cholesky(Kzz + jitter * eye)
 
-    def _statistics(self, ls, os_, residual):
+    def _statistics(self, ls, os_, residual, inputs: torch.Tensor | None = None):
         """L_Z, P = L_Z^-1 K_ZX K_XZ L_Z^-T ``(R, m, M, M)``, b = L_Z^-1 K_ZX r ``(R, m, M, k)``
-        for ``residual (R, m, N, k)`` and tr(Q_XX) ``(R, m)``, accumulated over blocks of the
-        data."""
+        for ``residual (R, m, N, k)`` at ``inputs (1 or R, N, d)`` (default: the training
+        inputs) and tr(Q_XX) ``(R, m)``, accumulated over blocks of the data."""
         LZ = self._kzz_chol(ls, os_)
-        X, Z = self.data.inputs.unsqueeze(1), self.inducing.unsqueeze(1)
+        X = (self.data.inputs if inputs is None else inputs).unsqueeze(1)
+        Z = self.inducing.unsqueeze(1)
         M = Z.shape[-2]
         block = max(256, DATA_BLOCK_ELEMENTS // (self.runs * self.num_outputs * M))
         G, Kr = 0.0, 0.0  # K_ZX K_XZ (one GEMM per block), K_ZX r
@@ -124,12 +151,18 @@ class SparseGP(MultiOutputGP):
         return LZ, P, b
 
     def neg_mll(self, axes=None) -> torch.Tensor:
-        """Minus the collapsed bound F per data point ``(R, m)`` (module docstring)."""
+        """Minus the collapsed bound F per data point ``(R, m)`` (module docstring), of the
+        ``fit_points`` subsample when one is set (what :meth:`fit` maximises: its cost is
+        O(fit_points M^2) per step; the posterior uses every point)."""
         ls = self.model.covar_module.base_kernel.lengthscale
         os_ = self.model.covar_module.outputscale
         noise = self.likelihood.noise.squeeze(-1)  # (R, m)
-        residual = (self.data.targets - self.prior_mean.values(self.data.inputs)).permute(0, 2, 1)
-        _, P, b, trQ = self._statistics(ls, os_, residual.unsqueeze(-1))
+        X, Y = self.data.inputs, self.data.targets
+        if self._fit_index is not None:
+            X, Y = _gather(X, self._fit_index), _gather(Y, self._fit_index)
+            X = X[:1] if self.data.shared_inputs else X
+        residual = (Y - self.prior_mean.values(X)).permute(0, 2, 1)
+        _, P, b, trQ = self._statistics(ls, os_, residual.unsqueeze(-1), X)
         N, M = residual.shape[-1], P.shape[-1]
         eye = torch.eye(M, dtype=P.dtype, device=P.device)
         LA = torch.linalg.cholesky(eye + P / noise[..., None, None])
@@ -260,6 +293,7 @@ class SparseGP(MultiOutputGP):
             **super()._constructor_kwargs(),
             "inducing_points": self.num_inducing,
             "seed": self.seed,
+            "fit_points": self.fit_points,
         }
 
 

@@ -149,3 +149,33 @@ def test_saved_sgpr_reloads_and_predicts_identically(tmp_path):
     assert type(MultiOutputGP.load(exact_path)) is MultiOutputGP
     with pytest.raises(ArtifactError, match=r"gp_model: expected one of \['sgpr'\]"):
         SparseGP.load(exact_path)
+
+
+def test_fit_points_fits_on_a_seeded_subsample_and_predicts_with_all():
+    """fit_points = k: the bound fit() maximises is the collapsed bound of k of each run's
+    points (equal to that of a model built on just those points, same inducing inputs), the
+    inducing inputs are the same draw as without it, and the posterior uses all N points."""
+    from ptsf_torch.learning.sparse import _gather
+
+    data = _data(runs=2, n=200)
+    full = SparseGP(data, **KW, inducing_points=30)
+    sub = SparseGP(data, **KW, inducing_points=30, fit_points=80)
+    assert torch.equal(sub.inducing, full.inducing) and sub._fit_index.shape == (2, 80)
+    idx = sub._fit_index
+    only = SparseGP(
+        make_data(_gather(data.inputs, idx), _gather(data.targets, idx), [0.05, 0.05], BOX),
+        **KW,
+        inducing_points=30,
+    )
+    only.inducing = sub.inducing
+    with torch.no_grad():
+        only.prior_mean.constant.copy_(sub.prior_mean.constant)
+    torch.testing.assert_close(sub.neg_mll(), only.neg_mll(), rtol=1e-12, atol=0)
+    assert not torch.allclose(sub.neg_mll(), full.neg_mll())
+    xq = torch.zeros(2, 3, 3, dtype=F64)
+    with torch.no_grad():  # same hyperparameters: the posterior sees every point
+        torch.testing.assert_close(sub.posterior(xq)[0], full.posterior(xq)[0], rtol=0, atol=0)
+    assert SparseGP(data, **KW, inducing_points=30, fit_points=10**6)._fit_index is None
+    for bad in (0, 2.5, "8"):
+        with pytest.raises(ConfigError, match=r"fit_points: expected an integer >= 1 or null"):
+            SparseGP(data, **KW, fit_points=bad)

@@ -33,7 +33,8 @@ template: |
                    workers (processes simulating the controllers at once; null: one per core)
   data             GP measurements: num_points, sampling (grid | uniform), noise_std, input
   kernel, gp       kernel=rbf | matern32 | matern52 | rq; gp.optimize (marginal likelihood), gp.mean,
-                   gp.model (exact | sgpr: sparse, inducing_points, conformal calibration_points)
+                   gp.model (exact | sgpr: sparse, inducing_points, fit_points, conformal
+                   calibration_points)
   bound            error bound: kind (lederer | rkhs), delta (1 - m delta), tau, check_resolution
   safety           windows [{t0, duration}], alpha (blow-up), kappa, gains (kind: feasible |
                    theorem1 | fixed), cap (phi under sampling), sampled_data (hold margin)
