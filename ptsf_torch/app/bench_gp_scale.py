@@ -29,8 +29,9 @@ DEFAULTS = {
     "fit_iterations": 100,
     "dense_iterations": 3,
     "sparse_sizes": [10000, 50000],
-    "inducing_points": 256,
-    "sparse_iterations": 1,
+    "inducing_points": 128,
+    "fit_points": 2000,
+    "sparse_iterations": 100,
     "query_repeats": 20,
 }
 _F64 = torch.float64
@@ -94,6 +95,8 @@ def gp_scale_item(opts: dict | None = None, quick: bool = False) -> dict:
             dense_iterations=1,
             sparse_sizes=[500],
             inducing_points=32,
+            fit_points=200,
+            sparse_iterations=2,
             query_repeats=2,
         )
     reps = int(o["query_repeats"])
@@ -115,21 +118,28 @@ def gp_scale_item(opts: dict | None = None, quick: bool = False) -> dict:
             lengthscale=1.5,
             prior_mean="constant",
             inducing_points=int(o["inducing_points"]),
+            fit_points=o["fit_points"],
+            learn_noise=True,
         )
-        with torch.no_grad():
-            gp.posterior_cache()
-        build_s = time.perf_counter() - start
         row = {
             "num_points": n,
             "input_dim": 14,
             "outputs": 7,
             "inducing_points": gp.num_inducing,
-            "build_s": build_s,
+            "fit_points": o["fit_points"],
+            "build_s": time.perf_counter() - start,
         }
-        if int(o["sparse_iterations"]) > 0:
-            start = time.perf_counter()
-            gp.fit(int(o["sparse_iterations"]), 0.05, progress=False)
-            row["fit_per_iteration_s"] = (time.perf_counter() - start) / int(o["sparse_iterations"])
+        iterations = int(o["sparse_iterations"])
+        start = time.perf_counter()
+        losses = gp.fit(iterations, 0.05, progress=False) if iterations > 0 else []
+        row.update(iterations=iterations, fit_s=time.perf_counter() - start)
+        row["per_iteration_s"] = row["fit_s"] / max(iterations, 1)
+        row["final_loss"] = losses[-1] if losses else None
+        start = time.perf_counter()
+        with torch.no_grad():
+            gp.posterior_cache()
+        row["posterior_cache_s"] = time.perf_counter() - start
+        row["total_s"] = row["build_s"] + row["fit_s"] + row["posterior_cache_s"]
         row["posterior_step"] = _query_cost(gp, reps)
         sparse.append(row)
     return {

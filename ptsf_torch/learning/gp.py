@@ -401,8 +401,7 @@ class MultiOutputGP(torch.nn.Module):
             range(iterations), desc="GP marginal likelihood", disable=not progress, leave=False
         )
         axes = self.ml_grid_axes()
-        threads = kronecker_mll.one_thread() if axes is not None else contextlib.nullcontext()
-        with gpytorch.settings.max_cholesky_size(GP_MAX_CHOLESKY_SIZE), threads:
+        with gpytorch.settings.max_cholesky_size(GP_MAX_CHOLESKY_SIZE), self._fit_threads(axes):
             for _ in bar:
 
                 def closure():
@@ -419,6 +418,11 @@ class MultiOutputGP(torch.nn.Module):
         self._cache = None
         self.estimate_prior_mean()  # the exact maximiser over c at the fitted kernel
         return losses
+
+    def _fit_threads(self, axes: list[torch.Tensor] | None):
+        """The intra-op thread setting of :meth:`fit`: one thread on the Kronecker path (its
+        matrices are n_i x n_i, kronecker_mll.one_thread), torch's setting for the dense one."""
+        return kronecker_mll.one_thread() if axes is not None else contextlib.nullcontext()
 
     def ml_grid_axes(self) -> list[torch.Tensor] | None:
         """The grid axes when :meth:`fit` uses the exact Kronecker marginal likelihood

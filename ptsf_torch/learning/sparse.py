@@ -42,6 +42,7 @@ from ptsf_torch.core.settings import GP_JITTER
 from ptsf_torch.learning.data import TrainingData
 from ptsf_torch.learning.gp import MultiOutputGP
 from ptsf_torch.learning.kernels import kernel_matrix
+from ptsf_torch.learning.kronecker_mll import one_thread
 
 __all__ = ["SparseGP", "GP_MODELS", "INDUCING_JITTER"]
 
@@ -103,6 +104,13 @@ class SparseGP(MultiOutputGP):
     # ------------------------------------------------------------------ marginal likelihood
     def ml_grid_axes(self):
         return None
+
+    def _fit_threads(self, axes):
+        """One intra-op thread (kronecker_mll.one_thread): the step's products are M x M and
+        M x block, and on the shared 2-core machine a second thread waited on the busy core
+        (at N = 10,000, fit_points = 2,000, M = 128: 1.2-2.6 s per step on one thread, 3.7-6.6
+        s on two, load ~13)."""
+        return one_thread()
 
     def _kzz_chol(self, ls, os_) -> torch.Tensor:
         Z = self.inducing.unsqueeze(1)  # (Ri, 1, M, d)

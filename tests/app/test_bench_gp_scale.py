@@ -15,6 +15,7 @@ def test_gp_scale_item_rows():
             "dense_iterations": 2,
             "sparse_sizes": [200],
             "inducing_points": 8,
+            "fit_points": 100,
             "sparse_iterations": 1,
             "query_repeats": 1,
         }
@@ -24,5 +25,7 @@ def test_gp_scale_item_rows():
     # the same arithmetic up to round-off: equal losses after the same steps
     assert abs(kron["final_loss"] - dense["final_loss"]) <= 1e-8 * abs(dense["final_loss"])
     assert sparse["inducing_points"] == 8 and sparse["num_points"] == 200
+    assert sparse["fit_points"] == 100 and sparse["iterations"] == 1
+    assert sparse["total_s"] >= sparse["fit_s"] > 0
     for row in (kron, dense, sparse):
         assert row["posterior_step"]["mean_and_variance_s"] > 0

@@ -179,3 +179,22 @@ def test_fit_points_fits_on_a_seeded_subsample_and_predicts_with_all():
     for bad in (0, 2.5, "8"):
         with pytest.raises(ConfigError, match=r"fit_points: expected an integer >= 1 or null"):
             SparseGP(data, **KW, fit_points=bad)
+
+
+def test_fit_runs_on_one_thread_and_restores_the_count(monkeypatch):
+    """SGPR's fit holds torch at one intra-op thread (M x M and M x block products) and gives
+    the caller's thread count back."""
+    seen = []
+    real = SparseGP.neg_mll
+    monkeypatch.setattr(
+        SparseGP,
+        "neg_mll",
+        lambda self, axes=None: seen.append(torch.get_num_threads()) or real(self),
+    )
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        SparseGP(_data(), **KW, inducing_points=10).fit(iterations=2, progress=False)
+        assert seen == [1, 1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
