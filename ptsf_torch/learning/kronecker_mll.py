@@ -71,8 +71,8 @@ def one_thread() -> Iterator[None]:
     """torch's intra-op threads set to 1 inside the block (restored after). The fit's work is
     eigendecompositions and products of n_i x n_i matrices (n_i ~ 100), too small for a second
     thread to pay for its synchronisation: with another process on the second core a two-thread
-    LAPACK call waits on it (a 100-step fit at N = 10,000 measured 2.8 s on one thread, 26-138 s
-    on two, docs/performance.md)."""
+    LAPACK call waits on it (a 100-step fit at N = 10,000 measured 2.8-5.7 s on one thread, 26-138
+    s on two, load 3-7, docs/performance.md)."""
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:

@@ -18,7 +18,9 @@ O(N M^2) per GP (K_ZX K_XZ accumulated over blocks of the data: memory O(M^2 + M
     F = log N(r | 0, Q_XX + sigma_n^2 I) - tr(K_XX - Q_XX) / (2 sigma_n^2),   Q_XX = K_XZ K_ZZ^-1 K_ZX
 
 (per data point, the same normalisation as the exact GP's marginal likelihood) with the
-optimiser, learning rate, steps and constraints of :meth:`MultiOutputGP.fit`. With Z = X
+optimiser, learning rate, steps and constraints of :meth:`MultiOutputGP.fit`; with
+``fit_points`` set, F of a seeded subsample of that many points per run (O(fit_points M^2) per
+step), while the ml mean and the posterior use every point. With Z = X
 (M >= N) F is the exact marginal likelihood and the posterior the exact one (tested).
 
 Why SGPR and not SVGP: for a Gaussian likelihood the collapsed bound has the optimal
