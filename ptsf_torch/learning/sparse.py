@@ -26,8 +26,9 @@ step), while the ml mean and the posterior use every point. With Z = X
 Why SGPR and not SVGP: for a Gaussian likelihood the collapsed bound has the optimal
 variational distribution in closed form, so the fit has only the kernel hyperparameters to
 learn (no M(M+1)/2 variational parameters per GP, no minibatch noise), and its posterior is
-deterministic given the hyperparameters; its O(N M^2) per step is affordable at N = 5 * 10^4
-with M in the hundreds.
+deterministic given the hyperparameters. Its O(N M^2) is one affordable pass for the posterior
+at N = 5 * 10^4 with M in the hundreds, but not per optimiser step: the fit there uses
+``fit_points`` (docs/performance.md).
 
 Lemma 1 (Lederer et al.) is stated for the exact posterior only: the error bound of this model
 is the split-conformal calibration of learning.calibration (held-out data), not Lemma 1.
