@@ -120,3 +120,81 @@ def test_too_few_calibration_points_and_bad_inducing_count_are_refused():
             SparseGP(data, **KW, inducing_points=bad)
     assert set(GP_MODELS) == {"exact", "sgpr"}
     assert math.isfinite(float(gp.neg_mll().sum().detach()))
+
+
+def test_saved_sgpr_reloads_and_predicts_identically(tmp_path):
+    """save() / MultiOutputGP.load (torch.load weights_only=True, sealed) rebuild the SparseGP
+    with its fitted hyperparameters, ml mean and its own inducing inputs (saved, not redrawn
+    from the seed): the reloaded posterior is bit-identical."""
+    from ptsf_torch.core.exceptions import ArtifactError
+
+    gp = SparseGP(_data(), **KW, inducing_points=25)
+    gp.fit(iterations=3, lr=0.05, progress=False)
+    gp.inducing = gp.inducing + 0.01  # not the seeded draw any more: must come from the file
+    gp.invalidate()
+    gp._stats = None
+    path = tmp_path / "gp.pt"
+    gp.save(path)
+    back = MultiOutputGP.load(path)
+    assert type(back) is SparseGP and back.num_inducing == 25
+    assert torch.equal(back.inducing, gp.inducing)
+    xq = -2 + 4 * torch.rand(2, 7, 3, generator=torch.Generator().manual_seed(5), dtype=F64)
+    with torch.no_grad():
+        (m1, v1), (m2, v2) = gp.posterior(xq), back.posterior(xq)
+    assert torch.equal(m1, m2) and torch.equal(v1, v2)
+    assert torch.equal(back.prior_mean.constant, gp.prior_mean.constant)
+    assert SparseGP.load(path).num_inducing == 25
+    exact_path = tmp_path / "exact.pt"
+    MultiOutputGP(_data(), **KW).save(exact_path)
+    assert type(MultiOutputGP.load(exact_path)) is MultiOutputGP
+    with pytest.raises(ArtifactError, match=r"gp_model: expected one of \['sgpr'\]"):
+        SparseGP.load(exact_path)
+
+
+def test_fit_points_fits_on_a_seeded_subsample_and_predicts_with_all():
+    """fit_points = k: the bound fit() maximises is the collapsed bound of k of each run's
+    points (equal to that of a model built on just those points, same inducing inputs), the
+    inducing inputs are the same draw as without it, and the posterior uses all N points."""
+    from ptsf_torch.learning.sparse import _gather
+
+    data = _data(runs=2, n=200)
+    full = SparseGP(data, **KW, inducing_points=30)
+    sub = SparseGP(data, **KW, inducing_points=30, fit_points=80)
+    assert torch.equal(sub.inducing, full.inducing) and sub._fit_index.shape == (2, 80)
+    idx = sub._fit_index
+    only = SparseGP(
+        make_data(_gather(data.inputs, idx), _gather(data.targets, idx), [0.05, 0.05], BOX),
+        **KW,
+        inducing_points=30,
+    )
+    only.inducing = sub.inducing
+    with torch.no_grad():
+        only.prior_mean.constant.copy_(sub.prior_mean.constant)
+    torch.testing.assert_close(sub.neg_mll(), only.neg_mll(), rtol=1e-12, atol=0)
+    assert not torch.allclose(sub.neg_mll(), full.neg_mll())
+    xq = torch.zeros(2, 3, 3, dtype=F64)
+    with torch.no_grad():  # same hyperparameters: the posterior sees every point
+        torch.testing.assert_close(sub.posterior(xq)[0], full.posterior(xq)[0], rtol=0, atol=0)
+    assert SparseGP(data, **KW, inducing_points=30, fit_points=10**6)._fit_index is None
+    for bad in (0, 2.5, "8"):
+        with pytest.raises(ConfigError, match=r"fit_points: expected an integer >= 1 or null"):
+            SparseGP(data, **KW, fit_points=bad)
+
+
+def test_fit_runs_on_one_thread_and_restores_the_count(monkeypatch):
+    """SGPR's fit holds torch at one intra-op thread (M x M and M x block products) and gives
+    the caller's thread count back."""
+    seen = []
+    real = SparseGP.neg_mll
+    monkeypatch.setattr(
+        SparseGP,
+        "neg_mll",
+        lambda self, axes=None: seen.append(torch.get_num_threads()) or real(self),
+    )
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        SparseGP(_data(), **KW, inducing_points=10).fit(iterations=2, progress=False)
+        assert seen == [1, 1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
