@@ -575,7 +575,8 @@ def saved_gp_bound(cfg: DictConfig, setup: MonteCarloSetup, gp) -> ErrorBound:
     held-out measurements, drawn again from the config's data seed (the same points)."""
     if _gp_kind(cfg) == "exact":
         return error_bound(cfg, gp)
-    return _held_out_bound(cfg, gp, _training_data(cfg, setup))
+    data, _ = DATA_SOURCES[_data_source(cfg)](cfg, setup)
+    return _held_out_bound(cfg, gp, data)
 
 
 def default_box(setup: MonteCarloSetup) -> list[list[float]]:
