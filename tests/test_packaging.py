@@ -47,8 +47,9 @@ def test_listing_names_every_command_and_script():
 def test_unknown_command_exits_2_with_the_choices():
     out = _run("tarin")
     assert out.returncode == 2
-    assert "unknown command 'tarin' (expected one of train, report, bench, feasibility, collect)" in (
-        out.stderr
+    assert (
+        "unknown command 'tarin' (expected one of train, report, bench, feasibility, collect)"
+        in (out.stderr)
     )
     assert "ptsf-train" in out.stderr  # the list comes with it
 
