@@ -112,6 +112,13 @@ safety:
     drift_factor: 1.0  # kappa_d >= 0: nu += kappa_d * (fall of the link over the last hold interval,
                      # measured); >= 2 fed back through u and destabilised the loop (measured)
                      # both 0: the paper's filter (two_link_paper_literal)
+    kind: estimate   # estimate (constant + drift_factor above) | bound: the margin is nu from a bound
+                     # on the link's fall over one hold interval (safety/sampled_data.py margin_bound:
+                     # n = 2, barriers linear in q), a constant, drift factor 0. metrics.json
+                     # sampled_data_margin reports the margin in use and the bound either way
+    velocity_bound: null  # |dq_j| <= this on the bound's state box; null: the visited maximum (estimate
+                     # only: an a-posteriori bound for these runs)
+    input_bound: null     # |u_j| <= this; null: qp.u_max, else the visited maximum (estimate only)
   gains:
     c_last: 1.0      # c_n > 0
     floor: 1.0       # c_i >= floor (i < n), chosen per window from the state (Theorem 1)

@@ -173,12 +173,25 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict[str, ControllerS
         progress=cfg.progress,
         batch_size=OmegaConf.select(cfg, "sim.batch_size", default=None),
         on_fault=OmegaConf.select(cfg, "sim.on_fault", default="raise"),
-        sampled_data=plain(OmegaConf.select(cfg, "safety.sampled_data", default=None)),
+        **_sampled_data(cfg),
         fine_substeps=OmegaConf.select(cfg, "metrics.fine_substeps", default=10),
         fused_step=OmegaConf.select(cfg, "sim.fused_step", default=False),
         workers=OmegaConf.select(cfg, "sim.workers", default=1),
     )
     return setup, specs
+
+
+#: safety.sampled_data keys of the bound (study.margin); the others are SampledDataMargin's
+_MARGIN_BOUND_KEYS = ("kind", "velocity_bound", "input_bound")
+
+
+def _sampled_data(cfg: DictConfig) -> dict:
+    """``safety.sampled_data`` split into the margin's options and the bound's."""
+    node = plain(OmegaConf.select(cfg, "safety.sampled_data", default=None))
+    if node is None:
+        return {"sampled_data": None}
+    bound = {k: node.pop(k) for k in _MARGIN_BOUND_KEYS if k in node}
+    return {"sampled_data": node, "sampled_data_bound": bound or None}
 
 
 def _models(cfg: DictConfig, kw: dict) -> tuple:
@@ -260,8 +273,12 @@ def _qp_options(cfg: DictConfig, robot, barrier, kw: dict) -> dict:
 
 
 def _runs(cfg: DictConfig, family, reference, *, order: int, kw: dict):
-    """Per-run d (the family with seeded offsets) and initial states x0 ``(R, m*n)``."""
+    """Per-run d (the family with seeded offsets; a family with ``sample_runs``, e.g. a GP
+    prior sample, first draws its per-run members) and initial states x0 ``(R, m*n)``."""
     with config_path("uncertainty"):
+        draw = getattr(family, "sample_runs", None)
+        if draw is not None:
+            family = draw(cfg.runs, seeded(cfg.seed, 6))
         offsets = sample_offsets(
             cfg.runs, family.m, float(cfg.uncertainty.offset_width), seeded(cfg.seed, 1), **kw
         )

@@ -157,6 +157,8 @@ RANGES: dict[str, _Range] = {
     "safety.cap.dphi_max": _POS,
     "safety.cap.substeps": _Range(lo=1, integer=True),
     "safety.sampled_data.drift_factor": _NONNEG,
+    "safety.sampled_data.velocity_bound": _Range(lo=0, lo_open=True, listable=True, nullable=True),
+    "safety.sampled_data.input_bound": _Range(lo=0, lo_open=True, listable=True, nullable=True),
     "qp.slack_weight": _POS,
     "qp.u_min": _Range(listable=True, nullable=True),
     "qp.u_max": _Range(listable=True, nullable=True),
@@ -206,6 +208,7 @@ CHOICES: dict[str, tuple] = {
     "gp.optimizer": ("adam", "lbfgs"),
     "gp.variance_mode": ("exact", "cached"),
     "gp.model": ("exact", "sgpr"),  # learning.sparse.GP_MODELS
+    "safety.sampled_data.kind": ("estimate", "bound"),  # safety.sampled_data.MARGIN_KINDS
     "gp.mean.kind": ("zero", "constant", "function"),  # learning.means.PRIOR_MEANS
     "gp.mean.estimate": ("ml", "data_mean", "fixed"),  # learning.means.MEAN_ESTIMATES
     "bound.kind": ("lederer", "rkhs"),  # learning.bound.BOUNDS

@@ -38,6 +38,21 @@ where lambda_j is the GP noise variance used in the posterior (the regulariser o
 lbar_j = max(1, lambda_j), and sigma_j the posterior std (eq. 4). Gaussian noise of std s is
 s-sub-Gaussian, so R defaults to the data's noise std. There is no discretisation term (gamma =
 0). ``BOUNDS`` maps the two kinds to their constructors.
+
+**B from the data** (:func:`rkhs_norm_lower_bound`). B is the user's claim; the data refute a B
+that is too small. For any f in the RKHS and any lambda > 0, ||y - f(X)||^2 + lambda ||f||_k^2 >=
+lambda y^T (K + lambda I)^-1 y (the minimum of kernel ridge regression). With f = d_j - m_j and
+y - f(X) = eps the noise, and ||eps||^2 <= R^2 (N + 2 sqrt(N t) + 2 t), t = log(1/delta), with
+probability >= 1 - delta for R-sub-Gaussian noise (Hsu, Kakade and Zhang 2012, Theorem 1):
+
+    ||d_j - m_j||_k^2 >= max_lambda  y^T (K + lambda I)^-1 y - R^2 (N + 2 sqrt(N t) + 2 t) / lambda
+
+(y the targets minus the prior mean; maximised over a log grid of lambda where one
+eigendecomposition of K serves all runs and outputs, else taken at the GP's lambda). This is a
+lower bound on the B that d needs, at the same delta as the bound; ``from_rkhs`` refuses a
+``norm_bound`` below it. It also reports the posterior mean's own norm ||mu_j - m_j||_k =
+sqrt(alpha^T K alpha) (not a bound on ||d_j - m_j||: it includes fitted noise). See docs
+(concepts, "When the RKHS bound applies") for why a Gaussian RKHS cannot hold a constant.
 """
 
 from __future__ import annotations
@@ -59,7 +74,14 @@ from ptsf_torch.core.settings import (
 from ptsf_torch.learning.gp import POSTERIOR_BLOCK_ELEMENTS, MultiOutputGP, cache_of_runs
 from ptsf_torch.learning.kernels import kernel_from_sqdist, kernel_matrix, lipschitz_constant
 
-__all__ = ["ErrorBound", "beta_constant", "check_delta", "BOUNDS", "build_bound"]
+__all__ = [
+    "ErrorBound",
+    "beta_constant",
+    "check_delta",
+    "rkhs_norm_lower_bound",
+    "BOUNDS",
+    "build_bound",
+]
 
 
 def check_delta(delta: float, num_outputs: int) -> float:
@@ -175,10 +197,13 @@ class ErrorBound:
         noise_bound: float | Sequence[float] | None = None,
         delta: float = 0.01,
         num_outputs_union: int | None = None,
+        check_norm: bool = True,
     ) -> ErrorBound:
         """The RKHS-norm bound (module docstring) for ||d_j - m_j||_k <= ``norm_bound`` (one
         number or one per output) and ``noise_bound``-sub-Gaussian noise (None: the data's
-        noise std). ``delta`` in (0, 1/m) as for Lemma 1."""
+        noise std). ``delta`` in (0, 1/m) as for Lemma 1. ``check_norm``: refuse a
+        ``norm_bound`` below the data's lower bound (:func:`rkhs_norm_lower_bound`; False only
+        to study a deliberately wrong B)."""
         check_delta(delta, num_outputs_union or gp.num_outputs)
         dtype, device = gp.data.targets.dtype, gp.data.targets.device
         B = as_vector("norm_bound", norm_bound, gp.num_outputs, dtype=dtype, positive=True)
@@ -189,6 +214,9 @@ class ErrorBound:
             if not (Rn >= 0).all():
                 raise ValueRangeError(expected("noise_bound", "numbers >= 0", noise_bound))
         B, Rn = B.to(device), Rn.to(device)
+        needed = rkhs_norm_lower_bound(gp, noise_bound=Rn, delta=delta)
+        if check_norm:
+            _check_norm_bound(B, needed["lower_bound"], norm_bound)
         with torch.no_grad():
             lam = gp.noise.detach() + GP_JITTER  # (R, m): the regulariser of K + lambda I
             log_det = _log_det_regularised(gp).expand_as(lam)  # log det(K + lambda I)
@@ -201,6 +229,11 @@ class ErrorBound:
             "norm_bound": B.tolist(),
             "noise_bound": Rn.tolist(),
             "log_det": {"mean": info.mean(0).tolist(), "max": info.amax(0).tolist()},
+            "norm_needed": {
+                "lower_bound_max": needed["lower_bound"].amax(0).tolist(),
+                "posterior_mean_norm_max": needed["posterior_mean_norm"].amax(0).tolist(),
+                "how": needed["how"],
+            },
         }
         beta = float(scale.amax() ** 2)
         return cls(beta, zeros, zeros, zeros, zeros, zeros, delta, math.nan, "rkhs", scale, details)
@@ -254,6 +287,97 @@ class ErrorBound:
             "L_d": stats(self.L_d),
             "L_k": stats(self.L_k),
         }
+
+
+#: lambda grid of the RKHS-norm lower bound: this many log-spaced values per eigenvalue decade
+RKHS_LAMBDA_GRID = 241
+
+
+def rkhs_norm_lower_bound(
+    gp: MultiOutputGP, *, noise_bound: torch.Tensor, delta: float
+) -> dict[str, object]:
+    """The smallest RKHS norm ||d_j - m_j||_k the data allow (module docstring, "B from the
+    data"), ``(R, m)``, with probability >= 1 - ``delta``; and the posterior mean's norm
+    sqrt(alpha^T K alpha) ``(R, m)``. ``noise_bound (m,)``: R of the R-sub-Gaussian noise."""
+    with torch.no_grad():
+        y = gp.residual_targets().detach().permute(0, 2, 1)  # (R, m, N)
+        N = y.shape[-1]
+        lam_gp = (gp.noise.detach() + GP_JITTER).to(y)  # (R, m)
+        t = math.log(1.0 / delta)
+        eps2 = noise_bound.to(y) ** 2 * (N + 2 * math.sqrt(N * t) + 2 * t)  # (m,)
+        alpha = gp.posterior_cache()["alpha"].to(y).expand_as(y)
+        fit = (alpha * y).sum(-1)  # y^T (K + lambda I)^-1 y at the GP's lambda
+        mean_norm = (fit - lam_gp * alpha.pow(2).sum(-1)).clamp_min(0.0).sqrt()
+        best = fit - eps2 / lam_gp
+        how = "kernel ridge bound at the GP's noise variance"
+        spectrum = _shared_spectrum(gp, y)
+        if spectrum is not None:
+            e, y_rot = spectrum  # (N,), (R, m, N)
+            top = float(e.max()) + float(lam_gp.max())
+            lams = torch.logspace(
+                math.log10(float(lam_gp.min()) * 1e-3), math.log10(top * 1e3), RKHS_LAMBDA_GRID
+            ).to(y)
+            for lam in lams:  # (R, m) per lambda: bounded memory
+                value = (y_rot.pow(2) / (e + lam)).sum(-1) - eps2 / lam
+                best = torch.maximum(best, value)
+            how = "kernel ridge bound maximised over the regulariser (eigendecomposition of K)"
+    return {
+        "lower_bound": best.clamp_min(0.0).sqrt(),
+        "posterior_mean_norm": mean_norm,
+        "how": how + f"; noise norm bound at delta = {delta:g} (Hsu-Kakade-Zhang)",
+    }
+
+
+#: largest N for which a dense shared K is eigendecomposed for the RKHS-norm lower bound
+RKHS_DENSE_EIGH_POINTS = 4096
+
+
+def _shared_spectrum(gp: MultiOutputGP, y: torch.Tensor):
+    """Eigenvalues ``(N,)`` of the kernel matrix K shared by all runs and outputs and the
+    targets ``y (R, m, N)`` in its eigenbasis, or None where K is not shared (per-run inputs
+    or hyperparameters) or too large to decompose densely."""
+    hyper = [gp.lengthscale, gp.outputscale] + ([] if gp.rq_alpha is None else [gp.rq_alpha])
+    if not gp.data.shared_inputs or not all(bool((h == h[:1, :1]).all()) for h in hyper):
+        return None
+    cache = gp.posterior_cache()
+    kron = cache.get("kron")
+    if kron is not None:
+        lams = []
+        for u, ls in zip(kron.axes, kron.ls, strict=True):
+            lams.append(
+                torch.linalg.eigvalsh(torch.exp(-0.5 * ((u[:, None] - u[None, :]) / ls) ** 2))
+            )
+        e = (kron._outer([lam.clamp_min(0.0) for lam in lams]) * kron.s2).reshape(-1)
+        Y = y.reshape(*y.shape[:2], *kron.shape)
+        return e.to(y), kron._modes(Y, [Q.T for Q in kron.Q]).flatten(2)
+    if y.shape[-1] > RKHS_DENSE_EIGH_POINTS:
+        return None
+    X = gp.data.inputs[0]
+    ls = gp.lengthscale.detach()[0, 0]
+    rq = None if gp.rq_alpha is None else gp.rq_alpha.detach()[0, 0]
+    K = kernel_matrix(gp.kernel_name, X, X, ls, gp.outputscale.detach()[0, 0], rq)
+    e, V = torch.linalg.eigh(K.to(y))
+    return e.clamp_min(0.0), y @ V
+
+
+def _check_norm_bound(B: torch.Tensor, needed: torch.Tensor, given) -> None:
+    """A ValueRangeError naming ``rkhs_norm`` where ``B (m,)`` is below the data's lower bound
+    ``needed (R, m)`` in some run: the bound would rest on an assumption the data refute."""
+    worst = needed.amax(0)
+    if bool((B >= worst).all()):
+        return
+    j = int(torch.argmax(worst - B))
+    run = int(torch.argmax(needed[:, j]))
+    raise ValueRangeError(
+        expected(
+            "rkhs_norm",
+            f"a norm bound B >= {float(worst[j]):.4g} for output {j} (the smallest "
+            f"||d_{j} - m_{j}||_k consistent with the data of run {run} at the bound's delta; "
+            "a constant part of d is not in a Gaussian RKHS: give the GP a prior mean "
+            "(gp.mean) that absorbs it, or a larger B)",
+            given,
+        )
+    )
 
 
 def _gradient_points(gp: MultiOutputGP, samples: int, generator) -> torch.Tensor:

@@ -58,6 +58,7 @@ from ptsf_torch.sim.metrics import (
     window_reduction,
 )
 from ptsf_torch.sim.rollout import Fault, Rollout, between_samples, rollout
+from ptsf_torch.study.margin import margin_lines
 
 __all__ = [
     "MonteCarloSetup",
@@ -129,6 +130,8 @@ class MonteCarloSetup:
     on_fault: str = "raise"
     #: SampledDataMargin options (constant, drift_factor) of every filter; None: no margin
     sampled_data: dict | None = None
+    #: the sampled-data bound's options (kind, velocity_bound, input_bound; study.margin)
+    sampled_data_bound: dict | None = None
     #: re-check the PTSf rates on this many times finer grid of the held inputs (<= 1: off)
     fine_substeps: int = 10
     #: simulate supported filters with the fused step (control.fused: in-window steps as one
@@ -1388,6 +1391,7 @@ def summary_table(metrics: dict) -> str:
     for name, c in ctrls.items():
         lines += _assumption_lines(name, c)
     lines += _between_samples_lines(ctrls, kinds)
+    lines += margin_lines(metrics.get("sampled_data_margin"))
     lines += _window_notes(status)
     if "gp" in metrics:
         lines += _gp_lines(metrics["gp"])

@@ -29,6 +29,7 @@ from ptsf_torch.learning.gp import MultiOutputGP
 from ptsf_torch.learning.health import enforce, gp_health
 from ptsf_torch.sim.rollout import Rollout
 from ptsf_torch.study.experiment import MonteCarloSetup, gp_quality, run_controllers, write_results
+from ptsf_torch.study.margin import margin_report, prepare_margin
 
 __all__ = ["LearnedGP", "OutputOptions", "QualityOptions", "Results", "Study"]
 
@@ -141,6 +142,7 @@ class Study:
         gp_report, bound_map, artifacts = (
             self._gp_report(out_dir) if self.needs_gp else (None, None, None)
         )
+        margin = prepare_margin(self.setup)  # kind=bound: the margin, before any rollout
         rollouts = run_controllers(self.setup, self.controllers)
         o = self.output
         metrics = write_results(
@@ -157,6 +159,9 @@ class Study:
             bound_map=bound_map,
             animation=o.animation,
             array_dtype=o.array_dtype,
+        )
+        metrics["sampled_data_margin"] = margin_report(
+            self.setup, rollouts, self.controllers, margin
         )
         metrics["timings_s"]["total"] = time.perf_counter() - start
         rss = peak_rss_gib()

@@ -59,7 +59,9 @@ def test_beta_matches_dense_computation(layout, norm_bound, noise_bound, delta):
     with torch.no_grad():
         kron = "kron" in gp.posterior_cache()
     assert kron == (layout == "grid")  # grid: Kronecker eigenvalues; uniform: dense Cholesky
-    bound = ErrorBound.from_rkhs(gp, norm_bound=norm_bound, noise_bound=noise_bound, delta=delta)
+    bound = ErrorBound.from_rkhs(
+        gp, norm_bound=norm_bound, noise_bound=noise_bound, delta=delta, check_norm=False
+    )
     B = np.broadcast_to(np.asarray(norm_bound, dtype=float), (2,))
     Rn = np.broadcast_to(
         np.asarray(NOISE if noise_bound is None else noise_bound, dtype=float), (2,)
@@ -86,11 +88,11 @@ def test_beta_matches_dense_computation(layout, norm_bound, noise_bound, delta):
 
 def test_beta_kronecker_equals_dense_structure():
     """The same grid model with structure='dense' gives the same beta (Cholesky log det)."""
-    a = ErrorBound.from_rkhs(_gp("grid"), norm_bound=[1.0, 2.0])
+    a = ErrorBound.from_rkhs(_gp("grid"), norm_bound=[1.0, 2.0], check_norm=False)
     gp_dense = _gp("grid", structure="dense")
     with torch.no_grad():
         assert "L" in gp_dense.posterior_cache()
-    b = ErrorBound.from_rkhs(gp_dense, norm_bound=[1.0, 2.0])
+    b = ErrorBound.from_rkhs(gp_dense, norm_bound=[1.0, 2.0], check_norm=False)
     torch.testing.assert_close(a.scale, b.scale, rtol=1e-11, atol=0)
 
 
@@ -99,7 +101,7 @@ def test_beta_with_gp_noise_above_one_and_per_output_noise(layout):
     """lambda > 1 makes lbar = lambda (the log det term loses its N log(lbar/lambda) part); a GP
     noise different from the data noise: R defaults to the data noise, lambda is the GP's."""
     gp = _gp(layout, noise_std=[1.5, 0.3])
-    bound = ErrorBound.from_rkhs(gp, norm_bound=2.0)
+    bound = ErrorBound.from_rkhs(gp, norm_bound=2.0, check_norm=False)
     ref = _ref_scale(gp, [2.0, 2.0], [NOISE, NOISE], 0.01, [1.5**2, 0.3**2])
     torch.testing.assert_close(bound.scale, ref, rtol=1e-10, atol=1e-10)
 
@@ -113,7 +115,7 @@ def test_beta_default_noise_bound_is_the_data_noise_per_output(layout):
     gp = MultiOutputGP(data, lengthscale=LS, signal_std=SIGNAL)
     with torch.no_grad():
         assert "kron" not in gp.posterior_cache()
-    bound = ErrorBound.from_rkhs(gp, norm_bound=[2.0, 1.0], delta=0.02)
+    bound = ErrorBound.from_rkhs(gp, norm_bound=[2.0, 1.0], delta=0.02, check_norm=False)
     ref = _ref_scale(gp, [2.0, 1.0], [0.1, 0.3], 0.02, [0.1**2, 0.3**2])
     torch.testing.assert_close(bound.scale, ref, rtol=1e-10, atol=1e-10)
     assert bound.report()["noise_bound"] == pytest.approx([0.1, 0.3])
@@ -124,7 +126,7 @@ def test_beta_after_per_run_hyperparameters():
     gp = _gp("grid")
     ls = torch.tensor([0.4, 0.6, 0.9], dtype=F64).reshape(3, 1, 1, 1).expand(3, 2, 1, 1)
     gp.set_hyperparameters(lengthscale=ls.clone())
-    bound = ErrorBound.from_rkhs(gp, norm_bound=1.0)
+    bound = ErrorBound.from_rkhs(gp, norm_bound=1.0, check_norm=False)
     X = gp.data.inputs[0]
     for r, lr in enumerate([0.4, 0.6, 0.9]):
         ref = _ref_beta(X, NOISE**2, 1.0, NOISE, 0.01, ls=lr)
@@ -135,7 +137,7 @@ def test_beta_after_per_run_hyperparameters():
 # ------------------------------------------------------------------------------------- eta
 def test_eta_scales_per_output_and_run():
     gp = _gp("uniform")
-    bound = ErrorBound.from_rkhs(gp, norm_bound=[1.0, 5.0])
+    bound = ErrorBound.from_rkhs(gp, norm_bound=[1.0, 5.0], check_norm=False)
     g = torch.Generator().manual_seed(1)
     sigma = torch.rand(3, 4, 5, 2, generator=g, dtype=F64)
     eta = bound.eta(sigma)
@@ -241,7 +243,7 @@ def test_too_small_norm_bound_is_flagged():
     imap = InputMap("x1", 1, 2)
     y = f(imap.to_state(X).expand(runs, -1, -1)) + 0.1 * torch.randn(runs, 6, 1, generator=g)
     gp = MultiOutputGP(make_data(X, y, [0.1], box), lengthscale=LS, signal_std=SIGNAL)
-    small = ErrorBound.from_rkhs(gp, norm_bound=1e-3 * 1000.0)
+    small = ErrorBound.from_rkhs(gp, norm_bound=1e-3 * 1000.0, check_norm=False)
     out = uniform_check(gp, small, f, imap, resolution=201)
     assert out["coverage"] < 1.0
     assert out["worst"]["value"] > 1.0
@@ -297,11 +299,81 @@ def test_delta_range(delta):
 
 def test_delta_just_below_one_over_m_is_accepted():
     gp = _gp("grid")
-    bound = ErrorBound.from_rkhs(gp, norm_bound=1.0, delta=0.49)
+    bound = ErrorBound.from_rkhs(gp, norm_bound=1.0, delta=0.49, check_norm=False)
     ref = _ref_scale(gp, [1.0, 1.0], [NOISE, NOISE], 0.49, [NOISE**2] * 2)
     torch.testing.assert_close(bound.scale, ref, rtol=1e-10, atol=1e-10)
     # m = 1 model: delta up to (not incl.) 1
     gp1, _, _ = _rkhs_setup(1, 0, runs=2)
-    ErrorBound.from_rkhs(gp1, norm_bound=1.0, delta=0.9)
+    ErrorBound.from_rkhs(gp1, norm_bound=1.0, delta=0.9, check_norm=False)
     with pytest.raises(ValueRangeError, match=r"^delta"):
         ErrorBound.from_rkhs(gp1, norm_bound=1.0, delta=1.0)
+
+
+# ------------------------------------------------------------- B from the data (lower bound)
+def _tiny_gp(X, y, noise=0.1):
+    box = torch.tensor([[-3.0, 3.0]], dtype=F64)
+    return MultiOutputGP(make_data(X, y, [noise], box), lengthscale=LS, signal_std=SIGNAL)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_rkhs_norm_lower_bound_closed_form_on_a_tiny_case(shared):
+    """Three points, one output: with eps^2 = R^2 (N + 2 sqrt(N t) + 2 t), t = log(1/delta),
+    the bound is max over the lambda grid of y^T (K + lambda I)^-1 y - eps^2 / lambda (shared
+    inputs: the grid of rkhs_norm_lower_bound) or its value at the GP's lambda (per-run inputs);
+    the posterior mean's norm is sqrt(alpha^T K alpha)."""
+    from ptsf_torch.learning.bound import RKHS_LAMBDA_GRID, rkhs_norm_lower_bound
+
+    X = torch.tensor([[[-1.0], [0.2], [1.5]]], dtype=F64)
+    y = torch.tensor([[[2.0], [-1.0], [3.0]]], dtype=F64)
+    if not shared:
+        X, y = torch.cat([X, X + 0.1]), torch.cat([y, 2 * y])
+    gp = _tiny_gp(X, y)
+    delta, R = 0.05, torch.tensor([0.1], dtype=F64)
+    out = rkhs_norm_lower_bound(gp, noise_bound=R, delta=delta)
+    N, t = 3, math.log(1 / delta)
+    eps2 = 0.01 * (N + 2 * math.sqrt(N * t) + 2 * t)
+    lam_gp = 0.01 + JITTER
+    for r in range(X.shape[0]):
+        K = ref_kernel("rbf", X[r], X[r], LS, SIGNAL**2).numpy()
+        yr = y[r, :, 0].numpy()
+
+        def value(lam, K=K, yr=yr):
+            return float(yr @ np.linalg.solve(K + lam * np.eye(N), yr)) - eps2 / lam
+
+        if shared:
+            top = float(np.linalg.eigvalsh(K).max()) + lam_gp
+            grid = np.logspace(math.log10(lam_gp * 1e-3), math.log10(top * 1e3), RKHS_LAMBDA_GRID)
+            ref = max([value(lam_gp)] + [value(lam) for lam in grid])
+        else:
+            ref = value(lam_gp)
+        assert float(out["lower_bound"][r, 0]) == pytest.approx(math.sqrt(max(ref, 0.0)), rel=1e-8)
+        alpha = np.linalg.solve(K + lam_gp * np.eye(N), yr)
+        mean_norm = math.sqrt(float(alpha @ K @ alpha))
+        assert float(out["posterior_mean_norm"][r, 0]) == pytest.approx(mean_norm, rel=1e-8)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_rkhs_norm_lower_bound_is_below_the_true_norm_and_not_vacuous(seed):
+    """Functions of known RKHS norm 3 on a 12-point grid: the lower bound is <= 3 in every run
+    (sound) and above 1 (informative)."""
+    gp, f, _ = _rkhs_setup(1, seed, runs=20, norm=3.0, n_per_axis=12, layout="grid", noise=0.05)
+    from ptsf_torch.learning.bound import rkhs_norm_lower_bound
+
+    out = rkhs_norm_lower_bound(gp, noise_bound=torch.tensor([0.05], dtype=F64), delta=0.01)
+    low = out["lower_bound"][:, 0]
+    assert (low <= f.norms + 1e-9).all() and (low > 1.0).all()
+
+
+def test_a_norm_bound_below_the_data_lower_bound_is_refused():
+    """rkhs_norm below what the data need: a ValueRangeError naming rkhs_norm with both
+    numbers, before any bound is built; at or above the lower bound it is accepted."""
+    from ptsf_torch.learning.bound import rkhs_norm_lower_bound
+
+    gp, f, _ = _rkhs_setup(1, 0, runs=4, norm=3.0, n_per_axis=12, layout="grid", noise=0.05)
+    low = rkhs_norm_lower_bound(gp, noise_bound=torch.tensor([0.05], dtype=F64), delta=0.01)
+    need = float(low["lower_bound"].max())
+    with pytest.raises(ValueRangeError, match=r"^rkhs_norm: expected a norm bound B >= ") as info:
+        ErrorBound.from_rkhs(gp, norm_bound=0.5 * need, noise_bound=0.05)
+    assert f"{need:.4g}" in str(info.value) and f"(got {0.5 * need!r})" in str(info.value)
+    ok = ErrorBound.from_rkhs(gp, norm_bound=need * 1.0001, noise_bound=0.05)
+    assert ok.details["norm_needed"]["lower_bound_max"][0] == pytest.approx(need)

@@ -8,11 +8,11 @@ import pytest
 import torch
 
 from ptsf_torch.control.controllers import SafetyFilterController, ZeroModel
-from ptsf_torch.core.exceptions import ValueRangeError
+from ptsf_torch.core.exceptions import ConfigError, ValueRangeError
 from ptsf_torch.dynamics.systems import IntegratorChain, Plant
 from ptsf_torch.safety import BarrierChain, GainPolicy, SafetyQP, WindowSchedule
 from ptsf_torch.safety.barriers import LinearBarrier
-from ptsf_torch.safety.sampled_data import SampledDataMargin
+from ptsf_torch.safety.sampled_data import SampledDataMargin, margin_bound
 from ptsf_torch.sim.rollout import rollout
 
 D = torch.float64
@@ -217,3 +217,100 @@ def test_the_drift_margin_history_restarts_at_a_window_start_and_a_rollout_start
     fall = ((A0 @ u).squeeze(-1) - b0) - ((A1 @ u).squeeze(-1) - b1)
     assert (fall > 1e-3).any()
     torch.testing.assert_close(qp.b_given[0] - b1, torch.full_like(b1, c0), rtol=0, atol=1e-12)
+
+
+# ------------------------------------------------------------------ the bound on the fall
+def _bound_case(d_true, *, V=(2.0, 3.0), U=(5.0, 4.0), kappa=0.5, dt=1e-3):
+    system = IntegratorChain(2, 2)
+    barrier = LinearBarrier([[1.0, 0.0], [1.0, 1.0]], [0.5, 0.2])
+    box = torch.tensor([[-1.0, 1.0], [-2.0, 2.0]], dtype=D)
+    out = margin_bound(
+        barrier=barrier,
+        system=system,
+        model=None,
+        d_true=d_true,
+        position_box=box,
+        velocity_bound=list(V),
+        input_bound=list(U),
+        dt=dt,
+        kappa=kappa,
+        runs=1,
+        safety_factor=2.0,
+    )
+    return system, barrier, box, out
+
+
+def test_margin_bound_against_hand_computation():
+    """q'' = u + c (f = 0, g = I, d constant): L_F = 0, d bound 2|c|, S_i = 2 |a_i|^T U +
+    |a_i|^T 2|c|, nu_i = dt (K^2 |a_i|^T V + 2 K S_i) and h units nu / K^2."""
+    c = torch.tensor([0.3, -0.7], dtype=D)
+    _, _, _, out = _bound_case(lambda x: c.expand(*x.shape[:-1], 2))
+    K, dt = 0.5 / 1e-3, 1e-3
+    a = torch.tensor([[1.0, 0.0], [1.0, 1.0]], dtype=D)
+    V, U = torch.tensor([2.0, 3.0], dtype=D), torch.tensor([5.0, 4.0], dtype=D)
+    S = 2 * (a.abs() @ U) + a.abs() @ (2 * c.abs())
+    ref = dt * (K**2 * (a.abs() @ V) + 2 * K * S)
+    torch.testing.assert_close(torch.tensor(out["per_row"], dtype=D), ref, rtol=1e-9, atol=0)
+    assert out["value"] == pytest.approx(float(ref.max()))
+    assert out["h_units"] == pytest.approx(float(ref.max()) / K**2)
+
+
+def test_margin_bound_covers_the_fall_over_a_hold_interval():
+    """Soundness: from random states of the box with random held inputs |u_j| <= U_j, the
+    last link psi_i = K^2 h_i + 2 K a_i^T dq + a_i^T (f + g u) (c_1 phi = c_2 phi = K, phi
+    frozen) falls by at most nu_i over one hold interval of the true flow q'' = u + d(q)."""
+    amp = torch.tensor([3.0, 2.0], dtype=D)
+
+    def d_true(x):
+        return amp * torch.sin(2.0 * x[..., :2])
+
+    system, barrier, box, out = _bound_case(d_true)
+    K, dt = 0.5 / 1e-3, 1e-3
+    a = barrier.normals.to(D)
+    g = torch.Generator().manual_seed(3)
+    n = 20000
+    V, U = torch.tensor([2.0, 3.0], dtype=D), torch.tensor([5.0, 4.0], dtype=D)
+    q = box[:, 0] + torch.rand(n, 2, generator=g, dtype=D) * (box[:, 1] - box[:, 0])
+    dq = (2 * torch.rand(n, 2, generator=g, dtype=D) - 1) * V
+    u = (2 * torch.rand(n, 2, generator=g, dtype=D) - 1) * U
+
+    def psi(q, dq):
+        h = q @ a.T + barrier.offsets.to(D)
+        return K**2 * h + 2 * K * dq @ a.T + u @ a.T  # f = 0, g = I, no model
+
+    x = torch.cat([q, dq], -1)
+    plant = Plant(system, d_true)
+    start = psi(q, dq)
+    for _ in range(10):  # RK4 substeps of the hold interval
+        h = dt / 10
+        k1 = plant(x, u)
+        k2 = plant(x + h / 2 * k1, u)
+        k3 = plant(x + h / 2 * k2, u)
+        k4 = plant(x + h * k3, u)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    fall = (start - psi(x[:, :2], x[:, 2:])).abs().amax(0)
+    nu = torch.tensor(out["per_row"], dtype=D)
+    assert (fall <= nu).all(), (fall, nu)
+    assert (fall >= 0.2 * nu).all()  # not vacuous: the velocity term dominates and is attained
+
+
+def test_margin_bound_refuses_a_nonlinear_barrier_and_missing_boxes():
+    class Curved(LinearBarrier):
+        def curvature(self, x1, v):
+            return (v * v).sum(-1, keepdim=True).expand(*x1.shape[:-1], self.dim)
+
+    with pytest.raises(ConfigError, match="^kind: .*not linear"):
+        margin_bound(
+            barrier=Curved([[1.0, 0.0]], [0.0]),
+            system=IntegratorChain(2, 2),
+            model=None,
+            d_true=lambda x: torch.zeros(*x.shape[:-1], 2, dtype=D),
+            position_box=torch.tensor([[-1.0, 1.0], [-1.0, 1.0]], dtype=D),
+            velocity_bound=1.0,
+            input_bound=1.0,
+            dt=1e-3,
+            kappa=0.5,
+            runs=1,
+        )
+    with pytest.raises(ValueRangeError, match="^velocity_bound"):
+        _bound_case(lambda x: x[..., :2] * 0, V=(1.0, -1.0))
