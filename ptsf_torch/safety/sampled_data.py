@@ -70,7 +70,7 @@ __all__ = ["SampledDataMargin", "margin_bound", "MARGIN_KINDS"]
 MARGIN_KINDS = ("estimate", "bound")
 
 #: sample points of the state box for the suprema of :func:`margin_bound`
-MARGIN_BOUND_SAMPLES = 4096
+MARGIN_BOUND_SAMPLES = 1024
 
 
 class SampledDataMargin:

@@ -71,7 +71,9 @@ def test_every_uncertainty_instantiates(compose_cfg, name):
     robot = [f"robot={name}"] if name in _options("robot") else []
     cfg = compose_cfg([f"uncertainty={name}", *robot])
     family = instantiate(cfg.uncertainty.model)
-    assert isinstance(family, SinusoidalUncertainty) or name == "panda"
+    assert isinstance(family, SinusoidalUncertainty) or name in ("panda", "gp_sample")
+    if hasattr(family, "sample_runs"):  # a GP prior family draws its members first
+        family = family.sample_runs(3, torch.Generator().manual_seed(0))
     member = family.with_offset(torch.zeros(3, family.m, dtype=torch.float64))
     x = torch.zeros(3, 5, 2 * family.m, dtype=torch.float64)
     assert member(x).shape == (3, 5, family.m)

@@ -38,6 +38,7 @@ def test_gp_sample_coverage_is_at_least_one_minus_m_delta(compose_cfg, tmp_path)
     assert gp["uniform_coverage"] >= required and gp["uniform_coverage_ok"]
     assert gp["worst_ratio"]["value"] < 1.0
     assert gp["prior_mean"]["estimate"] == "fixed"
+    assert min(gp["test_rmse"]) > 0.05  # each run's d is a draw, not the mean c alone
 
 
 @pytest.mark.slow
