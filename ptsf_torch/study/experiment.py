@@ -58,7 +58,7 @@ from ptsf_torch.sim.metrics import (
     window_reduction,
 )
 from ptsf_torch.sim.rollout import Fault, Rollout, between_samples, rollout
-from ptsf_torch.study.margin import margin_lines
+from ptsf_torch.study.margin import margin_lines, note_visited
 
 __all__ = [
     "MonteCarloSetup",
@@ -132,6 +132,9 @@ class MonteCarloSetup:
     sampled_data: dict | None = None
     #: the sampled-data bound's options (kind, velocity_bound, input_bound; study.margin)
     sampled_data_bound: dict | None = None
+    #: per-joint maxima of |dq| and |u| the filters visited (study.margin.note_visited; shared
+    #: by the batches' subsets): the box of the a-posteriori sampled-data bound
+    visited: dict = field(default_factory=dict)
     #: re-check the PTSf rates on this many times finer grid of the held inputs (<= 1: off)
     fine_substeps: int = 10
     #: simulate supported filters with the fused step (control.fused: in-window steps as one
@@ -152,6 +155,7 @@ class MonteCarloSetup:
             gp=None if self.gp is None else self.gp.subset(index),
             bound=None if self.bound is None else self.bound.subset(index),
             timings=self.timings,
+            visited=self.visited,
         )
 
     def _d_subset(self):
@@ -878,6 +882,8 @@ def _reduce_controller(part, name, ro, offset: int, q_ref, out: _Outputs) -> dic
         if between is None:  # a batch of BatchedRollouts (or a rollout from elsewhere)
             between, seconds = _timed_between(part, ro, h, name=name)
             part.timings["between_samples"] = part.timings.get("between_samples", 0.0) + seconds
+    if out.specs is not None and out.specs[name].filter:
+        note_visited(part.visited, ro, m)
     red = {
         "runs": ro.runs,
         "summary": reduce_rollout(

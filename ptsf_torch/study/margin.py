@@ -18,7 +18,7 @@ from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.settings import LIPSCHITZ_SAFETY_FACTOR
 from ptsf_torch.safety.sampled_data import MARGIN_KINDS, margin_bound
 
-__all__ = ["prepare_margin", "margin_report", "margin_lines"]
+__all__ = ["prepare_margin", "margin_report", "margin_lines", "note_visited"]
 
 
 def _options(setup) -> dict:
@@ -98,7 +98,7 @@ def _listed(value) -> list:
     return list(value) if isinstance(value, list | tuple) else [value]
 
 
-def margin_report(setup, rollouts, specs, bound: dict | None) -> dict:
+def margin_report(setup, bound: dict | None) -> dict:
     """metrics.json ``sampled_data_margin``: the margin in use (kind, value), the bound's value
     (psi and h units) and how it was derived (``bound``: prepare_margin's, else computed now
     from the visited box when the user gave none)."""
@@ -116,7 +116,7 @@ def margin_report(setup, rollouts, specs, bound: dict | None) -> dict:
     }
     if bound is None:
         try:
-            bound = _a_posteriori(setup, rollouts, specs, opts)
+            bound = _a_posteriori(setup, opts)
         except ConfigError as err:
             out["bound_value"] = None
             out["bound_note"] = str(err)
@@ -132,21 +132,26 @@ def margin_report(setup, rollouts, specs, bound: dict | None) -> dict:
     return out
 
 
-def _a_posteriori(setup, rollouts, specs, opts) -> dict:
+def note_visited(visited: dict, rollout, m: int) -> None:
+    """Fold a filter's rollout (one batch) into the per-joint maxima of |dq| and |u|
+    (``visited``: keys ``dq``, ``u``, each a list of m numbers; non-finite entries skipped)."""
+    for key, values in (("dq", rollout.x[..., m : 2 * m]), ("u", rollout.u)):
+        flat = values.detach().reshape(-1, m).abs()
+        flat = torch.where(torch.isfinite(flat), flat, torch.zeros_like(flat))
+        now = flat.amax(0).to(torch.float64).cpu()
+        old = visited.get(key)
+        visited[key] = (now if old is None else torch.maximum(torch.as_tensor(old), now)).tolist()
+
+
+def _a_posteriori(setup, opts) -> dict:
     """The bound for the box the filters visited (velocity and input bounds not given)."""
-    if not isinstance(rollouts, dict):
-        raise ConfigError(expected("rollouts", "in memory (sim.batch_size null)", "streamed"))
-    m = setup.system.block_dim
-    filters = [name for name, spec in specs.items() if spec.filter and name in rollouts]
     velocity, inputs = opts.get("velocity_bound"), opts.get("input_bound")
-    if velocity is None or inputs is None:
-        if not filters:
-            raise ConfigError(expected("controllers", "a filter for the visited box", list(specs)))
-        dq = torch.cat([rollouts[n].x[..., m : 2 * m].reshape(-1, m) for n in filters])
-        u = torch.cat([rollouts[n].u.reshape(-1, m) for n in filters])
-        dq, u = dq[torch.isfinite(dq).all(-1)], u[torch.isfinite(u).all(-1)]
-        velocity = velocity if velocity is not None else dq.abs().amax(0).clamp_min(1e-9).tolist()
-        inputs = inputs if inputs is not None else u.abs().amax(0).clamp_min(1e-9).tolist()
+    if (velocity is None or inputs is None) and not setup.visited:
+        raise ConfigError(expected("controllers", "a filter for the visited box", None))
+    if velocity is None:
+        velocity = [max(v, 1e-9) for v in setup.visited["dq"]]
+    if inputs is None:
+        inputs = [max(v, 1e-9) for v in setup.visited["u"]]
     result = _bound(setup, velocity, inputs)
     result["box_source"] = "visited by the filters (a posteriori)"
     return result

@@ -160,9 +160,7 @@ class Study:
             animation=o.animation,
             array_dtype=o.array_dtype,
         )
-        metrics["sampled_data_margin"] = margin_report(
-            self.setup, rollouts, self.controllers, margin
-        )
+        metrics["sampled_data_margin"] = margin_report(self.setup, margin)
         metrics["timings_s"]["total"] = time.perf_counter() - start
         rss = peak_rss_gib()
         metrics["peak_rss_gib"] = None if math.isnan(rss) else rss  # NaN: not measurable here

@@ -13,7 +13,7 @@ from ptsf_torch.app.compose import build_setup, train_gp
 from ptsf_torch.app.config import config_dir
 from ptsf_torch.control.export import ExportedController
 from ptsf_torch.core.exceptions import ConfigError
-from ptsf_torch.study.margin import margin_report, prepare_margin
+from ptsf_torch.study.margin import margin_report, note_visited, prepare_margin
 
 TINY = [
     "+experiment=two_link",
@@ -63,13 +63,15 @@ def test_bound_kind_needs_the_velocity_and_input_box():
 
 
 def test_estimate_report_carries_the_a_posteriori_bound_of_the_visited_box():
-    setup, specs = _setup()
+    setup, _ = _setup()
     assert prepare_margin(setup) is None  # the estimate stays the margin in use
     x = torch.zeros(2, 5, 4, dtype=torch.float64)
     x[..., 2:] = torch.tensor([3.0, -4.0], dtype=torch.float64)
     u = torch.full((2, 5, 2), 50.0, dtype=torch.float64)
-    rollouts = {"ptsgpc": SimpleNamespace(x=x, u=u)}
-    out = margin_report(setup, rollouts, {"ptsgpc": specs["ptsgpc"]}, None)
+    x[1, 2, 3] = float("nan")  # a non-finite entry (a failed run) is skipped
+    note_visited(setup.visited, SimpleNamespace(x=x, u=u), 2)
+    note_visited(setup.visited, SimpleNamespace(x=x / 2, u=u * 0.5), 2)  # a second batch
+    out = margin_report(setup, None)
     assert out["kind"] == "estimate" and out["value"] == 0.1 and out["drift_factor"] == 1.0
     assert out["value_h_units"] == pytest.approx(0.1 * (1e-3 / 0.5) ** 2)
     consts = out["bound"]["constants"]
