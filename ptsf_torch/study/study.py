@@ -35,6 +35,7 @@ from ptsf_torch.study.experiment import (
     run_controllers,
     write_results,
 )
+from ptsf_torch.study.margin import margin_report, prepare_margin
 
 __all__ = ["LearnedGP", "OutputOptions", "QualityOptions", "Results", "Study"]
 
@@ -147,6 +148,7 @@ class Study:
         gp_report, bound_map, artifacts = (
             self._gp_report(out_dir) if self.needs_gp else (None, None, None)
         )
+        margin = prepare_margin(self.setup)  # kind=bound: the margin, before any rollout
         rollouts = run_controllers(self.setup, self.controllers)
         o = self.output
         metrics = write_results(
@@ -167,6 +169,7 @@ class Study:
         plant = plant_record(self.setup, rollouts)  # another simulator's plant (sim.mujoco_plant)
         if plant is not None:
             metrics["plant"] = plant
+        metrics["sampled_data_margin"] = margin_report(self.setup, margin)
         metrics["timings_s"]["total"] = time.perf_counter() - start
         rss = peak_rss_gib()
         metrics["peak_rss_gib"] = None if math.isnan(rss) else rss  # NaN: not measurable here
