@@ -86,6 +86,7 @@ from pathlib import Path
 import torch
 
 from ptsf_torch.core.exceptions import ConfigError, ValueRangeError, expected
+from ptsf_torch.safety.feasibility import raise_gains
 from ptsf_torch.safety.qp_enumerate import EnumeratedQP
 
 __all__ = ["ExportedController", "export_controller", "load_controller", "warm_up"]
@@ -166,6 +167,8 @@ class ExportedController(torch.nn.Module):
         self.has_fixed = pol.fixed is not None
         self.register_buffer("fixed", torch.as_tensor(fixed, dtype=dt).reshape(-1))
         self.register_buffer("c_last", torch.as_tensor(pol.c_last, dtype=dt))
+        self.feasible_policy = pol.kind == "feasible"
+        self.feasibility_margin = float(pol.feasibility_margin)
         cap = chain.cap
         self.cap_relative = cap.kind == "relative"
         self.kappa, self.cap_dt = float(cap.kappa), float(cap.effective_dt(chain.dt))
@@ -186,6 +189,11 @@ class ExportedController(torch.nn.Module):
         self.register_buffer(
             "u_fallback", torch.zeros(self.m, dtype=dt).clamp(self.qp.lo, self.qp.hi)
         )
+        self.has_u_min, self.has_u_max = qp.u_min is not None, qp.u_max is not None
+        for name in ("u_min", "u_max"):
+            bound = getattr(qp, name)
+            value = torch.zeros(self.m, dtype=dt) if bound is None else bound.to(dt).clone()
+            self.register_buffer(name + "_bound", value.expand(self.m).clone())
         self._select_run(run)
         R = self.runs
         zeros = torch.zeros(R, self.dh, dtype=dt)
@@ -418,11 +426,44 @@ class ExportedController(torch.nn.Module):
         )
 
     @torch.jit.export
+    def policy_gains(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        """c_1 ``(R, d_h)`` of the controller's gain policy at ``(t, x)`` in the current window:
+        Theorem 1's rule (:meth:`window_gains`), raised by the ``feasible`` policy's LP where
+        the rule's gains leave the QP at (t, x) without a solution with margin rho
+        (safety.feasibility.raise_gains, the function the library calls). The LP's data are
+        the last link at c_1 = 0 and c_1 = 1 with phi uncapped (phi(t0) = 1 at a window
+        start), as BarrierChain._feasible_first_gains."""
+        rule = self.window_gains(x)
+        if not self.feasible_policy:
+            return rule
+        f, g = self.f_and_g(x)
+        mu, eta = self.model(x)
+        keep = (self.c1, self.c2, self.s_cap)
+        self.c2 = self.c_last.expand_as(rule).clone()
+        self.s_cap = torch.full_like(rule, math.inf)
+        self.c1 = torch.zeros_like(rule)
+        A, b0, _ = self.constraint(t, x, f, g, mu, eta)
+        self.c1 = torch.ones_like(rule)
+        _, b1, _ = self.constraint(t, x, f, g, mu, eta)
+        self.c1, self.c2, self.s_cap = keep
+        u_min: torch.Tensor | None = None
+        u_max: torch.Tensor | None = None
+        if self.has_u_min:
+            u_min = self.u_min_bound
+        if self.has_u_max:
+            u_max = self.u_max_bound
+        c, _ = raise_gains(
+            A, -b0, b0 - b1, rule, self.ceiling, self.feasibility_margin, self.nu0, u_min, u_max
+        )
+        return c
+
+    @torch.jit.export
     def start_window(self, k: int, t: float, x: torch.Tensor, c1: torch.Tensor | None = None):
-        """Enter window ``k`` at time ``t``: c_1 from Theorem 1's rule or the host's ``c1
-        (R, d_h)``, c_2 = c_last, and the phi cap s_cap by bisection (safety.chain). Rows
-        with a non-finite state get c_1 = NaN (failed) until :meth:`_engage` gives them gains
-        (only for the rule's gains; the host's ``c1`` is used as given)."""
+        """Enter window ``k`` at time ``t``: c_1 from the gain policy (:meth:`policy_gains`)
+        or the host's ``c1 (R, d_h)``, c_2 = c_last, and the phi cap s_cap by bisection
+        (safety.chain). Rows with a non-finite state get c_1 = NaN (failed) until
+        :meth:`_engage` gives them gains (only for the policy's gains; the host's ``c1`` is
+        used as given)."""
         if k < 0 or k >= len(self.Ts):
             form = "a window index in [0, " + str(len(self.Ts)) + ")"
             raise ValueError("k: expected " + form + " (got " + str(k) + ")")
@@ -431,7 +472,7 @@ class ExportedController(torch.nn.Module):
             self._check_rows("c1", c1, x, self.dh)
         self.window = k
         if c1 is None:
-            gain = self.window_gains(x)
+            gain = self.policy_gains(t, x)
             pending = ~(torch.isfinite(x).all(-1) & torch.isfinite(gain).all(-1))
             self.has_pending = bool(pending.any())
             if self.has_pending:
@@ -444,12 +485,13 @@ class ExportedController(torch.nn.Module):
         self.c2 = self.c_last.expand_as(gain).clone()
         self._phi_cap()
 
-    def _engage(self, x: torch.Tensor) -> None:
+    def _engage(self, t: float, x: torch.Tensor) -> None:
         """Rows still without gains in this window (non-finite state at its start) whose state
-        is now finite: c_1 by the theorem1 rule from this state, and their phi cap."""
+        is now finite: c_1 by the gain policy from this (t, x) (:meth:`policy_gains`), and
+        their phi cap."""
         ready = self.pending & torch.isfinite(x).all(-1)
         if bool(ready.any()):
-            gain = self.window_gains(x)
+            gain = self.policy_gains(t, x)
             self.c1 = torch.where(ready.unsqueeze(-1), gain, self.c1)
             self._phi_cap()
             self.pending = self.pending & ~ready
@@ -529,7 +571,7 @@ class ExportedController(torch.nn.Module):
             if k != self.window:
                 self.start_window(k, t, x, None)
             elif self.has_pending:
-                self._engage(x)
+                self._engage(t, x)
             u, slack, infeasible, failed, _, _ = self._window_step(t, x, u_nom)
         return self._fallback(x, u, slack, infeasible, failed)
 

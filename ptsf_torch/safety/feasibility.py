@@ -38,8 +38,9 @@ import numpy as np
 import torch
 
 from ptsf_torch.core.settings import FARKAS_TOL
+from ptsf_torch.safety.lp import simplex
 
-__all__ = ["farkas_certificate", "feasible_gains", "stack_bounds"]
+__all__ = ["farkas_certificate", "feasible_gains", "raise_gains", "stack_bounds"]
 
 
 def stack_bounds(
@@ -84,6 +85,85 @@ def farkas_certificate(A: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, 
     return torch.as_tensor(feasible, device=A.device), torch.as_tensor(y).to(b)
 
 
+@torch.jit.script
+def _gain_lp(
+    a: torch.Tensor,
+    rhs: torch.Tensor,
+    k1: torch.Tensor,
+    lo: torch.Tensor,
+    hi: torch.Tensor,
+    u_min: torch.Tensor | None,
+    u_max: torch.Tensor | None,
+    raise_gains: bool,
+) -> tuple[torch.Tensor, int]:
+    """One run's LP in z = (p, q, d) >= 0, u = p - q, c = lo + d (module docstring):
+    -a_i u - k1_i d_i <= rhs_i, d <= hi - lo, the input bounds; min sum d_i / lo_i. Without
+    ``raise_gains`` d is absent (the feasibility of the QP at c = lo). ``(d (d_h,), status)``."""
+    dh, m = a.shape[0], a.shape[1]
+    nd = dh if raise_gains else 0
+    rows = [torch.cat([-a, a, -torch.diag(k1)[:, :nd]], 1)]
+    rhs_all = [rhs]
+    if raise_gains:
+        rows.append(
+            torch.cat([torch.zeros(dh, 2 * m, dtype=a.dtype), torch.eye(dh, dtype=a.dtype)], 1)
+        )
+        rhs_all.append(hi - lo)
+    eye = torch.eye(m, dtype=a.dtype)
+    box = torch.cat([eye, -eye, torch.zeros(m, nd, dtype=a.dtype)], 1)
+    if u_max is not None:
+        rows.append(box)
+        rhs_all.append(u_max)
+    if u_min is not None:
+        rows.append(-box)
+        rhs_all.append(-u_min)
+    cost = torch.cat([torch.zeros(2 * m, dtype=a.dtype), 1.0 / lo.clamp_min(1e-12)[:nd]])
+    z, status = simplex(cost, torch.cat(rows, 0), torch.cat(rhs_all, 0), 1e-11, 500)
+    return z[2 * m :], status
+
+
+@torch.jit.script
+def raise_gains(
+    A: torch.Tensor,
+    k0: torch.Tensor,
+    k1: torch.Tensor,
+    c_low: torch.Tensor,
+    c_high: float,
+    margin: float,
+    link_margin: float,
+    u_min: torch.Tensor | None,
+    u_max: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``feasible`` policy's gains ``c (R, d_h)`` and ``feasible (R,)`` (module docstring)
+    for ``A (R, d_h, m)``, ``k0, k1, c_low (R, d_h)``: per run, c = c_low exactly where the
+    QP at c_low has a solution with every row's margin rho_i = ``margin`` ||a_i|| +
+    ``link_margin``; else the LP's minimal raise; c = c_low
+    and feasible False where no gains in [c_low, max(c_high, c_low)] give one, or where an
+    input is not finite. The library (:func:`feasible_gains`) and the exported controller
+    both call this function."""
+    rho = margin * torch.linalg.vector_norm(A, 2.0, [-1]) + link_margin
+    c = c_low.clone()
+    feasible = torch.ones(A.shape[0], dtype=torch.bool)
+    finite = torch.isfinite(A).flatten(1).all(1) & torch.isfinite(
+        torch.cat([k0, k1, c_low, rho], 1)
+    ).all(1)
+    for r in range(A.shape[0]):
+        if not bool(finite[r]):
+            feasible[r] = False
+            continue
+        lo = c_low[r]
+        hi = lo.clamp_min(c_high)
+        rhs = k0[r] + k1[r] * lo - rho[r]
+        _, status = _gain_lp(A[r], rhs, k1[r], lo, hi, u_min, u_max, False)
+        if status == 0:
+            continue
+        d, status = _gain_lp(A[r], rhs, k1[r], lo, hi, u_min, u_max, True)
+        if status == 0:
+            c[r] = torch.minimum(lo + d.clamp_min(0.0), hi)
+        else:
+            feasible[r] = False
+    return c, feasible
+
+
 def feasible_gains(
     A: torch.Tensor,
     k0: torch.Tensor,
@@ -99,42 +179,27 @@ def feasible_gains(
     """Gains ``c (R, d_h)`` in [c_low, c_high] for which a_i u + k0_i + c_i k1_i >= rho ||a_i|| +
     nu has a solution u within the input bounds (module docstring; ``margin`` = rho,
     ``link_margin`` = nu, the sampled-data margin the QP adds, safety.sampled_data), with
-    ``A (R, d_h, m)``,
-    ``k0, k1, c_low (R, d_h)``. Returns (c, feasible ``(R,)``, certificate ``(R, d_h + k_box)``):
-    where no such gains exist, c = c_low and the certificate is the Farkas vector of the QP at
-    c_low (zero elsewhere)."""
+    ``A (R, d_h, m)``, ``k0, k1, c_low (R, d_h)``: c = c_low where c_low already does (no gain
+    is raised), else the least raise (:func:`raise_gains`, exact simplex). Returns (c, feasible
+    ``(R,)``, certificate ``(R, d_h + k_box)``): where no such gains exist, c = c_low and the
+    certificate is the Farkas vector of the QP at c_low (zero elsewhere)."""
     R, dh, m = A.shape
-    norms = A.norm(dim=-1)
-    An = A.detach().cpu().numpy()
-    K0, K1 = k0.detach().cpu().numpy(), k1.detach().cpu().numpy()
-    lo = c_low.detach().cpu().numpy()
-    rho = margin * norms.detach().cpu().numpy() + link_margin
-    ub = [
-        (None if u_min is None else float(u_min[i]), None if u_max is None else float(u_max[i]))
-        for i in range(m)
-    ]
-    c = lo.copy()
-    feasible = np.ones(R, dtype=bool)
-    for r in range(R):
-        # variables z = (u, c); constraints -a_i u - k1_i c_i <= k0_i - rho_i
-        A_ub = np.hstack([-An[r], -np.diag(K1[r])])
-        b_ub = K0[r] - rho[r]
-        cost = np.concatenate([np.zeros(m), 1.0 / np.maximum(lo[r], 1e-12)])
-        bounds = ub + [(float(lo[r, i]), max(float(c_high), float(lo[r, i]))) for i in range(dh)]
-        from scipy.optimize import linprog
-
-        res = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs")
-        if res.status == 0:
-            c[r] = np.maximum(res.x[m:], lo[r])
-        else:
-            feasible[r] = False
-    c_t = torch.as_tensor(c).to(c_low)
+    cpu = torch.device("cpu")
+    bounds = [None if v is None else v.detach().to(cpu, torch.float64) for v in (u_min, u_max)]
+    c, feasible = raise_gains(
+        *(v.detach().to(cpu, torch.float64) for v in (A, k0, k1, c_low)),
+        float(c_high),
+        float(margin),
+        float(link_margin),
+        *bounds,
+    )
+    feasible = feasible.to(A.device)
     cert = torch.zeros(R, dh + (0 if u_min is None else m) + (0 if u_max is None else m)).to(k0)
     bad = ~feasible
     if bad.any():
-        idx = torch.as_tensor(np.nonzero(bad)[0], device=A.device)
+        idx = torch.nonzero(bad).squeeze(1)
         rhs = link_margin - (k0[idx] + c_low[idx] * k1[idx])
         Ab, bb = stack_bounds(A[idx], rhs, u_min, u_max)
         _, y = farkas_certificate(Ab, bb)
         cert[idx] = y
-    return c_t, torch.as_tensor(feasible, device=A.device), cert
+    return c.to(c_low), feasible, cert

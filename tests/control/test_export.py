@@ -287,7 +287,7 @@ def test_overflow_of_u_for_finite_inputs_is_flagged(loaded):
 
 def test_row_non_finite_at_a_window_start_engages_at_its_next_finite_state(loaded):
     """A run whose state is NaN at the window's first step gets no gains then; at its next
-    finite state it gets the theorem1 gains of that state, and its u is the library-equivalent
+    finite state it gets the gains of the policy (feasible: the LP) at that state, and its u is the library-equivalent
     window step with those gains (the other run keeps its window-start gains)."""
     setup, module = loaded
     x = setup.x0.clone()
@@ -296,8 +296,9 @@ def test_row_non_finite_at_a_window_start_engages_at_its_next_finite_state(loade
     module.reset()
     assert module(0.0, bad)[3].tolist() == [False, True]
     c1_run0 = module.c1[0].clone()
-    failed = [module(0.001 * i, x)[3].tolist() for i in (1, 2)]
-    expected_c1 = module.window_gains(x)[1]
+    failed = [module(0.001, x)[3].tolist()]
+    expected_c1 = module.policy_gains(0.001, x)[1]
+    failed.append(module(0.002, x)[3].tolist())
     assert torch.equal(module.c1[0], c1_run0) and torch.equal(module.c1[1], expected_c1)
     # the drift margin's history of run 1 is the failed step's constraint: one more failed step
     assert failed == [[False, True], [False, False]]
@@ -305,7 +306,7 @@ def test_row_non_finite_at_a_window_start_engages_at_its_next_finite_state(loade
 
 def test_a_pending_row_engages_once_at_its_first_finite_state(loaded):
     """A row NaN at the window's first step and at the next one stays without gains (it is not
-    engaged from a non-finite state); at its first finite state it gets that state's theorem1
+    engaged from a non-finite state); at its first finite state it gets that state's policy
     gains and keeps them at the later steps of the window (they are not re-chosen per step)."""
     setup, module = loaded
     x = setup.x0.clone()
@@ -318,7 +319,8 @@ def test_a_pending_row_engages_once_at_its_first_finite_state(loaded):
     assert module(0.0, bad)[3].tolist() == [False, True]
     assert module(0.001, bad)[3].tolist() == [False, True] and bool(module.c1[1].isnan().all())
     module(0.002, x)
-    engaged = module.window_gains(x)[1]
+    engaged = module.policy_gains(0.002, x)[1]
+    assert not torch.equal(engaged, module.window_gains(x)[1])  # the LP raised a gain
     assert torch.equal(module.c1[1], engaged)
     module(0.003, later)
     assert torch.equal(module.c1[1], engaged) and not module.has_pending
