@@ -3,6 +3,13 @@ of the single-robot PTSGPC filter (ptsf_torch.control.export), loaded from disk 
 of the default experiment, one step timed at a time; in the same run the fused library controller
 (ptsf_torch.control.fused: window starts on the library path, the rest one scripted call) and the library
 controller for comparison.
+
+**Parity with a finished study** (:func:`recorded_parity`, ``python -m ptsf_torch.app.bench_export
+RUN_DIR``): each filter controller of a run folder is exported (``load_run(...).controller``),
+loaded from disk and driven only by the recorded ``(t, x)`` of every run and step of
+rollouts.npz; the result is max |u_artefact - u_recorded| [N m] over all of them, window starts
+included (the artefact chooses the gains itself, by the run's gain policy). Exact parity needs
+a study saved with ``output.array_dtype=float64`` (float32 arrays round the states).
 """
 
 from __future__ import annotations
@@ -17,7 +24,13 @@ import torch
 from ptsf_torch.dynamics.systems import Plant
 from ptsf_torch.sim.rollout import rollout
 
-__all__ = ["Timed", "exported_step_item", "exported_step_markdown", "step_stats"]
+__all__ = [
+    "Timed",
+    "exported_step_item",
+    "exported_step_markdown",
+    "recorded_parity",
+    "step_stats",
+]
 
 
 class Timed:
@@ -94,7 +107,7 @@ def exported_step_item(cfg, steps: int, build) -> dict:
         "fused": step_stats(fused.times, setup),
         "export_s": export_s,
         "artefact_bytes": size,
-        "note": "the artefact chooses window-start gains by the theorem1 rule (ptsf_torch.control.export)",
+        "note": "the artefact chooses window-start gains by the run's gain policy (feasible: its LP)",
     }
 
 
@@ -118,3 +131,56 @@ def exported_step_markdown(res: dict) -> str:
         f"\nexport (script + save): {item['export_s']:.2f} s, artefact {item['artefact_bytes'] / 1e6:.2f} MB"
     )
     return "\n".join(lines)
+
+
+def replay(module, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The artefact ``module`` driven by the states ``x (R, T + 1, n)`` at the times ``t
+    (T + 1,)``: its ``u (R, T, m)`` and ``failed (R, T)`` at the first T states (reset first)."""
+    module.reset()
+    us, failed = [], []
+    for k in range(x.shape[1] - 1):
+        u, _, _, bad = module(float(t[k]), x[:, k].contiguous())
+        us.append(u)
+        failed.append(bad)
+    return torch.stack(us, 1), torch.stack(failed, 1)
+
+
+def recorded_parity(run_dir, names: list[str] | None = None) -> dict[str, dict]:
+    """Per filter controller of the finished run in ``run_dir`` (all that export, or
+    ``names``): ``max_abs_du`` [N m] between the artefact driven by the recorded (t, x) and
+    the recorded u (module docstring), ``steps`` compared and ``failed`` steps of the
+    artefact; a controller the artefact cannot hold gives ``{"error": message}``."""
+    from ptsf_torch.app.runs import load_run
+    from ptsf_torch.control.controllers import SafetyFilterController
+    from ptsf_torch.control.export import export_controller, load_controller
+    from ptsf_torch.core.exceptions import ConfigError
+
+    run = load_run(run_dir)
+    out: dict[str, dict] = {}
+    for name in names or run.controllers:
+        ctrl = run.controller(name)
+        if not isinstance(ctrl, SafetyFilterController):
+            continue
+        ro = run.rollout(name)
+        with tempfile.TemporaryDirectory() as tmp:
+            try:
+                module = load_controller(export_controller(ctrl, Path(tmp) / f"{name}.pt"))
+            except ConfigError as err:
+                out[name] = {"error": str(err)}
+                continue
+        with torch.no_grad():
+            u, failed = replay(module, ro.t, ro.x)
+        out[name] = {
+            "max_abs_du": float((u - ro.u).abs().max()),
+            "steps": int(u.shape[0] * u.shape[1]),
+            "failed": int(failed.sum()),
+        }
+    return out
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    for folder in sys.argv[1:]:
+        print(folder, json.dumps(recorded_parity(folder), indent=1))

@@ -182,7 +182,8 @@ def feasible_gains(
     ``A (R, d_h, m)``, ``k0, k1, c_low (R, d_h)``: c = c_low where c_low already does (no gain
     is raised), else the least raise (:func:`raise_gains`, exact simplex). Returns (c, feasible
     ``(R,)``, certificate ``(R, d_h + k_box)``): where no such gains exist, c = c_low and the
-    certificate is the Farkas vector of the QP at c_low (zero elsewhere)."""
+    certificate is the Farkas vector of the QP at c_low (zero elsewhere, and for a run with
+    non-finite data: c = c_low, feasible False)."""
     R, dh, m = A.shape
     cpu = torch.device("cpu")
     bounds = [None if v is None else v.detach().to(cpu, torch.float64) for v in (u_min, u_max)]
@@ -195,7 +196,8 @@ def feasible_gains(
     )
     feasible = feasible.to(A.device)
     cert = torch.zeros(R, dh + (0 if u_min is None else m) + (0 if u_max is None else m)).to(k0)
-    bad = ~feasible
+    data = torch.cat([A.flatten(1), k0, k1, c_low], 1)
+    bad = ~feasible & torch.isfinite(data).all(1)  # a certificate needs finite data
     if bad.any():
         idx = torch.nonzero(bad).squeeze(1)
         rhs = link_margin - (k0[idx] + c_low[idx] * k1[idx])
