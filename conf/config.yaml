@@ -118,8 +118,10 @@ safety:
     margin: 0.1
     ceiling: null     # null: kappa / dt
     fixed: null      # or a list of constant c_1..c_{n-1}
-    kind: feasible   # theorem1 (the rule above, from the state) | feasible (raise c_1 where needed so
-                     # that the window-start QP is feasible, an LP per run; Farkas certificate if not)
+    kind: feasible   # theorem1 (the rule above, from the state) | feasible (keep the rule's c_1 where
+                     # the window-start QP has a solution with feasibility_margin, else raise it the
+                     # least to get one: an exact LP per run; Farkas certificate if none exists;
+                     # feasibility at the window start only, not for all x)
     feasibility_margin: 1.0  # feasible policy: margin [input units per normalised QP row] at t0
 
 qp:

@@ -14,22 +14,22 @@ TorchScript code only (no Python pickles of library objects, no Hydra, cvxpy or 
   or, for simulation only, the oracle's exact sinusoidal d (mu = d, eta = 0: the fused step of
   the oracle ablation, control.fused);
 - the barrier chain for n = 2 in closed form (a linear barrier h = N q + o): the window
-  schedule, the blow-up phi with its cap (relative: kappa / dt, or absolute), the gains;
+  schedule, the blow-up phi with its cap (relative: kappa / dt, or absolute), the gain policy
+  (theorem1 or feasible, below);
 - the sampled-data margin (constant + drift factor) and the QP solved exactly by enumeration
   (safety.qp_enumerate).
 
-**Window starts.** At the first step of a window the artefact chooses the gains itself with
-Theorem 1's closed-form rule (safety.gains, ``kind="theorem1"``): c_1 = clamp((1 + margin)
-max(0, -dh/h) + margin, floor, ceiling), c_2 = c_last, then the phi cap by the same 80-step
-bisection as the library. The library's default ``kind="feasible"`` policy raises c_1 further
-where the window-start QP would be infeasible; it solves an LP (SciPy HiGHS) that is not in the
-artefact. A host that wants those gains computes them itself (e.g. with
-``ptsf_torch.safety.feasibility.feasible_gains``, or offline) and passes them at the window
-start: ``start_window(k, t, x, c1)`` (c1 ``(R, d_h)``), then keeps calling ``forward``; without
-it the exported controller uses the theorem1 gains, which equal the feasible policy's wherever
-that policy did not need to raise them (see ``window_gains``). After the last window ends
-(t >= t0 + T_pre of the last window) the artefact, like the library, stays in the last window
-with phi frozen at its cap: the constraint of the capped chain keeps being enforced.
+**Window starts.** At the first step of a window the artefact chooses the gains itself, by the
+controller's gain policy (safety.gains): c_1 by Theorem 1's closed-form rule (c_1 = clamp((1 +
+margin) max(0, -dh/h) + margin, floor, ceiling)), c_2 = c_last, and for ``kind="feasible"``
+the LP of safety.feasibility (:meth:`policy_gains`): c_1 is kept where the window-start QP has
+a solution with margin rho and raised by the least amount where it has not, solved by the exact
+simplex of safety.lp, the function the library calls (one implementation: the same gains).
+Then the phi cap by the same 80-step bisection as the library. A host may pass gains of its own
+at the window start: ``start_window(k, t, x, c1)`` (c1 ``(R, d_h)``), then keep calling
+``forward``. After the last window ends (t >= t0 + T_pre of the last window) the artefact,
+like the library, stays in the last window with phi frozen at its cap: the constraint of the
+capped chain keeps being enforced.
 
 **Runs.** A GP (and the oracle's per-run offset) holds one posterior per Monte Carlo run, so
 the artefact of an R-run study filters exactly R robots, row r with run r's GP (``runs``; an
@@ -50,7 +50,7 @@ offset) any number of rows is accepted (``any_runs``), the same from a window st
 - Non-finite x in a row, or a non-finite computed u (e.g. overflow) for finite inputs: that row
   is ``failed`` and gets the fallback u. A row whose state is non-finite at a window's first
   step has no gains yet: it is failed until its first finite state in that window, where its
-  c_1 is chosen by the theorem1 rule from that state (phi then already grown: c_1 phi(s) >=
+  c_1 is chosen by the gain policy from that (t, x) (phi then already grown: c_1 phi(s) >=
   c_1). Rows with finite inputs are computed exactly as without the checks. With the
   sampled-data margin's drift term on, the step after a failed step of a row is failed
   too (the margin's history is the failed step's constraint, as in the library).

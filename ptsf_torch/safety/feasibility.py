@@ -15,21 +15,32 @@ fixed c_2 (safety.chain):
 
     h*_{3,i}(u) = k0_i + c_i k1_i + a_i u,   k1_i = (phi' + c_2 phi^2) h_i + phi dh_i/dt
 
-so "the tightened QP is feasible" is linear in (u, c). :func:`feasible_gains` solves the LP
+so "the tightened QP is feasible" is linear in (u, c). Per run, with rho_i = rho ||a_i|| + nu
+(rho: ``feasibility_margin``, input units per normalised row; nu: the sampled-data constant the
+QP adds), :func:`feasible_gains` keeps c = c_low (Theorem 1's gains, GainPolicy) **exactly**
+where the QP at c_low already has a solution u with a_i u + k0_i + c_low,i k1_i >= rho_i (a
+phase-1 LP), and only where it has not (infeasible, or feasible with less than that margin)
+solves
 
     min_{u, c}  sum_i c_i / c_low,i
-    s.t.        a_i u + k1_i c_i >= -k0_i + rho ||a_i||     (every barrier row)
+    s.t.        a_i u + k1_i c_i >= -k0_i + rho_i     (every barrier row)
                 c_low <= c <= c_high,  u_min <= u <= u_max
 
-per run: c_low is Theorem 1's gain (c_i > max{0, -dh_i/h_i}, GainPolicy), so any solution keeps
-the theorem's condition, raises only the gains that must rise (typically the barrier opposite the
-one the state sits on: its link is relaxed by a larger c, since k1 > 0 far inside its set), and
-leaves a margin rho (input units, per normalised row) so that the QP stays feasible over the first
-steps while phi and the state move. Without such gains the rule's gains are kept and the Farkas
-certificate of the tightened QP at those gains is returned.
+so any solution keeps the theorem's condition (c >= c_low), raises a gain only where needed
+(typically the barrier opposite the one the state sits on: its link is relaxed by a larger c,
+since k1 > 0 far inside its set), and leaves the margin rho so that the QP stays feasible over
+the first steps while phi and the state move. What it gives is feasibility **at the window
+start (t0, x(t0))** with that margin, not for all x and t in the window, which Theorem 1
+assumes: the study's certified rate checks feasibility along the run. With the default rho =
+1 N m the rule's gains of the two-link experiment lack the margin at every window start
+(measured: every run raised, at both starts), so the policy raises c_1 there. Without such
+gains the rule's gains are kept and the Farkas certificate of the tightened QP at those gains
+is returned.
 
-The LPs run on the CPU with SciPy's HiGHS (only at window starts: two LPs of ~d_h + m variables
-per run and window).
+The LPs (d_h + 2 m variables) are solved exactly by the simplex of safety.lp (TorchScript, two
+phases, Bland's rule), in :func:`raise_gains`, which the exported controller (control.export)
+calls too: the study's and the artefact's gains are one computation. The Farkas certificate
+(a diagnostic for infeasible runs and the feasibility tool) uses SciPy's HiGHS.
 """
 
 from __future__ import annotations

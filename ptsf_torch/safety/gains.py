@@ -12,10 +12,13 @@ c_n > 0 is a constant from the configuration.
 Two policies (``kind``, ``GAIN_POLICIES``):
 
 - ``theorem1``: the rule above, per barrier, from the state alone (the paper);
-- ``feasible``: the rule's gains (or the ``fixed`` ones) as lower bounds, raised where needed so that the tightened QP at
-  the window start is feasible with a margin (an LP per run, safety.feasibility; order n = 2).
-  Where no such gains exist the rule's gains are kept and the Farkas certificate of the
-  infeasible constraint set is recorded (``BarrierChain.infeasibility_certificate``).
+- ``feasible``: the rule's gains (or the ``fixed`` ones) as lower bounds, kept exactly where the
+  tightened QP at the window start has a solution with the margin ``feasibility_margin`` and
+  raised by the least amount where it has not (infeasible, or closer than that margin), so
+  that it has one (an LP per run, solved exactly, safety.feasibility; order n = 2). This gives
+  feasibility at the window start only, not for all x and t in the window. Where no such
+  gains exist the rule's gains are kept and the Farkas certificate of the infeasible
+  constraint set is recorded (``BarrierChain.infeasibility_certificate``).
 """
 
 from __future__ import annotations
