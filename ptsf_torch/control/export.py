@@ -86,22 +86,13 @@ from pathlib import Path
 import torch
 
 from ptsf_torch.core.exceptions import ConfigError, ValueRangeError, expected
+from ptsf_torch.dynamics.robots.two_link_terms import f_and_g as closed_f_and_g
+from ptsf_torch.safety.blowup import dphi_tensor, phi_tensor
 from ptsf_torch.safety.feasibility import raise_gains
+from ptsf_torch.safety.gains import theorem1_gains
 from ptsf_torch.safety.qp_enumerate import EnumeratedQP
 
 __all__ = ["ExportedController", "export_controller", "load_controller", "warm_up"]
-
-
-def _phi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
-    """safety.blowup.phi for a tensor ``s`` (same operations: tensor / tensor division)."""
-    rest = T - s
-    ratio = torch.full_like(rest, T) / rest
-    return ratio**2 + alpha * s**2
-
-
-def _dphi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
-    """safety.blowup.dphi (``float / tensor`` is ``reciprocal(tensor) * float`` in Python)."""
-    return torch.reciprocal((T - s) ** 3) * (2 * T**2) + 2 * alpha * s
 
 
 def _dtype_name(x: torch.Tensor) -> str:
@@ -150,8 +141,7 @@ class ExportedController(torch.nn.Module):
         for name in ("amplitude", "frequency", "phase", "offset"):
             self.register_buffer(f"ref_{name}", getattr(ref, name).detach().clone())
         self.register_buffer("kgains", nominal.gains.detach().clone())  # (2, m)
-        a1, a2, a3, g1, g2 = controller.system._constants()
-        self.a1, self.a2, self.a3, self.g1, self.g2 = a1, a2, a3, g1, g2
+        self.k = [float(v) for v in controller.system._constants()]
         self.register_buffer("normals", chain.barrier.normals.detach().clone())
         self.register_buffer("offsets", chain.barrier.offsets.detach().clone())
         self._gp_buffers(controller.model, controller.qp.m, chain.barrier.dim)
@@ -347,23 +337,9 @@ class ExportedController(torch.nn.Module):
 
     @torch.jit.export
     def f_and_g(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """f ``(R, 2)``, g ``(R, 2, 2)`` of the two-link arm (robots.TwoLinkArm.f_and_g)."""
-        q1, q2, dq1, dq2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
-        c2 = torch.cos(q2)
-        m12 = self.a3 + self.a2 * c2
-        m11 = self.a1 + 2 * self.a2 * c2
-        m22 = torch.full_like(c2, self.a3)
-        h = self.a2 * torch.sin(q2)
-        C0, C1 = -h * dq2 * (2 * dq1 + dq2), h * dq1 * dq1
-        c12 = torch.cos(q1 + q2)
-        G0, G1 = self.g1 * torch.cos(q1) + self.g2 * c12, self.g2 * c12
-        inv_det = 1.0 / (m11 * m22 - m12 * m12)
-        g = torch.stack([m22, -m12, -m12, m11], -1).mul(inv_det.unsqueeze(-1)).unflatten(-1, (2, 2))
-        w0, w1 = C0 + G0, C1 + G1
-        f = -torch.stack(
-            [g[..., 0, 0] * w0 + g[..., 0, 1] * w1, g[..., 1, 0] * w0 + g[..., 1, 1] * w1], -1
-        )
-        return f, g
+        """f ``(R, 2)``, g ``(R, 2, 2)`` of the two-link arm (robots.two_link_terms.f_and_g, the
+        function robots.TwoLinkArm.f_and_g calls)."""
+        return closed_f_and_g(x, self.k)
 
     @torch.jit.export
     def model(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -403,10 +379,12 @@ class ExportedController(torch.nn.Module):
         """The bisection predicate of safety.blowup.PhiCap.time."""
         if self.cap_relative:
             rate = self.kappa / self.cap_dt
-            return (c_max * _phi(s, T, self.alpha) >= rate) | (
-                c_max * _dphi(s, T, self.alpha) >= rate**2
+            return (c_max * phi_tensor(s, T, self.alpha) >= rate) | (
+                c_max * dphi_tensor(s, T, self.alpha) >= rate**2
             )
-        return (_phi(s, T, self.alpha) >= self.phi_max) | (_dphi(s, T, self.alpha) >= self.dphi_max)
+        return (phi_tensor(s, T, self.alpha) >= self.phi_max) | (
+            dphi_tensor(s, T, self.alpha) >= self.dphi_max
+        )
 
     @torch.jit.export
     def window_gains(self, x: torch.Tensor) -> torch.Tensor:
@@ -414,16 +392,10 @@ class ExportedController(torch.nn.Module):
         q, dq = x[..., : self.m], x[..., self.m :]
         h = q @ self.normals.T + self.offsets
         dh = dq @ self.normals.T
-        safe_h = torch.where(h != 0, h, torch.ones_like(h))
-        blow = torch.where(dh < 0, torch.full_like(h, math.inf), torch.zeros_like(h))
-        bound = torch.where(h != 0, -dh / safe_h, blow).clamp_min(0.0)
         if self.has_fixed:
             return self.fixed[0].expand_as(h).clone()
-        return torch.clamp(
-            (1 + self.gain_margin) * bound + self.gain_margin,
-            min=self.floor,
-            max=max(self.ceiling, self.floor),
-        )
+        c, _ = theorem1_gains(h, dh, self.gain_margin, self.floor, self.ceiling)
+        return c
 
     @torch.jit.export
     def policy_gains(self, t: float, x: torch.Tensor) -> torch.Tensor:
@@ -526,8 +498,8 @@ class ExportedController(torch.nn.Module):
         s = torch.full([], t - t0, dtype=x.dtype)
         s_eff = torch.minimum(s, self.s_cap)
         frozen = s >= self.s_cap
-        dp = torch.where(frozen, torch.zeros_like(s_eff), _dphi(s_eff, T, self.alpha))
-        p = _phi(s_eff, T, self.alpha)
+        dp = torch.where(frozen, torch.zeros_like(s_eff), dphi_tensor(s_eff, T, self.alpha))
+        p = phi_tensor(s_eff, T, self.alpha)
         c1, c2 = self.c1, self.c2
         h_n = Jdq + c1 * p * h1
         Lh = torch.zeros(R, self.dh, dtype=x.dtype) + c1 * dp * h1 + c1 * p * Jdq

@@ -54,27 +54,50 @@ import torch
 from ptsf_torch.core.exceptions import ConfigError, ValueRangeError, expected
 from ptsf_torch.core.settings import PHI_ABSOLUTE_CAP, PHI_RATE_KAPPA
 
-__all__ = ["phi", "dphi", "WindowSchedule", "cap_time", "PhiCap", "CAP_KINDS", "WINDOW_TIME_TOL"]
+__all__ = [
+    "phi",
+    "dphi",
+    "phi_tensor",
+    "dphi_tensor",
+    "WindowSchedule",
+    "cap_time",
+    "PhiCap",
+    "CAP_KINDS",
+    "WINDOW_TIME_TOL",
+]
 
 #: times closer than this [s] count as equal when deciding whether a window starts or ends within
 #: a simulated horizon (round-off of t0 + T_pre and of k * dt, far below any control period)
 WINDOW_TIME_TOL = 1e-9
 
 
-def phi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
-    """phi at elapsed window time ``s`` (any shape), eq. (8); valid for 0 <= s < T."""
+def phi_tensor(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
+    """phi at elapsed window times ``s`` (a tensor, any shape), eq. (8); TorchScript-compatible
+    (the exported controller calls it too). tensor / tensor is a correctly rounded division, so
+    phi(t0) = 1 exactly (``float / tensor`` is computed as float * reciprocal(tensor), 1 ulp
+    below 1 for some T)."""
     rest = T - s
-    if isinstance(rest, torch.Tensor):
-        # tensor / tensor: a correctly rounded division, so phi(t0) = 1 exactly (``float /
-        # tensor`` is computed as float * reciprocal(tensor), 1 ulp below 1 for some T)
-        ratio = torch.as_tensor(T, dtype=rest.dtype, device=rest.device) / rest
-    else:
-        ratio = T / rest
-    return ratio**2 + alpha * s**2
+    return (torch.full_like(rest, T) / rest) ** 2 + alpha * s**2
+
+
+def dphi_tensor(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
+    """Exact time derivative of eq. (8) for a tensor ``s``; TorchScript-compatible. Written as
+    reciprocal(tensor) * float, the operation Python's ``float / tensor`` performs."""
+    return torch.reciprocal((T - s) ** 3) * (2 * T**2) + 2 * alpha * s
+
+
+def phi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
+    """phi at elapsed window time ``s`` (a tensor of any shape, or a float), eq. (8); valid for
+    0 <= s < T."""
+    if isinstance(s, torch.Tensor):
+        return phi_tensor(s, T, alpha)
+    return (T / (T - s)) ** 2 + alpha * s**2
 
 
 def dphi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
-    """Exact time derivative of eq. (8)."""
+    """Exact time derivative of eq. (8) (``s`` a tensor or a float)."""
+    if isinstance(s, torch.Tensor):
+        return dphi_tensor(s, T, alpha)
     return 2 * T**2 / (T - s) ** 3 + 2 * alpha * s
 
 

@@ -23,6 +23,7 @@ Two policies (``kind``, ``GAIN_POLICIES``):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -31,7 +32,7 @@ import torch
 from ptsf_torch.core.exceptions import ValueRangeError, expected
 from ptsf_torch.core.settings import GAIN_CEILING, GAIN_FEASIBILITY_MARGIN, GAIN_FLOOR, GAIN_MARGIN
 
-__all__ = ["GainPolicy", "GAIN_POLICIES"]
+__all__ = ["GainPolicy", "GAIN_POLICIES", "theorem1_gains"]
 
 #: gain policies (``GainPolicy.kind``)
 GAIN_POLICIES = ("theorem1", "feasible")
@@ -47,6 +48,19 @@ def _positive_numbers(value, *, scalar: bool = False) -> bool:
     except (TypeError, ValueError, RuntimeError):
         return False
     return t.numel() > 0 and bool(torch.isfinite(t).all() and (t > 0).all())
+
+
+def theorem1_gains(
+    h: torch.Tensor, dh: torch.Tensor, margin: float, floor: float, ceiling: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rule's gains c ``(R, d_h)`` and Theorem 1's bound max{0, -dh/h} ``(R, d_h)`` from
+    h_i(t0), dh_i(t0) (module docstring; h = 0 with dh < 0 gives an infinite bound).
+    TorchScript-compatible: the exported controller calls it too."""
+    safe_h = torch.where(h != 0, h, torch.ones_like(h))
+    blow = torch.where(dh < 0, torch.full_like(h, math.inf), torch.zeros_like(h))
+    bound = torch.where(h != 0, -dh / safe_h, blow).clamp_min(0.0)
+    c = torch.clamp((1 + margin) * bound + margin, min=floor, max=max(ceiling, floor))
+    return c, bound
 
 
 @dataclass
@@ -96,21 +110,10 @@ class GainPolicy:
         theorem's condition is violated (capped) for each entry. ``default_ceiling`` applies when
         ``ceiling`` is None (the chain passes kappa / dt)."""
         ceiling = default_ceiling if self.ceiling is None else self.ceiling
-        bound = torch.where(
-            h != 0,
-            -dh / torch.where(h != 0, h, torch.ones_like(h)),
-            torch.where(dh < 0, torch.inf, 0.0),
-        )
-        bound = bound.clamp_min(0.0)
+        c, bound = theorem1_gains(h, dh, float(self.margin), float(self.floor), float(ceiling))
         if self.fixed is not None:
             c = torch.as_tensor(self.fixed, dtype=h.dtype, device=h.device)
             c = (c[i] if c.ndim else c).expand_as(h).clone()
-        else:
-            c = torch.clamp(
-                (1 + self.margin) * bound + self.margin,
-                min=self.floor,
-                max=max(ceiling, self.floor),
-            )
         violated = ~(c > bound)
         return c, violated
 

@@ -21,6 +21,7 @@ from ptsf_torch.core.checks import as_vector, check_last_dim, check_positive
 from ptsf_torch.core.exceptions import ValueRangeError, expected
 from ptsf_torch.core.settings import DEFAULT_DTYPE
 from ptsf_torch.dynamics.robots.base import Manipulator
+from ptsf_torch.dynamics.robots.two_link_terms import f_and_g as closed_f_and_g
 from ptsf_torch.dynamics.robots.two_link_terms import state_derivative
 
 __all__ = ["TwoLinkArm"]
@@ -93,21 +94,10 @@ class TwoLinkArm(Manipulator):
 
     def f_and_g(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Analytic override: g = M^-1 by the 2 x 2 adjugate (no LAPACK call per control step;
-        small batched factorisations dominate the step time otherwise), f = -g (C + G)."""
+        small batched factorisations dominate the step time otherwise), f = -g (C + G); the
+        operations are robots.two_link_terms.f_and_g, shared with the exported controller."""
         check_last_dim("x", x, 4)
-        M, C, G = self.dynamics_terms(x[..., :2], x[..., 2:])
-        m11, m12, m22 = M[..., 0, 0], M[..., 0, 1], M[..., 1, 1]
-        inv_det = 1.0 / (m11 * m22 - m12 * m12)
-        g = torch.stack([m22, -m12, -m12, m11], -1).mul(inv_det.unsqueeze(-1)).unflatten(-1, (2, 2))
-        w = C + G
-        f = -torch.stack(
-            [
-                g[..., 0, 0] * w[..., 0] + g[..., 0, 1] * w[..., 1],
-                g[..., 1, 0] * w[..., 0] + g[..., 1, 1] * w[..., 1],
-            ],
-            -1,
-        )
-        return f, g
+        return closed_f_and_g(x, list(self._constants()))
 
     def dynamics(
         self, x: torch.Tensor, u: torch.Tensor, d: torch.Tensor | None = None
