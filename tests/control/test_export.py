@@ -70,18 +70,37 @@ def _replay(module, steps, host_gains: bool) -> tuple[float, int]:
     return worst, infeasible
 
 
+@pytest.mark.parametrize("host_gains", [False, True])
 @pytest.mark.parametrize("name", ["ptsgpc", "ptsc"])
-def test_exported_controller_equals_the_library_along_a_rollout(default_setup, name, tmp_path):
+def test_exported_controller_equals_the_library_along_a_rollout(
+    default_setup, name, host_gains, tmp_path
+):
     """Default two_link filter (feasible gains, sampled-data margin): the artefact loaded from
-    disk returns the library's u along the library's rollout (the window-start gains of the
-    feasible policy's LP handed in by the host, see ptsf_torch.control.export)."""
+    disk returns the library's u along the library's rollout, choosing the window-start gains
+    itself (the feasible policy's LP, raised at both starts) or given them by the host."""
     cfg, setup, specs = default_setup
     ctrl = setup.controller(specs[name])
     steps = _record(setup, ctrl, float(cfg.sim.horizon))
     assert sum(c1 is not None for *_, c1 in steps) == 2  # both windows started
     module = load_controller(export_controller(ctrl, tmp_path / f"{name}.pt"))
-    worst, _ = _replay(module, steps, host_gains=True)
+    worst, _ = _replay(module, steps, host_gains=host_gains)
     assert worst <= 1e-9
+
+
+def test_feasible_gains_with_input_bounds_equal_the_library():
+    """Input bounds enter the feasible policy's LP (box rows) and the QP: the artefact's own
+    window-start gains equal the library's, bit for bit, and so does every u."""
+    cfg, setup, specs = _setup("qp.u_min=[-40,-30]", "qp.u_max=[40,30]")
+    ctrl = setup.controller(specs["ptsgpc"])
+    steps = _record(setup, ctrl, float(cfg.sim.horizon))
+    module = torch.jit.script(ExportedController(ctrl))
+    worst, _ = _replay(module, steps, host_gains=False)
+    assert worst <= 1e-9
+    module.reset()
+    for t, x, _, _, c1 in steps:
+        module(t, x)
+        if c1 is not None:
+            assert torch.equal(module.c1, c1) and bool((c1 > module.window_gains(x)).any())
 
 
 def test_exported_theorem1_gains_and_infeasible_steps_equal_the_library():
