@@ -12,7 +12,8 @@ exported controller (control.export), so both choose the same gains from the sam
 
 and returns ``(x, status)`` with status 0 (optimal), 1 (infeasible), 2 (unbounded) or 3
 (iteration limit). Every row of ``[G | h]`` is scaled to unit max-norm first (the same set), so
-``tol`` is relative to the row's largest coefficient.
+``tol`` (the pivot, reduced-cost and phase-1 feasibility threshold, default 1e-11) is relative
+to the row's largest coefficient.
 
 Bland's rule (the entering column is the first with a negative reduced cost, the leaving row the
 first of the minimal ratios by basic-variable index) cannot cycle, so the iteration limit is a
@@ -23,10 +24,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["LP_TOL", "simplex"]
-
-#: pivot, reduced-cost and phase-1 feasibility threshold (rows scaled to unit max-norm)
-LP_TOL = 1e-11
+__all__ = ["simplex"]
 
 
 @torch.jit.script
