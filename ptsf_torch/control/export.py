@@ -14,22 +14,22 @@ TorchScript code only (no Python pickles of library objects, no Hydra, cvxpy or 
   or, for simulation only, the oracle's exact sinusoidal d (mu = d, eta = 0: the fused step of
   the oracle ablation, control.fused);
 - the barrier chain for n = 2 in closed form (a linear barrier h = N q + o): the window
-  schedule, the blow-up phi with its cap (relative: kappa / dt, or absolute), the gains;
+  schedule, the blow-up phi with its cap (relative: kappa / dt, or absolute), the gain policy
+  (theorem1 or feasible, below);
 - the sampled-data margin (constant + drift factor) and the QP solved exactly by enumeration
   (safety.qp_enumerate).
 
-**Window starts.** At the first step of a window the artefact chooses the gains itself with
-Theorem 1's closed-form rule (safety.gains, ``kind="theorem1"``): c_1 = clamp((1 + margin)
-max(0, -dh/h) + margin, floor, ceiling), c_2 = c_last, then the phi cap by the same 80-step
-bisection as the library. The library's default ``kind="feasible"`` policy raises c_1 further
-where the window-start QP would be infeasible; it solves an LP (SciPy HiGHS) that is not in the
-artefact. A host that wants those gains computes them itself (e.g. with
-``ptsf_torch.safety.feasibility.feasible_gains``, or offline) and passes them at the window
-start: ``start_window(k, t, x, c1)`` (c1 ``(R, d_h)``), then keeps calling ``forward``; without
-it the exported controller uses the theorem1 gains, which equal the feasible policy's wherever
-that policy did not need to raise them (see ``window_gains``). After the last window ends
-(t >= t0 + T_pre of the last window) the artefact, like the library, stays in the last window
-with phi frozen at its cap: the constraint of the capped chain keeps being enforced.
+**Window starts.** At the first step of a window the artefact chooses the gains itself, by the
+controller's gain policy (safety.gains): c_1 by Theorem 1's closed-form rule (c_1 = clamp((1 +
+margin) max(0, -dh/h) + margin, floor, ceiling)), c_2 = c_last, and for ``kind="feasible"``
+the LP of safety.feasibility (:meth:`policy_gains`): c_1 is kept where the window-start QP has
+a solution with margin rho and raised by the least amount where it has not, solved by the exact
+simplex of safety.lp, the function the library calls (one implementation: the same gains).
+Then the phi cap by the same 80-step bisection as the library. A host may pass gains of its own
+at the window start: ``start_window(k, t, x, c1)`` (c1 ``(R, d_h)``), then keep calling
+``forward``. After the last window ends (t >= t0 + T_pre of the last window) the artefact,
+like the library, stays in the last window with phi frozen at its cap: the constraint of the
+capped chain keeps being enforced.
 
 **Runs.** A GP (and the oracle's per-run offset) holds one posterior per Monte Carlo run, so
 the artefact of an R-run study filters exactly R robots, row r with run r's GP (``runs``; an
@@ -50,7 +50,7 @@ offset) any number of rows is accepted (``any_runs``), the same from a window st
 - Non-finite x in a row, or a non-finite computed u (e.g. overflow) for finite inputs: that row
   is ``failed`` and gets the fallback u. A row whose state is non-finite at a window's first
   step has no gains yet: it is failed until its first finite state in that window, where its
-  c_1 is chosen by the theorem1 rule from that state (phi then already grown: c_1 phi(s) >=
+  c_1 is chosen by the gain policy from that (t, x) (phi then already grown: c_1 phi(s) >=
   c_1). Rows with finite inputs are computed exactly as without the checks. With the
   sampled-data margin's drift term on, the step after a failed step of a row is failed
   too (the margin's history is the failed step's constraint, as in the library).
@@ -86,21 +86,13 @@ from pathlib import Path
 import torch
 
 from ptsf_torch.core.exceptions import ConfigError, ValueRangeError, expected
+from ptsf_torch.dynamics.robots.two_link_terms import f_and_g as closed_f_and_g
+from ptsf_torch.safety.blowup import dphi_tensor, phi_tensor
+from ptsf_torch.safety.feasibility import raise_gains
+from ptsf_torch.safety.gains import theorem1_gains
 from ptsf_torch.safety.qp_enumerate import EnumeratedQP
 
 __all__ = ["ExportedController", "export_controller", "load_controller", "warm_up"]
-
-
-def _phi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
-    """safety.blowup.phi for a tensor ``s`` (same operations: tensor / tensor division)."""
-    rest = T - s
-    ratio = torch.full_like(rest, T) / rest
-    return ratio**2 + alpha * s**2
-
-
-def _dphi(s: torch.Tensor, T: float, alpha: float) -> torch.Tensor:
-    """safety.blowup.dphi (``float / tensor`` is ``reciprocal(tensor) * float`` in Python)."""
-    return torch.reciprocal((T - s) ** 3) * (2 * T**2) + 2 * alpha * s
 
 
 def _dtype_name(x: torch.Tensor) -> str:
@@ -149,8 +141,7 @@ class ExportedController(torch.nn.Module):
         for name in ("amplitude", "frequency", "phase", "offset"):
             self.register_buffer(f"ref_{name}", getattr(ref, name).detach().clone())
         self.register_buffer("kgains", nominal.gains.detach().clone())  # (2, m)
-        a1, a2, a3, g1, g2 = controller.system._constants()
-        self.a1, self.a2, self.a3, self.g1, self.g2 = a1, a2, a3, g1, g2
+        self.k = [float(v) for v in controller.system._constants()]
         self.register_buffer("normals", chain.barrier.normals.detach().clone())
         self.register_buffer("offsets", chain.barrier.offsets.detach().clone())
         self._gp_buffers(controller.model, controller.qp.m, chain.barrier.dim)
@@ -166,6 +157,8 @@ class ExportedController(torch.nn.Module):
         self.has_fixed = pol.fixed is not None
         self.register_buffer("fixed", torch.as_tensor(fixed, dtype=dt).reshape(-1))
         self.register_buffer("c_last", torch.as_tensor(pol.c_last, dtype=dt))
+        self.feasible_policy = pol.kind == "feasible"
+        self.feasibility_margin = float(pol.feasibility_margin)
         cap = chain.cap
         self.cap_relative = cap.kind == "relative"
         self.kappa, self.cap_dt = float(cap.kappa), float(cap.effective_dt(chain.dt))
@@ -186,6 +179,11 @@ class ExportedController(torch.nn.Module):
         self.register_buffer(
             "u_fallback", torch.zeros(self.m, dtype=dt).clamp(self.qp.lo, self.qp.hi)
         )
+        self.has_u_min, self.has_u_max = qp.u_min is not None, qp.u_max is not None
+        for name in ("u_min", "u_max"):
+            bound = getattr(qp, name)
+            value = torch.zeros(self.m, dtype=dt) if bound is None else bound.to(dt).clone()
+            self.register_buffer(name + "_bound", value.expand(self.m).clone())
         self._select_run(run)
         R = self.runs
         zeros = torch.zeros(R, self.dh, dtype=dt)
@@ -339,23 +337,9 @@ class ExportedController(torch.nn.Module):
 
     @torch.jit.export
     def f_and_g(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """f ``(R, 2)``, g ``(R, 2, 2)`` of the two-link arm (robots.TwoLinkArm.f_and_g)."""
-        q1, q2, dq1, dq2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
-        c2 = torch.cos(q2)
-        m12 = self.a3 + self.a2 * c2
-        m11 = self.a1 + 2 * self.a2 * c2
-        m22 = torch.full_like(c2, self.a3)
-        h = self.a2 * torch.sin(q2)
-        C0, C1 = -h * dq2 * (2 * dq1 + dq2), h * dq1 * dq1
-        c12 = torch.cos(q1 + q2)
-        G0, G1 = self.g1 * torch.cos(q1) + self.g2 * c12, self.g2 * c12
-        inv_det = 1.0 / (m11 * m22 - m12 * m12)
-        g = torch.stack([m22, -m12, -m12, m11], -1).mul(inv_det.unsqueeze(-1)).unflatten(-1, (2, 2))
-        w0, w1 = C0 + G0, C1 + G1
-        f = -torch.stack(
-            [g[..., 0, 0] * w0 + g[..., 0, 1] * w1, g[..., 1, 0] * w0 + g[..., 1, 1] * w1], -1
-        )
-        return f, g
+        """f ``(R, 2)``, g ``(R, 2, 2)`` of the two-link arm (robots.two_link_terms.f_and_g, the
+        function robots.TwoLinkArm.f_and_g calls)."""
+        return closed_f_and_g(x, self.k)
 
     @torch.jit.export
     def model(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -395,10 +379,12 @@ class ExportedController(torch.nn.Module):
         """The bisection predicate of safety.blowup.PhiCap.time."""
         if self.cap_relative:
             rate = self.kappa / self.cap_dt
-            return (c_max * _phi(s, T, self.alpha) >= rate) | (
-                c_max * _dphi(s, T, self.alpha) >= rate**2
+            return (c_max * phi_tensor(s, T, self.alpha) >= rate) | (
+                c_max * dphi_tensor(s, T, self.alpha) >= rate**2
             )
-        return (_phi(s, T, self.alpha) >= self.phi_max) | (_dphi(s, T, self.alpha) >= self.dphi_max)
+        return (phi_tensor(s, T, self.alpha) >= self.phi_max) | (
+            dphi_tensor(s, T, self.alpha) >= self.dphi_max
+        )
 
     @torch.jit.export
     def window_gains(self, x: torch.Tensor) -> torch.Tensor:
@@ -406,23 +392,50 @@ class ExportedController(torch.nn.Module):
         q, dq = x[..., : self.m], x[..., self.m :]
         h = q @ self.normals.T + self.offsets
         dh = dq @ self.normals.T
-        safe_h = torch.where(h != 0, h, torch.ones_like(h))
-        blow = torch.where(dh < 0, torch.full_like(h, math.inf), torch.zeros_like(h))
-        bound = torch.where(h != 0, -dh / safe_h, blow).clamp_min(0.0)
         if self.has_fixed:
             return self.fixed[0].expand_as(h).clone()
-        return torch.clamp(
-            (1 + self.gain_margin) * bound + self.gain_margin,
-            min=self.floor,
-            max=max(self.ceiling, self.floor),
+        c, _ = theorem1_gains(h, dh, self.gain_margin, self.floor, self.ceiling)
+        return c
+
+    @torch.jit.export
+    def policy_gains(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        """c_1 ``(R, d_h)`` of the controller's gain policy at ``(t, x)`` in the current window:
+        Theorem 1's rule (:meth:`window_gains`), raised by the ``feasible`` policy's LP where
+        the rule's gains leave the QP at (t, x) without a solution with margin rho
+        (safety.feasibility.raise_gains, the function the library calls). The LP's data are
+        the last link at c_1 = 0 and c_1 = 1 with phi uncapped (phi(t0) = 1 at a window
+        start), as BarrierChain._feasible_first_gains."""
+        rule = self.window_gains(x)
+        if not self.feasible_policy:
+            return rule
+        f, g = self.f_and_g(x)
+        mu, eta = self.model(x)
+        keep = (self.c1, self.c2, self.s_cap)
+        self.c2 = self.c_last.expand_as(rule).clone()
+        self.s_cap = torch.full_like(rule, math.inf)
+        self.c1 = torch.zeros_like(rule)
+        A, b0, _ = self.constraint(t, x, f, g, mu, eta)
+        self.c1 = torch.ones_like(rule)
+        _, b1, _ = self.constraint(t, x, f, g, mu, eta)
+        self.c1, self.c2, self.s_cap = keep
+        u_min: torch.Tensor | None = None
+        u_max: torch.Tensor | None = None
+        if self.has_u_min:
+            u_min = self.u_min_bound
+        if self.has_u_max:
+            u_max = self.u_max_bound
+        c, _ = raise_gains(
+            A, -b0, b0 - b1, rule, self.ceiling, self.feasibility_margin, self.nu0, u_min, u_max
         )
+        return c
 
     @torch.jit.export
     def start_window(self, k: int, t: float, x: torch.Tensor, c1: torch.Tensor | None = None):
-        """Enter window ``k`` at time ``t``: c_1 from Theorem 1's rule or the host's ``c1
-        (R, d_h)``, c_2 = c_last, and the phi cap s_cap by bisection (safety.chain). Rows
-        with a non-finite state get c_1 = NaN (failed) until :meth:`_engage` gives them gains
-        (only for the rule's gains; the host's ``c1`` is used as given)."""
+        """Enter window ``k`` at time ``t``: c_1 from the gain policy (:meth:`policy_gains`)
+        or the host's ``c1 (R, d_h)``, c_2 = c_last, and the phi cap s_cap by bisection
+        (safety.chain). Rows with a non-finite state get c_1 = NaN (failed) until
+        :meth:`_engage` gives them gains (only for the policy's gains; the host's ``c1`` is
+        used as given)."""
         if k < 0 or k >= len(self.Ts):
             form = "a window index in [0, " + str(len(self.Ts)) + ")"
             raise ValueError("k: expected " + form + " (got " + str(k) + ")")
@@ -431,7 +444,7 @@ class ExportedController(torch.nn.Module):
             self._check_rows("c1", c1, x, self.dh)
         self.window = k
         if c1 is None:
-            gain = self.window_gains(x)
+            gain = self.policy_gains(t, x)
             pending = ~(torch.isfinite(x).all(-1) & torch.isfinite(gain).all(-1))
             self.has_pending = bool(pending.any())
             if self.has_pending:
@@ -444,12 +457,13 @@ class ExportedController(torch.nn.Module):
         self.c2 = self.c_last.expand_as(gain).clone()
         self._phi_cap()
 
-    def _engage(self, x: torch.Tensor) -> None:
+    def _engage(self, t: float, x: torch.Tensor) -> None:
         """Rows still without gains in this window (non-finite state at its start) whose state
-        is now finite: c_1 by the theorem1 rule from this state, and their phi cap."""
+        is now finite: c_1 by the gain policy from this (t, x) (:meth:`policy_gains`), and
+        their phi cap."""
         ready = self.pending & torch.isfinite(x).all(-1)
         if bool(ready.any()):
-            gain = self.window_gains(x)
+            gain = self.policy_gains(t, x)
             self.c1 = torch.where(ready.unsqueeze(-1), gain, self.c1)
             self._phi_cap()
             self.pending = self.pending & ~ready
@@ -484,8 +498,8 @@ class ExportedController(torch.nn.Module):
         s = torch.full([], t - t0, dtype=x.dtype)
         s_eff = torch.minimum(s, self.s_cap)
         frozen = s >= self.s_cap
-        dp = torch.where(frozen, torch.zeros_like(s_eff), _dphi(s_eff, T, self.alpha))
-        p = _phi(s_eff, T, self.alpha)
+        dp = torch.where(frozen, torch.zeros_like(s_eff), dphi_tensor(s_eff, T, self.alpha))
+        p = phi_tensor(s_eff, T, self.alpha)
         c1, c2 = self.c1, self.c2
         h_n = Jdq + c1 * p * h1
         Lh = torch.zeros(R, self.dh, dtype=x.dtype) + c1 * dp * h1 + c1 * p * Jdq
@@ -529,7 +543,7 @@ class ExportedController(torch.nn.Module):
             if k != self.window:
                 self.start_window(k, t, x, None)
             elif self.has_pending:
-                self._engage(x)
+                self._engage(t, x)
             u, slack, infeasible, failed, _, _ = self._window_step(t, x, u_nom)
         return self._fallback(x, u, slack, infeasible, failed)
 
