@@ -104,11 +104,12 @@ def test_extras():
     extras = _pyproject()["project"]["optional-dependencies"]
     assert any(dep.startswith("pybullet") for dep in extras["robots"])
     # pybullet, launchers, tensorboard, mkdocs
-    assert "ptsf_torch[robots,sweep,tracking,docs]" in extras["test"]
+    assert "ptsf_torch[robots,sweep,tracking,docs,fast]" in extras["test"]
     assert any(dep.startswith("pytest-xdist") for dep in extras["test"])  # pytest -n 2
     assert any(dep.startswith("mkdocstrings-python") for dep in extras["docs"])
     assert any(dep.startswith("tensorboard") for dep in extras["tracking"])
-    assert set(extras) == {"robots", "sweep", "tracking", "docs", "test", "all"}
+    assert any(dep.startswith("numba") for dep in extras["fast"])
+    assert set(extras) == {"robots", "sweep", "tracking", "docs", "fast", "test", "all"}
 
 
 def test_command_list_imports_no_hydra():
