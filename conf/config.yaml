@@ -36,6 +36,10 @@ sim:
                      # the two-link arm with a sinusoidal d; the panda's payload plant in the
                      # between-samples re-check): the same states, u and diagnostics bit for bit
                      # (the panda re-check to ~1e-13), faster; false: the Python step and Plant
+  step_backend: torchscript  # the fused step's in-window kernel: torchscript (the exported module, bit
+                     # for bit the library's) | numba (control/numba_step.py, ~30x faster at R = 1,
+                     # equal to round-off, <= 1e-9 N m; needs the [fast] extra, else torchscript
+                     # with a warning)
   workers: null      # processes simulating the controllers at once (forked, core/parallel.py): null
                      # one per core over `threads` (2 here), 1: one after another; the same results
                      # bit for bit; each worker's rollouts are copied back here. Not with

@@ -176,6 +176,7 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict[str, ControllerS
         sampled_data=plain(OmegaConf.select(cfg, "safety.sampled_data", default=None)),
         fine_substeps=OmegaConf.select(cfg, "metrics.fine_substeps", default=10),
         fused_step=OmegaConf.select(cfg, "sim.fused_step", default=False),
+        step_backend=OmegaConf.select(cfg, "sim.step_backend", default="torchscript"),
         workers=OmegaConf.select(cfg, "sim.workers", default=1),
     )
     return setup, specs

@@ -201,6 +201,7 @@ CHOICES: dict[str, tuple] = {
     "dtype": TORCH_DTYPES,
     "sim.method": tuple(INTEGRATORS),
     "sim.on_fault": ("raise", "isolate"),
+    "sim.step_backend": ("torchscript", "numba"),  # control.fused.STEP_BACKENDS
     "data.sampling": ("grid", "uniform"),
     "data.input": ("x1", "state"),
     "gp.optimizer": ("adam", "lbfgs"),

@@ -311,12 +311,15 @@ def window_step_kernel(
     axis0, axis1, Q0, Q1, D, alpha, prior, gamma, scale,
     dS, dC, dc, doff,
     lo, hi, Gbox, hbox, index, usedf, pad, pen, at_min, at_max,
-    c1, c2, s_cap, A_last, b_last, u_last, use_last,
+    c1, c2, s_cap, A_last, b_last, u_last, use_last, u_fallback, guard,
     u, slack, infeasible, failed, h1, eta, u_nom,
 ):  # fmt: skip
     """One in-window step for every row of ``x (R, 4)`` at time ``t`` in window ``win``:
     writes u, slack ``(R, k)``, infeasible, failed ``(R,)``, h1 ``(R, k)``, eta, u_nom
-    ``(R, m)``; updates the margin history A_last, b_last, u_last in place (drift > 0)."""
+    ``(R, m)``; updates the margin history A_last, b_last, u_last in place (drift > 0).
+    ``guard``: the artefact's fallback (ExportedController._fallback) after the step: a row
+    with a non-finite x or u, or a failed QP, is failed with ``u_fallback``, slack NaN and
+    infeasible; without it the library's convention (failed rows u = NaN)."""
     R, m, k = x.shape[0], kgains.shape[1], normals.shape[0]
     t0, T, alpha_b = P[_P_WINDOWS + 2 * win], P[_P_WINDOWS + 2 * win + 1], P[15]
     nu0, drift = P[9], P[10]
@@ -366,6 +369,22 @@ def window_step_kernel(
             b_last[r] = b
             u_last[r, 0] = u[r, 0] if fin else 0.0
             u_last[r, 1] = u[r, 1] if fin else 0.0
+        if guard:
+            _guard(r, x, u, slack, infeasible, failed, u_fallback)
+
+
+@njit(cache=True)
+def _guard(r, x, u, slack, infeasible, failed, u_fallback):
+    """ExportedController._fallback for row r."""
+    bad = failed[r]
+    for j in range(x.shape[1]):
+        bad = bad or not math.isfinite(x[r, j])
+    for j in range(u.shape[1]):
+        bad = bad or not math.isfinite(u[r, j])
+    if bad:
+        u[r, :] = u_fallback
+        slack[r, :] = math.nan
+        infeasible[r], failed[r] = True, True
 
 
 @njit(cache=True)

@@ -180,6 +180,7 @@ class NumbaController:
         self.module, self.checked = module, checked
         self.args = pack(module)
         self.u_fallback = module.u_fallback.detach().clone()
+        self._u_fallback = _np(module.u_fallback)
         self.reset()
 
     @classmethod
@@ -246,7 +247,12 @@ class NumbaController:
         """The in-window step (after :meth:`start_window`): ``(u, slack, infeasible, failed,
         h1 (R, d_h), eta (R, m), u_nom (R, m))`` with the library's convention for failed rows
         (u NaN, no fallback), as the module's ``window_step`` plus its nominal u."""
-        xn = x.detach().numpy()
+        out = self._step(t, x.detach().numpy(), guard=False)
+        return tuple(torch.from_numpy(a) for a in out)
+
+    def _step(self, t: float, xn: np.ndarray, *, guard: bool) -> tuple:
+        """The kernel on ``xn (R, 4)``: numpy ``(u, slack, infeasible, failed, h1, eta, u_nom)``;
+        ``guard``: the artefact's fallback for failed rows."""
         R, m, dh = xn.shape[0], self.args.m, self.args.dh
         u, u_nom, eta = np.empty((R, m)), np.empty((R, m)), np.empty((R, m))
         slack, h1 = np.empty((R, dh)), np.empty((R, dh))
@@ -255,12 +261,11 @@ class NumbaController:
         self.kernel(
             float(t), self.window, xn, self.args.P, self.args.F, *self.args.arrays,
             self.c1, self.c2, self.s_cap, self.A_last, self.b_last, self.u_last, use_last,
-            u, slack, infeasible, failed, h1, eta, u_nom,
+            self._u_fallback, guard, u, slack, infeasible, failed, h1, eta, u_nom,
         )  # fmt: skip
         self.margin_window = self.window
         self.has_last = self.has_last or (self.args.F[6] == 1 and self.args.P[10] > 0)
-        out = (u, slack, infeasible, failed, h1, eta, u_nom)
-        return tuple(torch.from_numpy(a) for a in out)
+        return u, slack, infeasible, failed, h1, eta, u_nom
 
     def __call__(self, t: float, x: torch.Tensor):
         """One control step: ``(u, slack, infeasible, failed)`` as the artefact's forward."""
@@ -280,8 +285,13 @@ class NumbaController:
             self.start_window(k, t, x)
         elif self.pending is not None:
             self._engage(t, x)
-        u, slack, infeasible, failed = self.window_step(t, x)[:4]
-        return self._fallback(x, u, slack, infeasible, failed)
+        u, slack, infeasible, failed = self._step(t, x.numpy(), guard=True)[:4]
+        return (
+            torch.from_numpy(u),
+            torch.from_numpy(slack),
+            torch.from_numpy(infeasible),
+            torch.from_numpy(failed),
+        )
 
     def _t0(self, k: int) -> float:
         return float(self.args.P[16 + 2 * k])
@@ -293,13 +303,3 @@ class NumbaController:
             if t >= self._t0(i) - 1e-12:
                 k = i
         return k
-
-    def _fallback(self, x, u, slack, infeasible, failed):
-        """Rows with a non-finite x or u are failed: ``u_fallback``, slack NaN, infeasible."""
-        bad = failed | ~torch.isfinite(torch.cat([x, u], -1)).all(-1)
-        if not bool(bad.any()):
-            return u, slack, infeasible, bad
-        rows = bad.unsqueeze(-1)
-        u = torch.where(rows, self.u_fallback.expand_as(u), u)
-        slack = torch.where(rows, torch.full_like(slack, math.nan), slack)
-        return u, slack, infeasible | bad, bad

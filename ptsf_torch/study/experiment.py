@@ -134,6 +134,9 @@ class MonteCarloSetup:
     #: simulate supported filters with the fused step (control.fused: in-window steps as one
     #: TorchScript call, bit-identical u and diagnostics); False: the library's Python step
     fused_step: bool = False
+    #: the fused step's in-window kernel: "torchscript" (bit-identical to the library) or
+    #: "numba" (control.numba_step, equal to round-off; the [fast] extra, else torchscript)
+    step_backend: str = "torchscript"
     #: processes simulating the controllers at once (core.parallel; None: one per usable core
     #: over torch's threads); 1: one after another in this process. Bit-identical results
     workers: int | None = 1
@@ -194,7 +197,7 @@ class MonteCarloSetup:
         if not self.fused_step:
             return controller
         with torch.no_grad():
-            return fuse(controller)
+            return fuse(controller, backend=self.step_backend)
 
     def controller(self, spec: ControllerSpec):
         if not spec.filter:
