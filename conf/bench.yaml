@@ -13,6 +13,12 @@ bench:
   batch_sizes: [1, 10, 100, 1000]
   throughput_steps: 200    # item 2: steps per batch size
   exported_step: true      # item 3 (issue 19): the TorchScript artefact's single-robot step
+  numba_step:              # the deployed numba step (control/numba_step.py) and its floor (app/bench_numba.py)
+    enabled: true
+    calls: 3000            # closed-loop calls at R = 1 (the default experiment's 3 s)
+    big_runs: 1000         # R of the throughput row
+    big_steps: 100
+    parity: true           # whole-step parity with the TorchScript artefact, all runs (PTSGPC, PTSC)
   full_experiment: true    # item 3: the two-link experiment in a child process
   experiment_overrides: ["+experiment=two_link", "progress=false"]
   gp_sizes: [900, 2500, 10000]
@@ -39,6 +45,8 @@ bench:
     experiment_s: 10.0
     experiment_speedup: 30.0
     throughput_r1000: 400000.0
+    deployed_median_us: 50.0   # issue 28: the deployed step at R = 1 (numba_step)
+    deployed_p99_us: 200.0
     peak_memory_gib: 4.0
     import_s: 2.0           # issue 19: start-up on this 2-core machine
     help_s: 3.0

@@ -59,6 +59,7 @@ from omegaconf import DictConfig, OmegaConf
 from ptsf_torch.app.bench_export import Timed as _Timed
 from ptsf_torch.app.bench_export import exported_step_item, exported_step_markdown, step_stats
 from ptsf_torch.app.bench_finetune import finetune_item, train_child
+from ptsf_torch.app.bench_numba import numba_step_item, numba_step_markdown
 from ptsf_torch.app.bench_robots import robot_dynamics_item, robot_dynamics_markdown
 from ptsf_torch.app.config import config_dir
 from ptsf_torch.control.controllers import PTSGPC
@@ -472,6 +473,7 @@ def _targets(res: dict, tg: DictConfig) -> list[dict]:
             ),
             ("full experiment peak memory", exp["peak_rss_gib"], tg.peak_memory_gib, "GiB", True),
         ]
+    rows += _numba_targets(res, tg)
     out = []
     for item, value, target, unit, lower_is_better in rows:
         if value is None:
@@ -496,6 +498,36 @@ def _targets(res: dict, tg: DictConfig) -> list[dict]:
             }
         )
     return out
+
+
+def _numba_targets(res: dict, tg: DictConfig) -> list[tuple]:
+    """Target rows of the deployed numba step (bench_numba) and the experiment with it."""
+    item, rows = res.get("numba_step"), []
+    if item and "error" not in item:
+        r1, thr = item["r1"]["deployed"], item["throughput"]
+        rows += [
+            (
+                "deployed step median (numba, 1 robot)",
+                r1["median_us"],
+                tg.deployed_median_us,
+                "us",
+                True,
+            ),
+            ("deployed step p99 (numba, 1 robot)", r1["p99_us"], tg.deployed_p99_us, "us", True),
+            (
+                f"deployed robot-steps/s at R = {thr['runs']} (numba)",
+                thr["deployed_robot_steps_per_s"],
+                tg.throughput_r1000,
+                "/s",
+                False,
+            ),
+        ]
+    exp = res.get("experiment_numba")
+    if exp and "wall_s" in exp and "error" not in exp:
+        rows.append(
+            ("full experiment wall (numba step)", exp["wall_s"], tg.experiment_s, "s", True)
+        )
+    return rows
 
 
 #: printed first in quick mode and after its table: tiny sizes, no verdicts
@@ -581,6 +613,14 @@ def _items(cfg: DictConfig, quick: bool, streaming: dict) -> list:
                 put("exported_step", lambda: exported_step_item(cfg, steps_lat, _ptsgpc)),
             )
         )
+    numba_opts = OmegaConf.to_container(b.numba_step) if b.get("numba_step") else {}
+    if numba_opts.get("enabled", False):
+        items.append(
+            (
+                "deployed step (numba) and its floor",
+                put("numba_step", lambda: numba_step_item(cfg, numba_opts, _ptsgpc, quick)),
+            )
+        )
     if b.full_experiment:
         overrides = list(b.experiment_overrides)
         if quick:
@@ -592,6 +632,14 @@ def _items(cfg: DictConfig, quick: bool, streaming: dict) -> list:
                 put("experiment", lambda: full_experiment(overrides)),
             )
         )
+        if numba_opts.get("enabled", False):
+            fast = overrides + ["sim.step_backend=numba"]
+            items.append(
+                (
+                    "full experiment, numba step (child process)",
+                    put("experiment_numba", lambda: full_experiment(fast)),
+                )
+            )
     gp = lambda: [  # noqa: E731
         _in_child(_gp_training_child, n, opt, int(b.gp_fit_iterations))
         for n in gp_sizes
@@ -663,7 +711,8 @@ def _speedups(cfg: DictConfig, res: dict) -> None:
 
 def _write_and_print(res: dict, out_dir: Path, quick: bool) -> None:
     atomic_write_json(out_dir / "bench.json", res)
-    table = _table(res) + exported_step_markdown(res) + robot_dynamics_markdown(res)
+    table = _table(res) + exported_step_markdown(res) + numba_step_markdown(res)
+    table += robot_dynamics_markdown(res)
     atomic_write_bytes(out_dir / "bench.md", (table + "\n").encode())
     print(table)
     base = res["baseline"]

@@ -178,6 +178,9 @@ RANGES: dict[str, _Range] = {
     "bench.gp_fit_iterations": _Range(lo=1, integer=True),
     "bench.baseline_steps": _Range(lo=1, integer=True),
     "bench.finetune.target_s": _POS,
+    "bench.numba_step.calls": _Range(lo=2, integer=True),
+    "bench.numba_step.big_runs": _Range(lo=1, integer=True),
+    "bench.numba_step.big_steps": _Range(lo=2, integer=True),
     # fine-tuning (conf/experiment/two_link_finetune.yaml)
     "finetune.epochs": _Range(lo=1, integer=True),
     "finetune.lr": _POS,
@@ -230,6 +233,8 @@ BOOLS = (
     "kernel.ard",
     "finetune.ablations",
     "bench.finetune.enabled",
+    "bench.numba_step.enabled",
+    "bench.numba_step.parity",
 )
 
 #: node keys that Hydra interprets (not constructor arguments)

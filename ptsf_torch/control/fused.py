@@ -123,7 +123,9 @@ def fuse(controller, *, backend: str = "torchscript"):
         from ptsf_torch.control.numba_step import numba_available
 
         if not numba_available():
-            log.warning("step_backend=numba: numba is not installed ([fast] extra); TorchScript step")
+            log.warning(
+                "step_backend=numba: numba is not installed ([fast] extra); TorchScript step"
+            )
             backend = "torchscript"
     try:
         return FusedFilterController(controller, backend=backend)

@@ -11,6 +11,9 @@ tests/control/test_numba_step.py), not bit for bit.
 This module imports numba; :mod:`ptsf_torch.control.numba_step` loads it lazily and owns the
 parameters (read from an ExportedController's buffers) and the controller state.
 
+Floats follow IEEE semantics as in torch (``error_model="numpy"``: a division by zero gives inf
+or NaN, no exception).
+
 Layout of the packed arguments (``numba_step.pack``):
 
 - ``P`` float64: a1, a2, a3, g1, g2, ls0, ls1, s2, sqrt_beta, nu0, drift, rho, feas_tol,
@@ -36,7 +39,7 @@ __all__ = ["window_step_kernel"]
 _P_WINDOWS = 16  # first window's t0 in P
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _nanmax(a: float, b: float) -> float:
     """max propagating NaN (torch.maximum / amax)."""
     if a != a or b != b:
@@ -44,18 +47,18 @@ def _nanmax(a: float, b: float) -> float:
     return a if a >= b else b
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _phi(s, T, alpha):
     ratio = T / (T - s)
     return ratio**2 + alpha * s**2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _dphi(s, T, alpha):
     return (1.0 / (T - s) ** 3) * (2 * T**2) + 2 * alpha * s
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _nominal(t, x, ref, kgains, m, out):
     """u_nom of ExportedController._nominal: sum over orders of K_o (q_d^(o) - x_o)."""
     for j in range(m):
@@ -70,7 +73,7 @@ def _nominal(t, x, ref, kgains, m, out):
         out[j] = acc
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _f_and_g(x, P, f, g):
     """f (2,), g (2, 2) of the two-link arm (ExportedController.f_and_g)."""
     a1, a2, a3, g1, g2 = P[0], P[1], P[2], P[3], P[4]
@@ -84,14 +87,21 @@ def _f_and_g(x, P, f, g):
     c12 = math.cos(q1 + q2)
     G0, G1 = g1 * math.cos(q1) + g2 * c12, g2 * c12
     inv_det = 1.0 / (m11 * m22 - m12 * m12)
-    g[0, 0], g[0, 1], g[1, 0], g[1, 1] = m22 * inv_det, -m12 * inv_det, -m12 * inv_det, m11 * inv_det
+    g[0, 0], g[0, 1], g[1, 0], g[1, 1] = (
+        m22 * inv_det,
+        -m12 * inv_det,
+        -m12 * inv_det,
+        m11 * inv_det,
+    )
     w0, w1 = C0 + G0, C1 + G1
     f[0] = -(g[0, 0] * w0 + g[0, 1] * w1)
     f[1] = -(g[1, 0] * w0 + g[1, 1] * w1)
 
 
-@njit(cache=True)
-def _gp(r, x, P, F, axis0, axis1, Q0, Q1, D, alpha, prior, gamma, scale, k0, k1, v0sq, v1sq, mu, eta):
+@njit(cache=True, error_model="numpy")
+def _gp(
+    r, x, P, F, axis0, axis1, Q0, Q1, D, alpha, prior, gamma, scale, k0, k1, v0sq, v1sq, mu, eta
+):
     """Kronecker GP mean mu (m,) and bound eta (m,) of run r (ExportedController.model)."""
     m = mu.shape[0]
     n0, n1 = axis0.shape[0], axis1.shape[0]
@@ -135,7 +145,7 @@ def _gp(r, x, P, F, axis0, axis1, Q0, Q1, D, alpha, prior, gamma, scale, k0, k1,
             eta[j] = P[8] * math.sqrt(var) + gamma[r, j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _oracle(r, x, F, dS, dC, dc, doff, mu, eta):
     """mu = d(x) of a SinusoidalUncertainty, eta = 0 (ExportedController.model, oracle)."""
     m = mu.shape[0]
@@ -153,7 +163,7 @@ def _oracle(r, x, F, dS, dC, dc, doff, mu, eta):
         eta[i] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _solve2(k00, k01, k11, r0, r1, singular_tol):
     """(x0, x1, valid) of the 2 x 2 symmetric system (qp_enumerate._spd_solve, s = 2)."""
     det = k00 * k11 - k01 * k01
@@ -162,7 +172,7 @@ def _solve2(k00, k01, k11, r0, r1, singular_tol):
     return (k11 * r0 - k01 * r1) / den, (k00 * r1 - k01 * r0) / den, valid
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _hard(G, h, u0, index, usedf, pad, feas_tol, mult_tol, singular_tol, u_out):
     """qp_enumerate.solve_hard for one problem, m = 2: u_out, certified."""
     rows = G.shape[0]
@@ -199,7 +209,7 @@ def _hard(G, h, u0, index, usedf, pad, feas_tol, mult_tol, singular_tol, u_out):
     return best_score <= 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _hard_candidate(G, h, u0, index, usedf, pad, singular_tol, c):
     """u of hard candidate c (for the all-rejected case)."""
     i0, i1 = index[c, 0], index[c, 1]
@@ -215,7 +225,7 @@ def _hard_candidate(G, h, u0, index, usedf, pad, singular_tol, c):
     return u0[0] + l0 * ga0 + l1 * gb0, u0[1] + l0 * ga1 + l1 * gb1
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _relaxed(A, b, u0, lo, hi, pen, at_min, at_max, rho, feas_tol, mult_tol, singular_tol, out):
     """qp_enumerate.solve_relaxed for one problem, m = 2: out (u), certified."""
     k = A.shape[0]
@@ -261,9 +271,7 @@ def _relaxed(A, b, u0, lo, hi, pen, at_min, at_max, rho, feas_tol, mult_tol, sin
         pull0, pull1 = 2.0 * (w0 - u0[0]), 2.0 * (w1 - u0[1])
         push0, push1 = 2.0 * rho * p0, 2.0 * rho * p1
         gr0, gr1 = pull0 - push0, pull1 - push1
-        g_tol = mult_tol * (
-            1.0 + _nanmax(abs(pull0), abs(pull1)) + _nanmax(abs(push0), abs(push1))
-        )
+        g_tol = mult_tol * (1.0 + _nanmax(abs(pull0), abs(pull1)) + _nanmax(abs(push0), abs(push1)))
         bv0 = (max(-gr0, 0.0) if at_min[c, 0] else 0.0) + (max(gr0, 0.0) if at_max[c, 0] else 0.0)
         bv1 = (max(-gr1, 0.0) if at_min[c, 1] else 0.0) + (max(gr1, 0.0) if at_max[c, 1] else 0.0)
         ob0 = (max(lo[0] - w0, 0.0) + max(w0 - hi[0], 0.0)) * f0
@@ -281,7 +289,7 @@ def _relaxed(A, b, u0, lo, hi, pen, at_min, at_max, rho, feas_tol, mult_tol, sin
     return best_score <= 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _qp(A, b, u0, lo, hi, Gbox, hbox, index, usedf, pad, pen, at_min, at_max, P, G, h, u, An, bn):
     """EnumeratedQP.forward for one problem (m = 2) up to the slack: writes u, the normalised
     rows An, bn and the stacked G, h; returns (ok: certified hard solution of a finite problem,
@@ -305,7 +313,7 @@ def _qp(A, b, u0, lo, hi, Gbox, hbox, index, usedf, pad, pen, at_min, at_max, P,
     return ok and finite, failed
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def window_step_kernel(
     t, win, x, P, F, ref, kgains, normals, offsets,
     axis0, axis1, Q0, Q1, D, alpha, prior, gamma, scale,
@@ -347,7 +355,9 @@ def window_step_kernel(
         for i in range(k):
             nu = nu0
             if F[6] == 1 and drift > 0 and use_last:
-                then = (A_last[r, i, 0] * u_last[r, 0] + A_last[r, i, 1] * u_last[r, 1]) - b_last[r, i]
+                then = (A_last[r, i, 0] * u_last[r, 0] + A_last[r, i, 1] * u_last[r, 1]) - b_last[
+                    r, i
+                ]
                 now = (A[i, 0] * u_last[r, 0] + A[i, 1] * u_last[r, 1]) - b[i]
                 nu = nu + drift * max(then - now, 0.0)
             bq[i] = b[i] + nu if F[6] == 1 else b[i]
@@ -373,7 +383,7 @@ def window_step_kernel(
             _guard(r, x, u, slack, infeasible, failed, u_fallback)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _guard(r, x, u, slack, infeasible, failed, u_fallback):
     """ExportedController._fallback for row r."""
     bad = failed[r]
@@ -387,7 +397,7 @@ def _guard(r, x, u, slack, infeasible, failed, u_fallback):
         infeasible[r], failed[r] = True, True
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _constraint(r, s, x, T, alpha, normals, offsets, c1, c2, s_cap, f, g, mu, eta, F,
                 A, b, Jdq, h1):  # fmt: skip
     """A (k, m), b (k,) of eq. (14), n = 2 (ExportedController.constraint), and h1 (k,)."""

@@ -85,9 +85,15 @@ def _gp_arrays(module, m: int) -> tuple:
     """axis0, axis1, Q0, Q1, D (n0, n1), alpha (R, m, n0, n1), prior, gamma, scale (R, m)."""
     if not bool(module.has_gp):
         z = np.zeros(1)
-        return z, z, np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(
-            (1, m, 1, 1)
-        ), *(np.zeros((1, m)) for _ in range(3))
+        return (
+            z,
+            z,
+            np.zeros((1, 1)),
+            np.zeros((1, 1)),
+            np.zeros((1, 1)),
+            np.zeros((1, m, 1, 1)),
+            *(np.zeros((1, m)) for _ in range(3)),
+        )
     axis0, axis1 = _np(module.axis0), _np(module.axis1)
     n0, n1 = axis0.size, axis1.size
     alpha = _np(module.alpha_gp)
