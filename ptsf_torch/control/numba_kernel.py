@@ -39,7 +39,7 @@ __all__ = ["window_step_kernel"]
 _P_WINDOWS = 16  # first window's t0 in P
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _nanmax(a: float, b: float) -> float:
     """max propagating NaN (torch.maximum / amax)."""
     if a != a or b != b:
@@ -47,13 +47,13 @@ def _nanmax(a: float, b: float) -> float:
     return a if a >= b else b
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _phi(s, T, alpha):
     ratio = T / (T - s)
     return ratio**2 + alpha * s**2
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _dphi(s, T, alpha):
     return (1.0 / (T - s) ** 3) * (2 * T**2) + 2 * alpha * s
 
@@ -176,7 +176,7 @@ def _solve2(k00, k01, k11, r0, r1, singular_tol):
 def _hard(G, h, u0, index, usedf, pad, feas_tol, mult_tol, singular_tol, u_out):
     """qp_enumerate.solve_hard for one problem, m = 2: u_out, certified."""
     rows = G.shape[0]
-    best, best_score = 0, math.inf
+    best_score = math.inf
     b0 = b1 = 0.0
     for c in range(index.shape[0]):
         i0, i1 = index[c, 0], index[c, 1]
@@ -201,9 +201,8 @@ def _hard(G, h, u0, index, usedf, pad, feas_tol, mult_tol, singular_tol, u_out):
         if not valid or score != score:
             score = math.inf
         if score < best_score:
-            best, best_score, b0, b1 = c, score, v0, v1
+            best_score, b0, b1 = score, v0, v1
     if best_score == math.inf:  # every candidate rejected: torch's argmin picks the first
-        best = 0
         b0, b1 = _hard_candidate(G, h, u0, index, usedf, pad, singular_tol, 0)
     u_out[0], u_out[1] = b0, b1
     return best_score <= 1.0
