@@ -259,6 +259,7 @@ class NumbaController:
     def _step(self, t: float, xn: np.ndarray, *, guard: bool) -> tuple:
         """The kernel on ``xn (R, 4)``: numpy ``(u, slack, infeasible, failed, h1, eta, u_nom)``;
         ``guard``: the artefact's fallback for failed rows."""
+        xn = np.ascontiguousarray(xn)  # one compiled layout (a rollout's x may be a view)
         R, m, dh = xn.shape[0], self.args.m, self.args.dh
         u, u_nom, eta = np.empty((R, m)), np.empty((R, m)), np.empty((R, m))
         slack, h1 = np.empty((R, dh)), np.empty((R, dh))
