@@ -98,9 +98,38 @@ def _f_and_g(x, P, f, g):
     f[1] = -(g[1, 0] * w0 + g[1, 1] * w1)
 
 
+@njit(cache=True, error_model="numpy", fastmath={"reassoc", "contract"})
+def _dot(a, b):
+    """sum_i a_i b_i, reassociated (SIMD): the GP mean's inner sums over the grid (round-off
+    differs from the scripted matmul's order anyway, the parity is to <= 1e-9)."""
+    acc = 0.0
+    for i in range(a.shape[0]):
+        acc += a[i] * b[i]
+    return acc
+
+
 @njit(cache=True, error_model="numpy")
 def _gp(
-    r, x, P, F, axis0, axis1, Q0, Q1, D, alpha, prior, gamma, scale, k0, k1, v0sq, v1sq, mu, eta
+    r,
+    x,
+    P,
+    F,
+    axis0,
+    axis1,
+    Q0,
+    Q1,
+    D,
+    alpha,
+    prior,
+    gamma,
+    scale,
+    k0,
+    k1,
+    v0sq,
+    v1sq,
+    cols,
+    mu,
+    eta,
 ):
     """Kronecker GP mean mu (m,) and bound eta (m,) of run r (ExportedController.model)."""
     m = mu.shape[0]
@@ -114,27 +143,26 @@ def _gp(
     for j in range(m):
         acc = 0.0
         for a in range(n0):
-            row = 0.0
-            for b in range(n1):
-                row += alpha[r, j, a, b] * k1[b]
-            acc += row * k0[a]
+            acc += _dot(alpha[r, j, a], k1) * k0[a]
         mu[j] = s2 * acc + prior[r, j]
-    for c in range(n0):  # (k_1 Q_1)^2 and (k_0 Q_0)^2, then sum_d (sum_c v0_c D_cd) v1_d
-        v = 0.0
-        for a in range(n0):
-            v += k0[a] * Q0[a, c]
-        v0sq[c] = v * v
-    for d in range(n1):
-        v = 0.0
-        for b in range(n1):
-            v += k1[b] * Q1[b, d]
-        v1sq[d] = v * v
+    # (k_0 Q_0)^2, (k_1 Q_1)^2, then sum_d (sum_c v0_c D_cd) v1_d: the inner loops run along
+    # contiguous rows with one accumulator per column (each sum in index order, vectorised)
+    v0sq[:] = 0.0
+    for a in range(n0):
+        for c in range(n0):
+            v0sq[c] += k0[a] * Q0[a, c]
+    v1sq[:] = 0.0
+    for b in range(n1):
+        for d in range(n1):
+            v1sq[d] += k1[b] * Q1[b, d]
+    cols[:] = 0.0
+    for c in range(n0):
+        w = v0sq[c] * v0sq[c]
+        for d in range(n1):
+            cols[d] += w * D[c, d]
     quad = 0.0
     for d in range(n1):
-        col = 0.0
-        for c in range(n0):
-            col += v0sq[c] * D[c, d]
-        quad += col * v1sq[d]
+        quad += cols[d] * (v1sq[d] * v1sq[d])
     var = max(s2 - s2**2 * quad, 0.0)
     for j in range(m):
         if F[1] == 0:
@@ -333,6 +361,7 @@ def window_step_kernel(
     f, g = np.empty(m), np.empty((m, m))
     mu, k0, k1 = np.empty(m), np.empty(axis0.shape[0]), np.empty(axis1.shape[0])
     v0s, v1s, bq = np.empty(axis0.shape[0]), np.empty(axis1.shape[0]), np.empty(normals.shape[0])
+    cols = np.empty(axis1.shape[0])
     A, b, Jdq = np.empty((k, m)), np.empty(k), np.empty(k)
     rows = k + Gbox.shape[0]
     G, h, An, bn = np.empty((rows, m)), np.empty(rows), np.empty((k, m)), np.empty(k)
@@ -342,7 +371,7 @@ def window_step_kernel(
         _nominal(t, xr, ref, kgains, m, u_nom[r])
         _f_and_g(xr, P, f, g)
         if F[0] == 1:
-            _gp(r, xr, P, F, axis0, axis1, Q0, Q1, D, alpha, prior, gamma, scale, k0, k1, v0s, v1s, mu,
+            _gp(r, xr, P, F, axis0, axis1, Q0, Q1, D, alpha, prior, gamma, scale, k0, k1, v0s, v1s, cols, mu,
                 eta[r])  # fmt: skip
         elif F[4] == 1:
             _oracle(r, xr, F, dS, dC, dc, doff, mu, eta[r])
