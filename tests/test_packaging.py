@@ -104,13 +104,14 @@ def test_console_scripts_point_at_callables():
 def test_extras():
     extras = _pyproject()["project"]["optional-dependencies"]
     assert any(dep.startswith("pybullet") for dep in extras["robots"])
-    # pybullet, launchers, tensorboard, mkdocs, mujoco
-    assert "ptsf_torch[robots,sweep,tracking,docs,mujoco]" in extras["test"]
+    # pybullet, launchers, tensorboard, mkdocs, mujoco, numba
+    assert "ptsf_torch[robots,sweep,tracking,docs,mujoco,fast]" in extras["test"]
     assert any(dep.startswith("mujoco") for dep in extras["mujoco"])
+    assert any(dep.startswith("numba") for dep in extras["fast"])
     assert any(dep.startswith("pytest-xdist") for dep in extras["test"])  # pytest -n 2
     assert any(dep.startswith("mkdocstrings-python") for dep in extras["docs"])
     assert any(dep.startswith("tensorboard") for dep in extras["tracking"])
-    assert set(extras) == {"robots", "sweep", "tracking", "docs", "mujoco", "test", "all"}
+    assert set(extras) == {"robots", "sweep", "tracking", "docs", "mujoco", "fast", "test", "all"}
 
 
 def test_command_list_imports_no_hydra():

@@ -184,6 +184,7 @@ def build_setup(cfg: DictConfig) -> tuple[MonteCarloSetup, dict[str, ControllerS
         **_sampled_data(cfg),
         fine_substeps=OmegaConf.select(cfg, "metrics.fine_substeps", default=10),
         fused_step=OmegaConf.select(cfg, "sim.fused_step", default=False),
+        step_backend=OmegaConf.select(cfg, "sim.step_backend", default="torchscript"),
         workers=OmegaConf.select(cfg, "sim.workers", default=1),
     )
     return setup, specs
