@@ -137,7 +137,7 @@ def pack(module) -> KernelArgs:
     qp = module.qp
     windows = [v for pair in zip(module.t0s, module.Ts, strict=True) for v in pair]
     P = np.array(
-        [module.a1, module.a2, module.a3, module.g1, module.g2, *module.ls[:2], module.s2]
+        [*module.k[:5], *module.ls[:2], module.s2]
         + [module.sqrt_beta, module.nu0, module.drift, qp.rho, qp.feas_tol, qp.mult_tol]
         + [qp.singular_tol, module.alpha, *windows],
         dtype=np.float64,
@@ -238,10 +238,10 @@ class NumbaController:
 
     def _engage(self, t: float, x: torch.Tensor) -> None:
         """Rows without gains (non-finite state at the window start) whose state is now finite:
-        the module's rule gains from this state and the cap (as the artefact's ``_engage``)."""
+        the module's policy gains from this (t, x) and the cap (as the artefact's ``_engage``)."""
         ready = self.pending & np.isfinite(x.numpy()).all(-1)
         if ready.any():
-            gain = self.module.window_gains(x)
+            gain = self.module.policy_gains(float(t), x)
             c1 = torch.where(torch.from_numpy(ready).unsqueeze(-1), gain, torch.from_numpy(self.c1))
             self.module.start_window(self.window, float(t), x, c1)
             self._adopt(self.window, x.shape[0])

@@ -24,13 +24,24 @@ needs_numba = pytest.mark.skipif(not numba_step.numba_available(), reason="numba
 TOL = 1e-9
 
 
-@pytest.fixture(scope="module")
-def study():
+def _study(overrides):
     with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=TINY)
+        cfg = compose(config_name="config", overrides=overrides)
     setup, specs = build_setup(cfg)
     setup.gp, setup.bound, _, _ = train_gp(cfg, setup)
     return cfg, setup, specs
+
+
+@pytest.fixture(scope="module")
+def study():
+    """The default gain policy (feasible: the artefact solves its window-start LP)."""
+    return _study(TINY)
+
+
+@pytest.fixture(scope="module")
+def rule_study():
+    """Theorem 1's rule gains: the PTSGPC rollout has infeasible steps (the QP's relaxation)."""
+    return _study([*TINY, "safety.gains.kind=theorem1"])
 
 
 def _scripted(setup, spec):
@@ -62,18 +73,21 @@ class _Both:
 
 
 @needs_numba
-@pytest.mark.parametrize("name", ["ptsgpc", "ptsc", "oracle"])
-def test_numba_step_equals_the_artefact_along_closed_loop_rollouts(study, name):
-    """Both windows (their starts on the module's path), the artefact's theorem1 gains: the
-    PTSGPC rollout has infeasible (relaxed) steps."""
-    cfg, setup, specs = study
+@pytest.mark.parametrize(
+    ("name", "policy"),
+    [("ptsgpc", "feasible"), ("ptsc", "feasible"), ("oracle", "feasible"), ("ptsgpc", "theorem1")],
+)
+def test_numba_step_equals_the_artefact_along_closed_loop_rollouts(request, name, policy):
+    """Both windows (their starts on the module's path); with Theorem 1's rule gains the
+    PTSGPC rollout has infeasible (relaxed) steps, so the relaxation is compared too."""
+    cfg, setup, specs = request.getfixturevalue("study" if policy == "feasible" else "rule_study")
     module = _scripted(setup, specs[name])
     both = _Both(module, numba_step.NumbaController(_scripted(setup, specs[name])))
     plant = Plant(setup.system, setup.d_true)
     with torch.no_grad():
         rollout(plant, both, setup.x0, float(cfg.sim.horizon), setup.dt)
     assert both.du <= TOL and both.dslack <= TOL, (both.du, both.dslack)
-    if name == "ptsgpc":
+    if policy == "theorem1":
         assert both.infeasible > 0
 
 
