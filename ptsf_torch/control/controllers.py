@@ -43,7 +43,12 @@ __all__ = [
 @dataclass(frozen=True)
 class ControllerSpec:
     """What a ``controller/`` config selects: a name, whether the safety filter is on and which
-    model of d it uses (``none`` | ``gp`` | ``oracle``)."""
+    model of d it uses (``none`` | ``gp`` | ``oracle``).
+
+    ``assumed_disturbance_bound`` (model ``none`` only): a user-declared bound |d_j(x)| <= B_j
+    (one number or one per output) that the filter then robustifies against (eta = B, mu = 0,
+    control.models.DeclaredBoundModel); its certified rate requires the bound at every visited
+    state. Without it a model-free filter assumes d = 0 (known dynamics)."""
 
     name: str
     filter: bool = True
@@ -51,6 +56,7 @@ class ControllerSpec:
     #: options of learning.online.OnlineGPModel (budget, every, min_std, target, noise_std,
     #: seed): the GP model additionally learns online during the rollout (model "gp" only)
     online: dict | None = None
+    assumed_disturbance_bound: float | list[float] | None = None
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -61,6 +67,49 @@ class ControllerSpec:
             object.__setattr__(self, "online", dict(self.online))  # frozen: a private copy
         if not self.filter and self.model != "none":
             raise ConfigError(expected("model", "'none' without a filter", self.model))
+        bound = self.assumed_disturbance_bound
+        if bound is not None:
+            if self.model != "none" or not self.filter:
+                raise ConfigError(
+                    expected(
+                        "assumed_disturbance_bound",
+                        "null unless the controller is a filter with model 'none'",
+                        bound,
+                    )
+                )
+            values = [bound] if isinstance(bound, int | float) else list(bound)
+            if not values or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) and v >= 0 for v in values
+            ):
+                raise ConfigError(
+                    expected("assumed_disturbance_bound", "a number >= 0 or a list of them", bound)
+                )
+            object.__setattr__(self, "assumed_disturbance_bound", [float(v) for v in values])
+
+    def certificate(self) -> dict[str, object]:
+        """What this controller's certified rate rests on: ``result`` (the theorem, as the paper
+        numbers it, and the model assumption it is used with) and ``checked`` (the
+        assumptions checked per run for it; sim.metrics names their failures)."""
+        common = ["QP feasible at every step", "gain condition at each window start"]
+        between = "strict definitions between samples (re-simulated, where enabled)"
+        if not self.filter:
+            return {"result": None, "checked": ["none: no safety filter, no result applies"]}
+        if self.model == "oracle":
+            result = "Theorem 1 with known d (mu = d, eta = 0; Abel et al. 2024)"
+            model = "mu = d by construction"
+        elif self.model == "none" and self.assumed_disturbance_bound is None:
+            result = "Theorem 1 with known d (mu = 0, eta = 0: needs d = 0; Abel et al. 2024)"
+            model = "d = 0 at every visited state"
+        elif self.model == "none":
+            result = "Theorem 1 with mu = 0, eta = the declared bound"
+            model = "|d| <= assumed_disturbance_bound at every visited state"
+        elif self.online is not None:
+            result = "Theorem 1 with a GP that learns online (bound not checked per run)"
+            model = "none: the online bound is not recorded per run (never certified)"
+        else:
+            result = "Theorem 1 given Lemma 1's event |d - mu| <= eta (checked, not assumed)"
+            model = "|d - mu| <= eta at every visited state"
+        return {"result": result, "checked": [*common, model, between]}
 
 
 #: the four controllers of the paper's study (conf/controller/*.yaml build the same specs)

@@ -27,6 +27,7 @@ from ptsf_torch.learning.gp import MultiOutputGP
 
 __all__ = [
     "MODELS",
+    "DeclaredBoundModel",
     "DisturbanceModel",
     "GPModel",
     "ModelContext",
@@ -46,6 +47,17 @@ class DisturbanceModel:
 class ZeroModel(DisturbanceModel):
     def __call__(self, x):
         return None, None
+
+
+class DeclaredBoundModel(DisturbanceModel):
+    """mu = 0 and a constant eta = B ``(m,)``: a model-free filter robust to a user-declared
+    bound |d_j(x)| <= B_j (ControllerSpec.assumed_disturbance_bound)."""
+
+    def __init__(self, bound: torch.Tensor) -> None:
+        self.bound = bound
+
+    def __call__(self, x):
+        return None, self.bound.to(x).expand(x.shape[0], self.bound.shape[-1])
 
 
 class OracleModel(DisturbanceModel):

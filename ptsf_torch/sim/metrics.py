@@ -10,14 +10,18 @@ A window (t0, T_pre) is the half-open interval [t0, t0 + T_pre). Per window and 
 - ``ptsf_rate_strict``: the definitions literally, no tolerance: initially safe if every
   h^(i)(x(t0)) >= 0; Definition 1 needs h >= 0 at every recorded time t in [t0, t0 + T_pre)
   (half-open), Definition 2 h >= 0 at t0 + T_pre.
-- ``ptsf_rate_certified``: the runs that satisfy the strict definition *and* for which Theorem
-  1's assumptions were checked to hold in the window: the QP was feasible (no slack, no solver
-  failure) at every control step t_k in [t0, t0 + T_pre), the gain condition
-  c_i > max{0, -dh_i(t0)/h_i(t0)} held at the window start (no ceiling hit, no violating fixed
-  gain), and, for a controller with a learned model (``bound_ok`` given), the error bound
-  |d - mu| <= eta held at every state the run visited in the window. ``certified_removed[k]``
-  counts, among the strictly satisfying runs, how many each failed condition removed (a run can
-  fail several).
+- ``ptsf_rate_certified``: the runs that satisfy the strict definition *and* for which every
+  assumption of the result their certificate rests on (Theorem 1 of the paper, see
+  control.controllers.ControllerSpec.certificate) was checked to hold in the window: the QP was
+  feasible (no slack, no solver failure) at every control step t_k in [t0, t0 + T_pre), the
+  gain condition c_i > max{0, -dh_i(t0)/h_i(t0)} held at the window start (no ceiling hit, no
+  violating fixed gain), the model of d was right along the visited states (``STEP_CHECKS``:
+  for a learned model |d - mu| <= eta; for a model-free filter d = 0, or |d| <= a declared
+  bound), and, where the study re-simulates between samples (:func:`with_between_samples`),
+  the strict definition held on that finer grid too (Theorem 1 is a continuous-time result).
+  A controller no result covers (no safety filter) is certified in no run (``unchecked``).
+  ``certified_removed[k]`` counts, among the strictly satisfying runs, how many each failed
+  condition removed (a run can fail several).
 
 A window end beyond the horizon cannot be checked for Definition 2: its initially unsafe runs
 count as *not* satisfied (``notes`` says so); initially safe runs are checked over the simulated
@@ -129,10 +133,23 @@ def _strict(h, w: WindowIndices, lost) -> tuple[torch.Tensor, torch.Tensor]:
     return (ok & ~lost if lost is not None else ok), safe0
 
 
+#: per-step records ``(R, T)`` of a model's assumption holding at the visited state, and the
+#: ``certified_removed`` name of its failure: the learned bound |d - mu| <= eta (``bound_ok``),
+#: a model-free filter's d = 0 (``known_d_ok``: Theorem 1 with mu = 0, eta = 0 needs d known,
+#: here d = 0) or its declared bound |d| <= eta_declared (``declared_bound_ok``)
+STEP_CHECKS = {
+    "bound_ok": "bound_violated",
+    "known_d_ok": "dynamics_unknown",
+    "declared_bound_ok": "declared_bound_violated",
+}
+
+
 def _assumptions(w: WindowIndices, R: int, device, checks: dict) -> dict[str, torch.Tensor]:
     """Per-run flags ``(R,)`` of Theorem 1's checkable assumptions *failing* in the window, from
     the per-step records (each optional): ``infeasible``/``qp_failed (R, T)``,
-    ``gain_violated (R, T, d_h)`` (read at the window's first step), ``bound_ok (R, T)``."""
+    ``gain_violated (R, T, d_h)`` (read at the window's first step), the ``STEP_CHECKS``
+    ``(R, T)`` and ``unchecked`` {name: ``(R,)``}: assumptions that no record can confirm (e.g.
+    ``no_safety_filter``: no result applies), failing in every window."""
     steps = slice(w.start, max(w.step_stop, w.start + 1))
     out = {}
     bad = torch.zeros(R, dtype=torch.bool, device=device)
@@ -146,9 +163,25 @@ def _assumptions(w: WindowIndices, R: int, device, checks: dict) -> dict[str, to
         if gv is not None and gv.shape[1] > w.start
         else torch.zeros(R, dtype=torch.bool, device=device)
     )
-    if checks.get("bound_ok") is not None:
-        out["bound_violated"] = ~checks["bound_ok"][:, steps].to(device).all(1)
+    for key, name in STEP_CHECKS.items():
+        if checks.get(key) is not None:
+            out[name] = ~checks[key][:, steps].to(device).all(1)
+    for name, flag in (checks.get("unchecked") or {}).items():
+        out[name] = flag.to(device=device, dtype=torch.bool).reshape(R)
     return out
+
+
+def with_between_samples(red: dict, fine: dict) -> dict:
+    """The :func:`window_reduction` ``red`` with the between-samples check in its certified
+    conjunction: per window, ``failing["between_samples"]`` marks the runs whose strict
+    definition fails on the finer grid ``fine`` (a :func:`window_reduction` of the same runs and
+    schedule on the re-simulated states between samples): h < 0 between two samples of an
+    initially safe run, or at t0 + T_pre of an initially unsafe one. In place; returns ``red``."""
+    for wr, wf in zip(red["windows"], fine["windows"]):
+        if wr is not None:
+            strict = wf["strict"] if wf is not None else torch.zeros_like(wr["strict"])
+            wr["failing"]["between_samples"] = ~strict.to(wr["strict"].device)
+    return red
 
 
 #: per-window entries of ptsf_metrics (lists over windows); the per-barrier ones are lists
@@ -234,8 +267,11 @@ def reduce_rollout(
     tol,
     bound_ok: torch.Tensor | None = None,
     u_bounds: tuple | None = None,
+    assumptions: dict | None = None,
 ) -> dict:
-    """Step 1 of :func:`rollout_summary`: its per-run facts (arguments as there; ``u_bounds``:
+    """Step 1 of :func:`rollout_summary`: its per-run facts (arguments as there; ``assumptions``:
+    further entries of the certified conjunction's ``checks``, see :func:`_assumptions`;
+    ``u_bounds``:
     the QP's ``(u_min, u_max)``, each None or ``(m,)``, for the torque-limit activity
     ``saturated (R, m)``, see :func:`input_saturation`).
 
@@ -250,6 +286,7 @@ def reduce_rollout(
         u_bounds = None  # no input bounds: no torque-limit activity to report
     checks = {k: info.get(k) for k in ("infeasible", "qp_failed", "gain_violated")}
     checks["bound_ok"] = bound_ok
+    checks.update(assumptions or {})
     fault = info.get("fault")
     keep = ~fault if fault is not None else torch.ones(ro.runs, dtype=torch.bool)
     cap, gv = info.get("cap_active"), info.get("gain_violated")
@@ -585,4 +622,6 @@ __all__ += [
     "reduce_rollout",
     "summarise_rollout",
     "concat_reductions",
+    "with_between_samples",
+    "STEP_CHECKS",
 ]

@@ -33,7 +33,7 @@ from ptsf_torch.control.controllers import (
     SafetyFilterController,
 )
 from ptsf_torch.control.fused import fuse
-from ptsf_torch.control.models import ModelContext, build_model
+from ptsf_torch.control.models import DeclaredBoundModel, ModelContext, build_model
 from ptsf_torch.core.exceptions import ConfigError, expected
 from ptsf_torch.core.io import _atomic
 from ptsf_torch.core.memory import peak_rss_gib
@@ -53,6 +53,7 @@ from ptsf_torch.safety.sampled_data import SampledDataMargin
 from ptsf_torch.sim.metrics import (
     concat_reductions,
     reduce_rollout,
+    with_between_samples,
     summarise_rollout,
     summarise_windows,
     window_reduction,
@@ -206,7 +207,22 @@ class MonteCarloSetup:
             bound=self.bound,
             input_map=self.input_map,
         )
+        if spec.assumed_disturbance_bound is not None:
+            return self.filter(DeclaredBoundModel(self.declared_bound(spec)))
         return self.filter(build_model(spec.model, context, online=spec.online))
+
+    def declared_bound(self, spec: ControllerSpec) -> torch.Tensor:
+        """``spec.assumed_disturbance_bound`` as ``(m,)`` (one number: the same for every
+        output); a ConfigError when its length is neither 1 nor m."""
+        values = torch.as_tensor(
+            spec.assumed_disturbance_bound, dtype=self.x0.dtype, device=self.x0.device
+        )
+        m = self.system.block_dim
+        if values.numel() not in (1, m):
+            raise ConfigError(
+                expected("assumed_disturbance_bound", f"1 or {m} numbers", values.tolist())
+            )
+        return values.expand(m).clone()
 
     def filter(self, model) -> SafetyFilterController:
         """This study's safety filter (chain, QP, sampled-data margin) around ``model`` (a
@@ -867,21 +883,34 @@ def _reduce_controller(part, name, ro, offset: int, q_ref, out: _Outputs) -> dic
     h = ro.derived.pop("h", None)  # from a worker process (then dropped here)
     if h is None:
         h = _barrier_values(part, ro)
+    spec = None if out.specs is None else out.specs[name]
     traj = _trajectory_bound(part, ro) if name in out.learned else None
     bound_ok = None if traj is None else traj["bound_ok"]
     between = None
-    if _checks_between(part, None if out.specs is None else out.specs[name]):
+    if _checks_between(part, spec):
         between = ro.derived.get("between")
         if between is None:  # a batch of BatchedRollouts (or a rollout from elsewhere)
             between, seconds = _timed_between(part, ro, h, name=name)
             part.timings["between_samples"] = part.timings.get("between_samples", 0.0) + seconds
+    summary = reduce_rollout(
+        ro,
+        h,
+        q_ref,
+        m,
+        part.schedule,
+        part.tol,
+        bound_ok,
+        u_bounds=_u_bounds(part),
+        assumptions=_model_assumptions(part, spec, ro),
+    )
+    if between is not None:
+        with_between_samples(summary["ptsf"], between["ptsf"])
     red = {
         "runs": ro.runs,
-        "summary": reduce_rollout(
-            ro, h, q_ref, m, part.schedule, part.tol, bound_ok, u_bounds=_u_bounds(part)
-        ),
+        "summary": summary,
         "between": between,
         "trajectory": None if traj is None else _trajectory_reduction(traj, ro),
+        "certificate": None if spec is None else spec.certificate(),
     }
     if out.arrays is not None:
         unfiltered = out.specs is not None and not out.specs[name].filter
@@ -889,6 +918,27 @@ def _reduce_controller(part, name, ro, offset: int, q_ref, out: _Outputs) -> dic
     if out.shown is not None:
         out.shown.add(name, offset, ro, h, traj)
     return red
+
+
+def _model_assumptions(part: MonteCarloSetup, spec: ControllerSpec | None, ro: Rollout) -> dict:
+    """The certified conjunction's checks of a controller's model of d (sim.metrics
+    ``STEP_CHECKS`` and ``unchecked``) beyond the offline GP's ``bound_ok``: no filter, no
+    result (``no_safety_filter``); a model-free filter needs d = 0 (``known_d_ok``) or |d| <=
+    its declared bound (``declared_bound_ok``) at every visited state; a GP that learns online
+    records no per-run bound (``bound_unchecked``). Nothing for the oracle (mu = d) or without
+    a spec."""
+    if spec is None or spec.model == "oracle":
+        return {}
+    every = torch.ones(ro.runs, dtype=torch.bool, device=ro.x.device)
+    if not spec.filter:
+        return {"unchecked": {"no_safety_filter": every}}
+    if spec.model == "gp":
+        return {"unchecked": {"bound_unchecked": every}} if spec.online is not None else {}
+    with torch.no_grad():
+        d = part.d_true(ro.x[:, :-1]).abs()  # (R, T, m)
+    if spec.assumed_disturbance_bound is None:
+        return {"known_d_ok": (d == 0).all(-1)}
+    return {"declared_bound_ok": (d <= part.declared_bound(spec).to(d)).all(-1)}
 
 
 #: rollout records that are not written: ``t`` (stored once, top level) and the filter's ``h``
@@ -928,6 +978,8 @@ def _numpy(value: torch.Tensor) -> np.ndarray:
 def _controller_metrics(setup: MonteCarloSetup, red: dict, t: torch.Tensor) -> dict:
     """metrics.json entry of one controller from its per-run facts of all runs."""
     out = summarise_rollout(red["summary"], t, setup.schedule)
+    if red.get("certificate") is not None:
+        out["certificate"] = red["certificate"]
     if red["between"] is not None:
         out["between_samples"] = _between_samples_summary(red["between"], t, setup)
     return out
@@ -1385,6 +1437,7 @@ def summary_table(metrics: dict) -> str:
     widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
     fmt = lambda r: "  ".join(s.rjust(w) for s, w in zip(r, widths))  # noqa: E731
     lines = [fmt(head), "  ".join("-" * w for w in widths)] + [fmt(r) for r in rows]
+    lines += _certificate_lines(ctrls)
     for name, c in ctrls.items():
         lines += _assumption_lines(name, c)
     lines += _between_samples_lines(ctrls, kinds)
@@ -1441,6 +1494,17 @@ def _table_row(name: str, c: dict, kinds: list[str] | None = None) -> list[str]:
         str(c["qp_infeasible_steps"]),
         _num(c["max_abs_u"], ".1f"),
     ]
+
+
+def _certificate_lines(ctrls: dict) -> list[str]:
+    """What each controller's certified rate rests on (ControllerSpec.certificate)."""
+    named = {n: c["certificate"] for n, c in ctrls.items() if c.get("certificate")}
+    if not named:
+        return []
+    lines = ["cert = strictly safe and every assumption of the result checked in the run:"]
+    for n, cert in named.items():
+        lines.append(f"  {n}: {cert['result'] or 'no result applies (never certified)'}")
+    return lines
 
 
 def _assumption_lines(name: str, c: dict) -> list[str]:

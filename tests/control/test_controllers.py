@@ -409,3 +409,43 @@ def test_filter_rejects_a_qp_of_the_wrong_size(k, m):
             qp=SafetyQP(num_inputs=m, num_constraints=k),
             model=ZeroModel(),
         )
+
+
+# ------------------------------------------------------------- what a certificate rests on
+def test_certificate_names_the_result_and_model_assumption():
+    from ptsf_torch.control.controllers import ControllerSpec
+
+    ptsc = ControllerSpec(name="ptsc", filter=True, model="none").certificate()
+    assert "known d" in ptsc["result"] and "d = 0" in ptsc["result"]
+    declared = ControllerSpec(name="p", model="none", assumed_disturbance_bound=[40, 50])
+    assert declared.assumed_disturbance_bound == [40.0, 50.0]
+    assert "declared bound" in declared.certificate()["result"]
+    assert "Lemma 1" in ControllerSpec(name="g", model="gp").certificate()["result"]
+    assert ControllerSpec(name="n", filter=False).certificate()["result"] is None
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"model": "gp", "assumed_disturbance_bound": 1.0},
+        {"filter": False, "assumed_disturbance_bound": 1.0},
+        {"assumed_disturbance_bound": -1.0},
+        {"assumed_disturbance_bound": []},
+        {"assumed_disturbance_bound": [True]},
+    ],
+)
+def test_assumed_disturbance_bound_rejected_where_meaningless(kwargs):
+    from ptsf_torch.control.controllers import ControllerSpec
+    from ptsf_torch.core.exceptions import ConfigError
+
+    with pytest.raises(ConfigError, match="assumed_disturbance_bound"):
+        ControllerSpec(name="x", **kwargs)
+
+
+def test_declared_bound_model_is_mu_zero_eta_bound():
+    from ptsf_torch.control.models import DeclaredBoundModel
+
+    mu, eta = DeclaredBoundModel(torch.tensor([2.0, 3.0], dtype=torch.float64))(
+        torch.zeros(4, 4, dtype=torch.float64)
+    )
+    assert mu is None and eta.shape == (4, 2) and eta[:, 1].eq(3.0).all()

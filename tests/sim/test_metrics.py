@@ -500,3 +500,49 @@ def test_window_end_beyond_the_horizon_is_not_checked_at_the_horizon(
     if cut:
         assert "its 1 (tolerant) / 1 (strict) initially unsafe run(s)" in m["notes"][0]
     assert window_indices(_t(), t0, 1.0).end_reached is not cut
+
+
+# ------------------------------------------------ the certified conjunction: model and between
+def test_model_free_checks_name_their_failure():
+    """d != 0 at one visited state of a model-free filter (``known_d_ok``) removes the run as
+    ``dynamics_unknown``; a declared bound exceeded as ``declared_bound_violated``; an
+    ``unchecked`` assumption removes the run in every window."""
+    R = 3
+    h = _ones(R)
+    known = torch.ones(R, STEPS, dtype=torch.bool)
+    known[0, 3] = False  # window 1
+    known[2, 12] = False  # window 2
+    m = ptsf_metrics(h, _t(), _two_windows(), TOL, checks={"known_d_ok": known})
+    assert m["ptsf_rate_certified"] == [2 / 3, 2 / 3]
+    assert [r["dynamics_unknown"] for r in m["certified_removed"]] == [1, 1]
+    assert m["uncertified_runs"] == [[0], [2]]
+    m = ptsf_metrics(h, _t(), _two_windows(), TOL, checks={"declared_bound_ok": known})
+    assert [r["declared_bound_violated"] for r in m["certified_removed"]] == [1, 1]
+    unchecked = {"no_safety_filter": torch.tensor([True, False, True])}
+    m = ptsf_metrics(h, _t(), _two_windows(), TOL, checks={"unchecked": unchecked})
+    assert m["ptsf_rate_certified"] == [1 / 3, 1 / 3]
+    assert [r["no_safety_filter"] for r in m["certified_removed"]] == [2, 2]
+
+
+def test_between_samples_dip_removes_run_from_certified():
+    """A run whose h dips below 0 only between two samples (its fine-grid record, a 10x finer
+    grid) is strictly safe on the samples but not certified: ``between_samples`` 1 in that
+    window; an initially unsafe run's dips inside the window do not matter (Definition 2)."""
+    from ptsf_torch.sim.metrics import summarise_windows, window_reduction, with_between_samples
+
+    R, s = 3, 10
+    h = _ones(R)
+    h[2, 0] = -0.5  # initially unsafe, safe from t = 0.1 on
+    fine_t = torch.linspace(0, 2, STEPS * s + 1, dtype=D)
+    fine = torch.ones(R, fine_t.numel(), 1, dtype=D)
+    fine[:, ::s] = h  # the samples themselves
+    fine[0, 13 * s + 4] = -1e-6  # run 0: dip between t = 1.3 and 1.4 (window 2)
+    fine[2, 3] = -0.2  # run 2: between t = 0 and 0.1, while initially unsafe
+    sched = _two_windows()
+    red = window_reduction(h, _t(), sched, TOL)
+    fine_red = window_reduction(fine, fine_t, sched, TOL)
+    m = summarise_windows(with_between_samples(red, fine_red), _t(), sched)
+    assert m["ptsf_rate_strict"] == [1.0, 1.0]
+    assert [r["between_samples"] for r in m["certified_removed"]] == [0, 1]
+    assert m["ptsf_rate_certified"] == [1.0, 2 / 3]
+    assert m["uncertified_runs"] == [[], [0]]
