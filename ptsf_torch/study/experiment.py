@@ -53,10 +53,10 @@ from ptsf_torch.safety.sampled_data import SampledDataMargin
 from ptsf_torch.sim.metrics import (
     concat_reductions,
     reduce_rollout,
-    with_between_samples,
     summarise_rollout,
     summarise_windows,
     window_reduction,
+    with_between_samples,
 )
 from ptsf_torch.sim.rollout import Fault, Rollout, between_samples, rollout
 
