@@ -91,7 +91,14 @@ bound:
   noise_bound: null  # kind=rkhs: R of R-sub-Gaussian noise; null: the data noise std
   test_points: 500   # held-out points per run for RMSE and the pooled pointwise coverage
   check_resolution: 301  # uniform bound check: grid points per GP input dimension (d_in <= 3)
-  check_points: 65536    # uniform bound check: scrambled Sobol points for d_in > 3
+  check_points: 65536    # uniform bound check: scrambled Sobol points for d_in > 3 (a spot
+                         # check: metrics give the fraction of the box within one lengthscale)
+  certified_bound:       # d_in <= 3: the worst |d - mu|/eta bracketed (learning/ratio_bound.py):
+    enabled: true        # lower = attained (grid, refinement, multi-start L-BFGS-B), upper =
+                         # certified (grid + cell bound from kernel and d curvature constants);
+                         # a run covers when its upper bound is <= 1
+    rtol: 0.25           # refine cells whose bound exceeds the attained worst ratio x (1 + rtol)
+    max_points: 2000000  # evaluated points beyond which cells keep their (looser) bound
 
 safety:
   # prescribed-time windows [t0, t0 + duration) (also accepted: [t0, duration] pairs; [1, 3] is

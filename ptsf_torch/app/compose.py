@@ -59,6 +59,7 @@ def build(cfg: DictConfig) -> Study:
             check_resolution=cfg.bound.check_resolution,
             check_points=cfg.bound.check_points,
             seed=cfg.seed,
+            certify=_certify_options(cfg),
             on_failure=cfg.health.on_failure,
         ),
         output=OutputOptions(
@@ -71,6 +72,13 @@ def build(cfg: DictConfig) -> Study:
         ),
         meta=_meta(cfg, setup),
     )
+
+
+def _certify_options(cfg: DictConfig) -> dict | None:
+    """``bound.certified_bound`` as keyword arguments of learning.ratio_bound.bracket (None:
+    absent, its defaults)."""
+    node = cfg.bound.get("certified_bound")
+    return None if node is None else dict(OmegaConf.to_container(node, resolve=True))
 
 
 def apply_threads(cfg: DictConfig) -> None:

@@ -64,6 +64,13 @@ class SinusoidalUncertainty:
         idx = torch.as_tensor(index, dtype=torch.long, device=self.offset.device).reshape(-1)
         return self.with_offset(self.offset[idx])
 
+    def curvature_bound(self) -> torch.Tensor:
+        """``(m,)``: sup over x of |v^T (Hessian of d_j in q) v| / ||v||^2. The Hessian of d_j =
+        sum_i S_ji sin q_i + C_ji cos q_i + c_j is diagonal with entries -(S_ji sin q_i + C_ji cos
+        q_i), so max_i sqrt(S_ji^2 + C_ji^2) (exact; the offset adds nothing). d depends on q
+        only: the same bound holds in the full state's coordinates."""
+        return torch.sqrt(self.S.pow(2) + self.C.pow(2)).amax(-1)
+
     def nominal(self) -> SinusoidalUncertainty:
         """The family's centre (no offset)."""
         return SinusoidalUncertainty(

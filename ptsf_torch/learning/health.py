@@ -7,8 +7,14 @@ Measured before these checks: ``data.num_points=1`` gave a uniform bound coverag
 
 Checks (each ``{"ok", "value", "limit", "message"}`` in metrics.json ``health``):
 
-- ``uniform_coverage``: the fraction of runs whose bound holds on the whole check grid is at
-  least 1 - m delta (the probability Theorem 1 / Lemma 1 promise); for a split-conformal bound
+- ``uniform_coverage``: the fraction of runs whose bound |d - mu| <= eta was shown to hold on
+  the whole input box (d_in <= 3: the certified upper bound of the worst ratio <= 1,
+  learning.ratio_bound; above: at every point of a spot check, which is no proof for all x) is
+  at least 1 - m delta. This is a check of the bound on the study's d family with the margin
+  that ``worst_ratio`` gives, *not* an estimate of Lemma 1's probability: Lemma 1's
+  probability is over d drawn from the GP prior, and the study's d (e.g. the paper's sinusoids
+  with random offsets, ~8 sigma_f in amplitude, prior mean estimated from the same data) is
+  not such a draw. 1 - m delta is used as the pass mark. For a split-conformal bound
   (a scalable GP, learning.sparse) ``pointwise_coverage`` instead: the fraction of held-out
   (run, point) pairs covered for all outputs is at least 1 - m delta (its promise is marginal
   over x, not uniform);
@@ -67,7 +73,8 @@ def _coverage(report: dict) -> dict:
         value >= limit,
         value,
         limit,
-        f"uniform bound coverage {value:.3g} < 1 - m delta = {limit:.3g} required",
+        f"fraction of runs with |d - mu| <= eta on the whole box {value:.3g} < 1 - m delta = "
+        f"{limit:.3g} (pass mark; not Lemma 1's probability: d is not a GP prior sample)",
     )
 
 

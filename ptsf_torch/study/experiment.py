@@ -16,6 +16,7 @@ import ctypes
 import dataclasses
 import functools
 import logging
+import math
 import re
 import shutil
 import time
@@ -41,9 +42,10 @@ from ptsf_torch.core.parallel import map_forked, worker_count
 from ptsf_torch.core.progress import phase
 from ptsf_torch.dynamics.systems import ControlAffineSystem, Plant, plant_for
 from ptsf_torch.learning.bound import ErrorBound
-from ptsf_torch.learning.coverage import WorstRatio, bound_ratio, uniform_check
+from ptsf_torch.learning.coverage import GRID_MAX_DIM, WorstRatio, bound_ratio, uniform_check
 from ptsf_torch.learning.data import InputMap
 from ptsf_torch.learning.gp import MultiOutputGP
+from ptsf_torch.learning.ratio_bound import bracket
 from ptsf_torch.safety.barriers import Barrier
 from ptsf_torch.safety.blowup import PhiCap, WindowSchedule
 from ptsf_torch.safety.chain import BarrierChain
@@ -451,6 +453,7 @@ def gp_quality(
     check_seed: int = 0,
     keep_map: bool = False,
     workers: int = 1,
+    certify: dict | None = None,
 ) -> dict[str, object]:
     """The GP's quality and its error bound, checked against the true d.
 
@@ -478,15 +481,19 @@ def gp_quality(
         workers=workers,
     )
     required = 1 - gp.num_outputs * bound.delta
+    coverage, check, worst = _decide_coverage(
+        gp, bound, d_true, input_map, uniform, resolution=check_resolution, certify=certify
+    )
     report = {
         **_pointwise_quality(gp, bound, d_true, input_map, test_points, generator),
         "required_coverage": required,
-        "uniform_coverage": uniform["coverage"],
-        "uniform_coverage_ok": bool(uniform["coverage"] >= required),
+        "uniform_coverage": coverage,
+        "uniform_coverage_ok": bool(coverage >= required),
+        "uniform_coverage_grid": uniform["coverage"],
         "uniform_coverage_per_output": uniform["coverage_per_output"],
-        "worst_ratio": uniform["worst"],
+        "worst_ratio": worst,
         "uniform_ratio_per_run": uniform["per_run"].tolist(),
-        "uniform_check": uniform["check"],
+        "uniform_check": check,
         "bound": bound.report(),
         "prior_mean": _prior_mean_report(gp),
         "hyperparameters_mean": {
@@ -497,6 +504,103 @@ def gp_quality(
     if keep_map:
         report["uniform_map"] = uniform["map"]
     return report
+
+
+#: runs per chunk of the certified bracket (learning.ratio_bound): its grid records are
+#: (runs, resolution^d_in, m) twice, 72 MB per 50 runs at 301^2 and m = 2
+BRACKET_RUN_CHUNK = 50
+
+
+def _decide_coverage(gp, bound, d_true, input_map, uniform: dict, *, resolution, certify):
+    """(uniform coverage, ``uniform_check`` description, ``worst_ratio``) of gp_quality.
+
+    d_in <= GRID_MAX_DIM: the grid's worst ratio is bracketed (learning.ratio_bound.bracket,
+    options ``certify``; ``{"enabled": False}`` skips it): ``worst_ratio`` gains ``lower``
+    (attained) and ``upper`` (certified), a run covers if its upper bound is <= 1, and
+    ``uniform_check.decided_on`` says so (the grid's maximum where no certified bound exists).
+    Above: a spot check of the check points, with the Monte Carlo fraction of the box volume
+    within one lengthscale of one of them (``uniform_check.spot_check``)."""
+    check, worst = dict(uniform["check"]), dict(uniform["worst"])
+    options = dict(certify or {})
+    if gp.input_dim > GRID_MAX_DIM:
+        check["spot_check"] = spot_check_volume(gp, points=check["points"], seed=0)
+        check["decided_on"] = "spot check of the check points (not a bound for all x)"
+        return uniform["coverage"], check, worst
+    if not options.pop("enabled", True):
+        check["decided_on"] = "grid maximum (a lower estimate of the supremum; bracket off)"
+        return uniform["coverage"], check, worst
+    parts = []
+    R = gp.runs
+    subset = getattr(d_true, "subset", None)
+    step = R if subset is None else BRACKET_RUN_CHUNK
+    for i in range(0, R, step):
+        idx = torch.arange(i, min(i + step, R))
+        sub = (gp, bound, d_true) if step >= R else (gp.subset(idx), bound.subset(idx), subset(idx))
+        part = bracket(*sub, input_map, resolution=resolution, **options)
+        part["lower_run"] += i
+        if part["upper_run"] is not None:
+            part["upper_run"] += i
+        parts.append(part)
+    lower = [v for p in parts for v in p["lower_per_run"]]
+    best = max(range(len(parts)), key=lambda j: parts[j]["lower"])
+    worst.update(
+        lower=parts[best]["lower"],
+        lower_run=parts[best]["lower_run"],
+        lower_input=parts[best]["lower_input"],
+        grid_value=worst["value"],
+    )
+    check["bracket_evaluated_points"] = sum(p["evaluated_points"] for p in parts)
+    check["ratio_quantiles_box"] = _pooled_quantiles(parts)
+    if parts[0]["upper"] is None:
+        worst.update(upper=None, upper_reason=parts[0]["reason"])
+        check["decided_on"] = (
+            f"grid maximum (a lower estimate; no certified bound: {parts[0]['reason']})"
+        )
+        return uniform["coverage"], check, worst
+    upper = [v for p in parts for v in p["upper_per_run"]]
+    worst.update(upper=max(upper), upper_run=int(np.argmax(upper)))
+    check["decided_on"] = "certified upper bound (grid + cell bound, refined: learning.ratio_bound)"
+    check["lower_per_run"], check["upper_per_run"] = lower, upper
+    return sum(u <= 1 for u in upper) / R, check, worst
+
+
+def _pooled_quantiles(parts: list[dict]) -> dict:
+    """Median, 90 % and 99 % of |d - mu| / eta per output over the bracket's check grid, pooled
+    over the runs (the run chunks' quantiles weighted by their runs: exact for one chunk)."""
+    runs = np.array([len(p["lower_per_run"]) for p in parts], dtype=float)
+    out = {}
+    for key in ("median", "q90", "q99"):
+        values = np.array([p["quantiles"][key] for p in parts])  # (chunks, m)
+        out[key] = (values * runs[:, None]).sum(0).__truediv__(runs.sum()).tolist()
+    return out
+
+
+def spot_check_volume(gp: MultiOutputGP, *, points: int, seed: int, samples: int = 4096) -> dict:
+    """A check set above GRID_MAX_DIM dimensions as what it is: ``points`` check points (the
+    Sobol set and the box corners of learning.coverage.check_points) and the Monte Carlo
+    estimate (``samples`` uniform points) of the fraction of the box volume within one
+    lengthscale (scaled distance <= 1, the smallest lengthscale of the first run and output)
+    of a check point, with its binomial standard error."""
+    from ptsf_torch.learning.coverage import check_points
+
+    box = gp.data.box
+    x, _ = check_points(box, points=points - 2 ** box.shape[0], seed=seed)
+    ls = gp.lengthscale.detach().reshape(-1, gp.lengthscale.shape[-1])[0].to(box)
+    ls = ls.expand(box.shape[0])
+    g = torch.Generator().manual_seed(seed + 1)
+    u = torch.rand(samples, box.shape[0], generator=g, dtype=box.dtype).to(box.device)
+    y = box[:, 0] + u * (box[:, 1] - box[:, 0])
+    near = torch.zeros(samples, dtype=torch.bool, device=box.device)
+    for chunk in x.split(4096):
+        near |= (torch.cdist(y / ls, chunk / ls) <= 1).any(1)
+    frac = float(near.double().mean())
+    return {
+        "points": int(x.shape[0]),
+        "volume_fraction_within_lengthscale": frac,
+        "standard_error": math.sqrt(frac * (1 - frac) / samples),
+        "lengthscale": float(ls.min()),
+        "samples": samples,
+    }
 
 
 def _pointwise_quality(gp, bound, d_true, input_map, test_points, generator) -> dict:
@@ -600,6 +704,7 @@ def _trajectory_reduction(traj: dict[str, torch.Tensor], ro: Rollout) -> dict:
         "state": acc.inputs_at_worst(ro.x[:, :-1]),
         "ok_steps": traj["bound_ok"].sum(1),
         "steps": traj["bound_ok"].shape[1],
+        "ratio": ratio.float(),  # (R, T, m): the quantiles of all runs (4 bytes an entry)
     }
 
 
@@ -615,7 +720,20 @@ def _trajectory_report(red: dict, t: torch.Tensor) -> dict[str, object]:
         "uniform_coverage_per_output": summary["coverage_per_output"],
         "worst_ratio": worst,
         "pointwise_coverage": int(red["ok_steps"].sum()) / (red["runs"] * red["steps"]),
+        "ratio_quantiles": _quantiles(red["ratio"]),
     }
+
+
+def _quantiles(ratio: torch.Tensor) -> dict[str, list[float]]:
+    """Median, 90 % and 99 % per output of the finite ratios ``(R, T, m)`` (runs pooled)."""
+    flat = ratio.reshape(-1, ratio.shape[-1]).double().cpu().numpy()
+    out = {}
+    for key, q in (("median", 0.5), ("q90", 0.9), ("q99", 0.99)):
+        out[key] = [
+            float(np.quantile(col[np.isfinite(col)], q)) if np.isfinite(col).any() else None
+            for col in flat.T
+        ]
+    return out
 
 
 def _timed_between(
@@ -1229,6 +1347,7 @@ def _with_trajectory_checks(gp_report: dict, per_ctrl: dict[str, dict]) -> dict:
         "trajectory_uniform_coverage": first["uniform_coverage"],
         "trajectory_worst_ratio": first["worst_ratio"],
         "trajectory_pointwise_coverage": first["pointwise_coverage"],
+        "trajectory_ratio_quantiles": first["ratio_quantiles"],
         "trajectory": per_ctrl,
     }
 
@@ -1553,25 +1672,70 @@ def _between_samples_lines(ctrls: dict, kinds: list[str] | None = None) -> list[
 def _gp_lines(g: dict) -> list[str]:
     req = g["required_coverage"]
     worst = g["worst_ratio"]
-    verdict = "ok" if g["uniform_coverage_ok"] else "FAILED: the bound's assumption does not hold"
+    check = g.get("uniform_check") or {}
+    verdict = (
+        "ok" if g["uniform_coverage_ok"] else "FAILED: the bound does not hold on this d family"
+    )
     if g["bound"]["kind"] == "conformal":  # promises coverage at random points, not for all x
         verdict = "not promised by the conformal bound; its check is the pointwise coverage"
     rmse = ", ".join(f"{v:.3g}" for v in g["test_rmse"])
-    x = [round(v, 3) for v in worst.get("input", [])]
     lines = [
         f"GP ({g['prior_mean']['kind']} prior mean, {g['bound']['kind']} bound): test RMSE {rmse}; "
         f"pointwise coverage {g['pointwise_coverage']:.4f}",
-        f"GP uniform coverage: {g['uniform_coverage']:.2f} of runs (required >= {req:.2f}: "
-        f"{verdict})",
-        f"GP worst |d - mu|/eta = {worst['value']:.3g} (run {worst['run']}, output "
-        f"{worst['output'] + 1}, x = {x})",
     ]
+    spot = check.get("spot_check")
+    if spot is not None:
+        what = (
+            f"spot check ({spot['points']} points, {spot['volume_fraction_within_lengthscale']:.2g}"
+            " of the box volume within one lengthscale of a point)"
+        )
+    elif worst.get("upper") is not None:
+        what = "on the whole box, certified (upper bound of the worst ratio <= 1)"
+    else:
+        what = f"at the {check.get('resolution', '?')}-per-axis grid points (not a bound for all x)"
+    lines += [
+        f"GP bound |d - mu| <= eta on the true d (this d family; 1 - m delta = {req:.2f} is a pass "
+        "mark, not Lemma 1's probability)",
+        f"  {what}: held in {g['uniform_coverage']:.2f} of runs: {verdict}",
+    ]
+    x = [round(v, 3) for v in worst.get("lower_input", worst.get("input", []))]
+    if worst.get("upper") is not None:
+        lines.append(
+            f"GP worst |d - mu|/eta on the box: attained {worst['lower']:.3g} (run "
+            f"{worst['lower_run']}, x = {x}), certified <= {worst['upper']:.3g} (grid "
+            f"{worst['value']:.3g}; margin {1 / worst['upper']:.3g}x)"
+        )
+    else:
+        where = f", x = {x}" if len(x) <= 3 else ""
+        lines.append(
+            f"GP worst |d - mu|/eta at the check points = {worst['value']:.3g} (a lower estimate; "
+            f"run {worst['run']}, output {worst['output'] + 1}{where})"
+        )
+    q = check.get("ratio_quantiles_box")
+    if q is not None:
+        lines.append(
+            "GP |d - mu|/eta on the box grid, median / 90% / 99% per output: "
+            + "; ".join(
+                f"{a:.2g} / {b:.2g} / {c:.2g}" for a, b, c in zip(q["median"], q["q90"], q["q99"])
+            )
+        )
     if "trajectory_uniform_coverage" in g:
         tw = g["trajectory_worst_ratio"]
+        headline = " (the headline check above 3 input dimensions)" if spot is not None else ""
         lines.append(
-            f"GP bound along the visited states: held in {g['trajectory_uniform_coverage']:.2f} "
-            f"of runs; worst ratio {tw['value']:.3g} (run {tw['run']}, t = {tw['time']:.4g} s)"
+            f"GP bound along the visited states (true d){headline}: held in "
+            f"{g['trajectory_uniform_coverage']:.2f} of runs; worst ratio {tw['value']:.3g} "
+            f"(run {tw['run']}, t = {tw['time']:.4g} s)"
         )
+        tq = g.get("trajectory_ratio_quantiles")
+        if tq is not None:
+            lines.append(
+                "GP |d - mu|/eta along the visited states, median / 90% / 99% per output: "
+                + "; ".join(
+                    f"{a:.2g} / {b:.2g} / {c:.2g}"
+                    for a, b, c in zip(tq["median"], tq["q90"], tq["q99"])
+                )
+            )
     health = g.get("health")
     if health is not None:
         failed = health["failed"]

@@ -54,6 +54,9 @@ class QualityOptions:
     check_resolution: int = 301
     check_points: int = 65536
     seed: int = 0
+    #: options of the certified bracket of the worst ratio (learning.ratio_bound.bracket:
+    #: enabled, rtol, max_points, ...); None: its defaults
+    certify: dict | None = None
     on_failure: str = "raise"
 
 
@@ -213,4 +216,5 @@ class Study:
             check_seed=q.seed,
             keep_map=bool(self.output.figures or self.output.save_arrays),
             workers=worker_count(self.setup.workers, learned.gp.runs, device=self.setup.x0.device),
+            certify=q.certify,
         )

@@ -69,4 +69,24 @@ def test_lines_stay_short_and_the_gp_report_is_split():
     text = summary_table(_metrics(0.3, [0.0, None]))
     assert max(len(line) for line in text.splitlines()) <= 120, text
     gp = [line for line in text.splitlines() if line.startswith("GP")]
-    assert len(gp) == 3 and "worst |d - mu|/eta = 0.758" in gp[2]
+    assert len(gp) == 3 and "worst |d - mu|/eta at the check points = 0.758" in gp[2]
+    assert "not Lemma 1's probability" in gp[1] and "required" not in text
+
+
+def test_gp_lines_name_the_certified_bracket_and_the_spot_check():
+    m = _metrics(4.0, [1.0, 1.0])
+    m["gp"]["worst_ratio"].update(lower=0.282, lower_run=3, lower_input=[1.95, -6.27], upper=0.31)
+    m["gp"]["uniform_check"] = {
+        "ratio_quantiles_box": {"median": [0.01], "q90": [0.03], "q99": [0.1]}
+    }
+    text = summary_table(m)
+    assert "certified (upper bound of the worst ratio <= 1): held in 1.00 of runs" in text
+    assert "attained 0.282" in text and "certified <= 0.31" in text
+    assert "median / 90% / 99% per output: 0.01 / 0.03 / 0.1" in text
+    m["gp"]["worst_ratio"] = {"value": 0.3, "run": 0, "output": 0, "input": [0.0] * 7}
+    spot = {"points": 4224, "volume_fraction_within_lengthscale": 0.0123}
+    m["gp"]["uniform_check"] = {"spot_check": spot}
+    text = summary_table(m)
+    assert "spot check (4224 points, 0.012 of the box volume within one lengthscale" in text
+    assert "uniform coverage" not in text
+    assert max(len(line) for line in text.splitlines()) <= 120, text
