@@ -89,6 +89,8 @@ bound:
   kind: lederer      # lederer (Lemma 1: d - m a GP sample) | rkhs (||d - m||_k <= rkhs_norm, Fiedler et al. 2021)
   rkhs_norm: null    # kind=rkhs: the RKHS norm bound B (> 0, or one per output)
   noise_bound: null  # kind=rkhs: R of R-sub-Gaussian noise; null: the data noise std
+  eta_scale: 1.0     # eta multiplied by this (> 0): a conservatism measurement (sensitivity_eta_scale);
+                     # only 1.0 (or more) is the bound of bound.kind
   test_points: 500   # held-out points per run for RMSE and the pooled pointwise coverage
   check_resolution: 301  # uniform bound check: grid points per GP input dimension (d_in <= 3)
   check_points: 65536    # uniform bound check: scrambled Sobol points for d_in > 3 (a spot

@@ -675,7 +675,9 @@ def error_bound(cfg: DictConfig, gp) -> ErrorBound:
             delta=b.delta, tau=b.tau, safety_factor=b.safety_factor, generator=seeded(cfg.seed, 4)
         )
     with config_path("bound"):
-        return build_bound(b.kind, gp, **options)
+        bound = build_bound(b.kind, gp, **options)
+    scale = b.get("eta_scale", 1.0)
+    return bound if scale == 1.0 else bound.scaled(float(scale))
 
 
 def _meta(cfg: DictConfig, setup: MonteCarloSetup) -> dict:

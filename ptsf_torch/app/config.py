@@ -141,6 +141,7 @@ RANGES: dict[str, _Range] = {
     "bound.test_points": _Range(lo=1, integer=True),
     "bound.check_resolution": _Range(lo=2, integer=True),
     "bound.check_points": _Range(lo=1, integer=True),
+    "bound.eta_scale": _Range(lo=0, lo_open=True),
     "bound.rkhs_norm": _Range(lo=0, lo_open=True, listable=True, nullable=True),
     "bound.noise_bound": _Range(lo=0, listable=True, nullable=True),
     "gp.mean.value": _Range(listable=True, nullable=True),

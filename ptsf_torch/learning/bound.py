@@ -42,6 +42,7 @@ s-sub-Gaussian, so R defaults to the data's noise std. There is no discretisatio
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -217,6 +218,22 @@ class ErrorBound:
             self.kind,
             None if self.scale is None else self.scale[idx],
             self.details,
+        )
+
+    def scaled(self, factor: float) -> ErrorBound:
+        """The bound with eta multiplied by ``factor`` > 0 (s_j and gamma_j scaled): a
+        measurement of the bound's conservatism (``bound.eta_scale``, e.g. the inverse of the
+        measured worst ratio), not a bound with Lemma 1's probability unless ``factor`` >= 1."""
+        if not factor > 0:
+            raise ValueRangeError(expected("eta_scale", "a number > 0", factor))
+        base = (
+            self.scale
+            if self.scale is not None
+            else torch.full_like(self.gamma, math.sqrt(self.beta))
+        )
+        details = {**(self.details or {}), "eta_scale": float(factor)}
+        return dataclasses.replace(
+            self, scale=base * factor, gamma=self.gamma * factor, details=details
         )
 
     def eta(self, sigma: torch.Tensor) -> torch.Tensor:

@@ -98,23 +98,21 @@ class RatioBoundConstants:
         curv, floor = [], []
         for j in range(m):
             ls = self.lengthscale[0, j]
-            near4, near2 = None, None
+            f4, f2 = [], []
             for i, a in enumerate(axes):
                 x = self.inputs[:, i : i + 1]  # (N, 1)
                 dist = torch.clamp(torch.maximum(a[:-1] - x, x - a[1:]), min=0) / ls[i]  # (N, c_i)
-                f4, f2 = torch.exp(-dist.pow(2) / 4), torch.exp(-dist.pow(2))
-                near4 = f4 if near4 is None else (near4.unsqueeze(-1) * _expand(f4, near4.ndim))
-                near2 = f2 if near2 is None else (near2.unsqueeze(-1) * _expand(f2, near2.ndim))
-            N = self.inputs.shape[0]
-            weighted = (self.abs_alpha[:, j] @ near4.reshape(N, -1)).reshape(R, *near4.shape[1:])
+                f4.append(torch.exp(-dist.pow(2) / 4))
+                f2.append(torch.exp(-dist.pow(2)))
+            weighted = _separable_sum(self.abs_alpha[:, j], f4)  # (R, c_0, ..., c_{d-1})
+            near2 = _separable_sum(torch.ones_like(self.abs_alpha[:1, j]), f2)  # (1, c...)
             s2 = self.outputscale[:, j].pow(2).reshape(R, *([1] * d))
             curv.append(
                 (1.889 * s2 * weighted).unsqueeze(-1) / ls.pow(2)
                 + self.d_curvature[:, j].reshape(R, *([1] * (d + 1)))
             )
-            kx2 = s2.pow(2) * near2.sum(0).unsqueeze(0)
             lam = self.lam[:, j].reshape(R, *([1] * d))
-            floor.append(torch.sqrt(s2.pow(2) * lam / (kx2 + lam * s2)))
+            floor.append(torch.sqrt(s2.pow(2) * lam / (s2.pow(2) * near2 + lam * s2)))
         return torch.stack(curv, -2), torch.stack(floor, -1)
 
     def omega(self, half_width: torch.Tensor) -> torch.Tensor:
@@ -244,9 +242,19 @@ class _Evaluator:
         return torch.cat(errs, 1), torch.cat(sigmas, 1)
 
 
-def _expand(f: torch.Tensor, ndim: int) -> torch.Tensor:
-    """``f (N, c)`` viewed as ``(N, 1, ..., 1, c)`` to multiply an ``(N, c_0, ..., 1)``."""
-    return f.reshape(f.shape[0], *([1] * (ndim - 1)), f.shape[1])
+def _separable_sum(weights: torch.Tensor, factors: list[torch.Tensor]) -> torch.Tensor:
+    """sum_n weights[r, n] prod_i factors[i][n, c_i] ``(R, c_0, ..., c_{d-1})`` for ``weights
+    (R, N)`` and ``factors[i] (N, c_i)``, without the ``(N, c_0, ..., c_{d-1})`` product: the
+    first factor is folded into the weights, the others (their outer product, ``(N, c_1 ...)``)
+    contracted by one matrix product."""
+    first = weights.unsqueeze(1) * factors[0].T.unsqueeze(0)  # (R, c_0, N)
+    if len(factors) == 1:
+        return first.sum(-1)
+    rest = factors[1]
+    for f in factors[2:]:
+        rest = (rest.unsqueeze(-1) * f.unsqueeze(1)).reshape(rest.shape[0], -1)
+    out = first @ rest  # (R, c_0, c_1 ... c_{d-1})
+    return out.reshape(weights.shape[0], factors[0].shape[1], *(f.shape[1] for f in factors[1:]))
 
 
 def _grid(lo: torch.Tensor, hi: torch.Tensor, cells: int) -> tuple[torch.Tensor, list]:

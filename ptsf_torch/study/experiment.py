@@ -42,7 +42,13 @@ from ptsf_torch.core.parallel import map_forked, worker_count
 from ptsf_torch.core.progress import phase
 from ptsf_torch.dynamics.systems import ControlAffineSystem, Plant, plant_for
 from ptsf_torch.learning.bound import ErrorBound
-from ptsf_torch.learning.coverage import GRID_MAX_DIM, WorstRatio, bound_ratio, uniform_check
+from ptsf_torch.learning.coverage import (
+    GRID_MAX_DIM,
+    WorstRatio,
+    bound_ratio,
+    check_points,
+    uniform_check,
+)
 from ptsf_torch.learning.data import InputMap
 from ptsf_torch.learning.gp import MultiOutputGP
 from ptsf_torch.learning.ratio_bound import bracket
@@ -482,7 +488,15 @@ def gp_quality(
     )
     required = 1 - gp.num_outputs * bound.delta
     coverage, check, worst = _decide_coverage(
-        gp, bound, d_true, input_map, uniform, resolution=check_resolution, certify=certify
+        gp,
+        bound,
+        d_true,
+        input_map,
+        uniform,
+        resolution=check_resolution,
+        points=check_points,
+        seed=check_seed,
+        certify=certify,
     )
     report = {
         **_pointwise_quality(gp, bound, d_true, input_map, test_points, generator),
@@ -511,7 +525,9 @@ def gp_quality(
 BRACKET_RUN_CHUNK = 50
 
 
-def _decide_coverage(gp, bound, d_true, input_map, uniform: dict, *, resolution, certify):
+def _decide_coverage(
+    gp, bound, d_true, input_map, uniform: dict, *, resolution, points, seed, certify
+):
     """(uniform coverage, ``uniform_check`` description, ``worst_ratio``) of gp_quality.
 
     d_in <= GRID_MAX_DIM: the grid's worst ratio is bracketed (learning.ratio_bound.bracket,
@@ -523,7 +539,10 @@ def _decide_coverage(gp, bound, d_true, input_map, uniform: dict, *, resolution,
     check, worst = dict(uniform["check"]), dict(uniform["worst"])
     options = dict(certify or {})
     if gp.input_dim > GRID_MAX_DIM:
-        check["spot_check"] = spot_check_volume(gp, points=check["points"], seed=0)
+        box = gp.data.box
+        x, _ = check_points(box, resolution=resolution, points=points, seed=seed)
+        ls = float(gp.lengthscale.detach().amin())  # the smallest: the most local reading
+        check["spot_check"] = spot_check_volume(x, box, ls, seed=seed)
         check["decided_on"] = "spot check of the check points (not a bound for all x)"
         return uniform["coverage"], check, worst
     if not options.pop("enabled", True):
@@ -575,30 +594,25 @@ def _pooled_quantiles(parts: list[dict]) -> dict:
     return out
 
 
-def spot_check_volume(gp: MultiOutputGP, *, points: int, seed: int, samples: int = 4096) -> dict:
-    """A check set above GRID_MAX_DIM dimensions as what it is: ``points`` check points (the
-    Sobol set and the box corners of learning.coverage.check_points) and the Monte Carlo
-    estimate (``samples`` uniform points) of the fraction of the box volume within one
-    lengthscale (scaled distance <= 1, the smallest lengthscale of the first run and output)
-    of a check point, with its binomial standard error."""
-    from ptsf_torch.learning.coverage import check_points
-
-    box = gp.data.box
-    x, _ = check_points(box, points=points - 2 ** box.shape[0], seed=seed)
-    ls = gp.lengthscale.detach().reshape(-1, gp.lengthscale.shape[-1])[0].to(box)
-    ls = ls.expand(box.shape[0])
+def spot_check_volume(
+    x: torch.Tensor, box: torch.Tensor, lengthscale: float, *, seed: int, samples: int = 4096
+) -> dict:
+    """A check set ``x (Q, d_in)`` of the ``box (d_in, 2)`` as what it is above GRID_MAX_DIM
+    dimensions, a spot check: its size and the Monte Carlo estimate (``samples`` uniform
+    points) of the fraction of the box volume within one ``lengthscale`` (Euclidean) of one of
+    its points, with the binomial standard error."""
     g = torch.Generator().manual_seed(seed + 1)
     u = torch.rand(samples, box.shape[0], generator=g, dtype=box.dtype).to(box.device)
     y = box[:, 0] + u * (box[:, 1] - box[:, 0])
     near = torch.zeros(samples, dtype=torch.bool, device=box.device)
     for chunk in x.split(4096):
-        near |= (torch.cdist(y / ls, chunk / ls) <= 1).any(1)
+        near |= (torch.cdist(y, chunk) <= lengthscale).any(1)
     frac = float(near.double().mean())
     return {
         "points": int(x.shape[0]),
         "volume_fraction_within_lengthscale": frac,
         "standard_error": math.sqrt(frac * (1 - frac) / samples),
-        "lengthscale": float(ls.min()),
+        "lengthscale": float(lengthscale),
         "samples": samples,
     }
 

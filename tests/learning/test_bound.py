@@ -309,3 +309,16 @@ def test_bound_of_a_kronecker_gp_factorises_nothing_densely(monkeypatch):
     assert "kron" in fresh._cache
     for name in ("gamma", "L_mu", "L_sigma", "L_d"):
         torch.testing.assert_close(getattr(bound, name), getattr(ref, name), rtol=0, atol=0)
+
+
+def test_scaled_bound_multiplies_eta_and_rejects_nonpositive():
+    gp = _gp()
+    bound = ErrorBound.from_gp(gp, delta=0.01, generator=torch.Generator().manual_seed(0))
+    sigma = torch.rand(
+        gp.runs, 5, gp.num_outputs, dtype=F64, generator=torch.Generator().manual_seed(1)
+    )
+    half = bound.scaled(0.35)
+    torch.testing.assert_close(half.eta(sigma), 0.35 * bound.eta(sigma), rtol=1e-14, atol=0)
+    assert half.details["eta_scale"] == 0.35 and bound.scale is None  # the original unchanged
+    with pytest.raises(ValueRangeError, match="eta_scale"):
+        bound.scaled(0.0)

@@ -89,3 +89,39 @@ def test_no_certified_bound_without_declared_curvature(case):
     out = bracket(gp, bound, Plain(), imap, resolution=11)
     assert out["upper"] is None and "curvature" in out["reason"]
     assert out["lower"] > 0
+
+
+def _cells(gp, d, imap, vertices: int, fine: int = 60_001):
+    """|e| and sigma at ``vertices`` grid points and on a fine grid, and each fine point's cell."""
+    axes = [torch.linspace(-3, 3, vertices, dtype=F64)]
+    x = torch.linspace(-3, 3, fine, dtype=F64).reshape(1, -1, 1)
+    out = []
+    with torch.no_grad():
+        for pts in (axes[0].reshape(1, -1, 1), x):
+            mean, var = gp.posterior(pts)
+            err = (d(imap.to_state(pts.expand(gp.runs, -1, -1))) - mean).abs()
+            out += [err, var.sqrt()]
+    width = 6.0 / (vertices - 1)
+    cell = torch.clamp(((x.reshape(-1) + 3) / width).long(), max=vertices - 2)
+    return axes, torch.tensor([width], dtype=F64), out, cell
+
+
+@pytest.mark.parametrize("vertices", [4, 6, 7, 13])
+def test_error_and_sigma_parts_of_the_cell_bound_hold_separately(case, vertices):
+    """With eta replaced by 1 (scale 0, gamma 1) the cell bound is sup |e| <= max_V |e| +
+    curvature slack; with |e| = 1 and eta = sigma it is 1 / inf sigma: both against the fine
+    grid, cell by cell (a missing slack or sigma modulus fails on the interior maxima)."""
+    import dataclasses
+
+    gp, bound, d, imap, _ = case
+    k = ratio_bound_constants(gp, bound, d)
+    axes, width, (err, sig, err_f, sig_f), cell = _cells(gp, d, imap, vertices)
+    local = k.local(axes)
+    e_only = dataclasses.replace(k, scale=torch.zeros_like(k.scale), gamma=torch.ones_like(k.gamma))
+    U = cell_upper_bounds(err, sig, width, e_only, local)
+    s_only = dataclasses.replace(k, scale=torch.ones_like(k.scale), gamma=torch.zeros_like(k.gamma))
+    V = cell_upper_bounds(torch.ones_like(err), sig, width, s_only, local)
+    for c in range(vertices - 1):
+        inside = cell == c
+        assert (U[:, c] >= err_f[:, inside, 0].amax(1)).all(), c
+        assert (1 / V[:, c] <= sig_f[:, inside, 0].amin(1)).all(), c

@@ -41,3 +41,15 @@ def test_no_filter_and_online_gp_never_certified_oracle_and_gp_add_nothing():
     assert _model_assumptions(_part(1.0), ControllerSpec(name="g", model="gp"), _ro()) == {}
     assert _model_assumptions(_part(1.0), ControllerSpec(name="o", model="oracle"), _ro()) == {}
     assert _model_assumptions(_part(1.0), None, _ro()) == {}
+
+
+def test_spot_check_volume_fraction_matches_the_exact_measure():
+    """In 1-D the fraction of [0, 10] within 0.5 of three check points is the measure of the
+    union of their intervals: the Monte Carlo estimate agrees within 4 standard errors."""
+    from ptsf_torch.study.experiment import spot_check_volume
+
+    box = torch.tensor([[0.0, 10.0]], dtype=D)
+    x = torch.tensor([[0.0], [3.2], [3.6]], dtype=D)  # covered: [0, .5] + [2.7, 4.1] = 1.9
+    out = spot_check_volume(x, box, 0.5, seed=0, samples=20000)
+    assert out["points"] == 3
+    assert abs(out["volume_fraction_within_lengthscale"] - 0.19) < 4 * out["standard_error"]
