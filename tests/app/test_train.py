@@ -82,10 +82,19 @@ def _assert_guarantee_reports(saved: dict, console: str) -> None:
     g = saved["gp"]
     for key in ("uniform_coverage", "worst_ratio", "uniform_ratio_per_run"):
         assert key in g, key
-    assert g["uniform_check"] == {"method": "grid", "resolution": 21, "points": 441}
+    check = g["uniform_check"]
+    assert {k: check[k] for k in ("method", "resolution", "points")} == {
+        "method": "grid",
+        "resolution": 21,
+        "points": 441,
+    }
     assert len(g["uniform_ratio_per_run"]) == saved["runs"]
     assert g["worst_ratio"]["value"] == max(g["uniform_ratio_per_run"])
-    assert g["uniform_coverage"] == np.mean(np.asarray(g["uniform_ratio_per_run"]) <= 1)
+    assert g["uniform_coverage_grid"] == np.mean(np.asarray(g["uniform_ratio_per_run"]) <= 1)
+    # decided on the certified upper bound, which is above the attained value
+    assert check["decided_on"].startswith("certified upper bound")
+    assert g["uniform_coverage"] == np.mean(np.asarray(check["upper_per_run"]) <= 1)
+    assert g["worst_ratio"]["upper"] >= g["worst_ratio"]["lower"] >= g["worst_ratio"]["value"]
     assert g["prior_mean"]["kind"] == "constant" and g["bound"]["kind"] == "lederer"
     for key in ("trajectory_uniform_coverage", "trajectory_worst_ratio", "pointwise_coverage"):
         assert key in g, key
@@ -100,7 +109,7 @@ def _assert_guarantee_reports(saved: dict, console: str) -> None:
     assert "bound_violated" in saved["controllers"]["ptsgpc"]["certified_removed"][0]
     assert "bound_violated" not in saved["controllers"]["ptsc"]["certified_removed"][0]
     assert saved["windows_described"] == ["[0, 1)", "[1, 4) (cut by the horizon at t = 1.1)"]
-    assert "tol/strict/cert" in console and "uniform coverage" in console
+    assert "tol/strict/cert" in console and "GP bound |d - mu| <= eta on the true d" in console
     assert "w2 [1, 1.1) of [1, 4) tol/strict/cert" in console
     assert "* w2 cut by the horizon" in console
 

@@ -105,7 +105,10 @@ def test_non_finite_posterior_fails(small_gp):
 
 def test_enforce_raises_or_warns(small_gp, caplog):
     bad = gp_health(small_gp, _report(coverage=0.5), [], fitted=False)
-    with pytest.raises(HealthError, match="uniform_coverage: uniform bound coverage 0.5"):
+    with pytest.raises(
+        HealthError,
+        match=r"uniform_coverage: fraction of runs with \|d - mu\| <= eta on the whole box 0.5 < ",
+    ):
         enforce(bad, on_failure="raise")
     with caplog.at_level(logging.WARNING, logger="ptsf_torch"):
         enforce(bad, on_failure="warn")
@@ -122,7 +125,10 @@ def test_one_data_point_stops_the_study_before_the_rollouts(compose_cfg, tmp_pat
 
     monkeypatch.setattr(study_module, "run_controllers", forbidden)
     cfg = compose_cfg([*TINY, "data.num_points=1"])
-    with pytest.raises(HealthError, match="uniform_coverage: uniform bound coverage 0 <"):
+    with pytest.raises(
+        HealthError,
+        match=r"uniform_coverage: fraction of runs with \|d - mu\| <= eta on the whole box 0 < ",
+    ):
         train.run(cfg, tmp_path)
     assert not (tmp_path / "metrics.json").exists()
 
