@@ -523,6 +523,9 @@ def gp_quality(
 #: runs per chunk of the certified bracket (learning.ratio_bound): its grid records are
 #: (runs, resolution^d_in, m) twice, 72 MB per 50 runs at 301^2 and m = 2
 BRACKET_RUN_CHUNK = 50
+#: at most this many entries per grid record of a run chunk (|e| and sigma, float64: 400 MB
+#: each); a grid larger than this for one run is not bracketed (e.g. 301^3 points in 3-D)
+BRACKET_MAX_ELEMENTS = 50_000_000
 
 
 def _decide_coverage(
@@ -551,7 +554,14 @@ def _decide_coverage(
     parts = []
     R = gp.runs
     subset = getattr(d_true, "subset", None)
-    step = R if subset is None else BRACKET_RUN_CHUNK
+    per_run = resolution**gp.input_dim * gp.num_outputs
+    step = min(R if subset is None else BRACKET_RUN_CHUNK, BRACKET_MAX_ELEMENTS // per_run)
+    if step < 1 or (subset is None and step < R):
+        check["decided_on"] = (
+            f"grid maximum (a lower estimate; bracket skipped: {resolution}^{gp.input_dim} grid "
+            "points too many for its records, lower bound.check_resolution)"
+        )
+        return uniform["coverage"], check, worst
     for i in range(0, R, step):
         idx = torch.arange(i, min(i + step, R))
         sub = (gp, bound, d_true) if step >= R else (gp.subset(idx), bound.subset(idx), subset(idx))
