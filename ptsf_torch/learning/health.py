@@ -68,7 +68,14 @@ def _pointwise_coverage(report: dict, pairs: int) -> dict:
 
 
 def _coverage(report: dict) -> dict:
-    value, limit = report["uniform_coverage"], report["required_coverage"]
+    """The coverage check fails where the bound was *shown* to fail: the fraction of runs with
+    no attained violation (``uniform_check.coverage_attained``: the bracket's lower bound <= 1;
+    without a bracket the check set's verdict) below the pass mark. A run whose certified
+    upper bound exceeds 1 without an attained violation is reported (``uniform_coverage``,
+    the console's NOT CERTIFIED) but does not stop the study."""
+    value = (report.get("uniform_check") or {}).get("coverage_attained")
+    value = report["uniform_coverage"] if value is None else value
+    limit = report["required_coverage"]
     return _check(
         value >= limit,
         value,

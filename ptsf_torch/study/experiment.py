@@ -590,6 +590,7 @@ def _decide_coverage(
     worst.update(upper=max(upper), upper_run=int(np.argmax(upper)))
     check["decided_on"] = "certified upper bound (grid + cell bound, refined: learning.ratio_bound)"
     check["lower_per_run"], check["upper_per_run"] = lower, upper
+    check["coverage_attained"] = sum(v <= 1 for v in lower) / R  # no violation found
     return sum(u <= 1 for u in upper) / R, check, worst
 
 
@@ -1700,6 +1701,11 @@ def _gp_lines(g: dict) -> list[str]:
     verdict = (
         "ok" if g["uniform_coverage_ok"] else "FAILED: the bound does not hold on this d family"
     )
+    attained = check.get("coverage_attained")
+    if not g["uniform_coverage_ok"] and attained is not None and attained >= req:
+        verdict = (
+            f"NOT CERTIFIED (no violation attained in {attained:.2f} of runs; upper bound > 1)"
+        )
     if g["bound"]["kind"] == "conformal":  # promises coverage at random points, not for all x
         verdict = "not promised by the conformal bound; its check is the pointwise coverage"
     rmse = ", ".join(f"{v:.3g}" for v in g["test_rmse"])

@@ -168,3 +168,17 @@ def test_a_fit_that_breaks_down_numerically_is_a_health_error(compose_cfg, tmp_p
     cfg = compose_cfg([*TINY, "gp.optimize=true", "gp.lr=1000"])
     with pytest.raises(HealthError, match=r"fit broke down \(NanError: .*gp.lr=1000: lower gp.lr"):
         train.run(cfg, tmp_path)
+
+
+def test_coverage_check_fails_on_attained_violations_not_on_an_inconclusive_upper_bound():
+    """The certified coverage (upper bound <= 1) below the pass mark with no attained
+    violation is reported, not fatal; attained violations (lower bound > 1) are."""
+    from ptsf_torch.learning.health import _coverage
+
+    report = {"uniform_coverage": 0.0, "required_coverage": 0.98}
+    assert not _coverage(report)["ok"]  # no bracket: the check set's verdict
+    report["uniform_check"] = {"coverage_attained": 1.0}
+    assert _coverage(report)["ok"]
+    report["uniform_check"] = {"coverage_attained": 0.5}
+    check = _coverage(report)
+    assert not check["ok"] and check["value"] == 0.5
