@@ -108,9 +108,18 @@ bound:
   kind: lederer      # lederer (Lemma 1: d - m a GP sample) | rkhs (||d - m||_k <= rkhs_norm, Fiedler et al. 2021)
   rkhs_norm: null    # kind=rkhs: the RKHS norm bound B (> 0, or one per output)
   noise_bound: null  # kind=rkhs: R of R-sub-Gaussian noise; null: the data noise std
+  eta_scale: 1.0     # eta multiplied by this (> 0): a conservatism measurement (sensitivity_eta_scale);
+                     # only 1.0 (or more) is the bound of bound.kind
   test_points: 500   # held-out points per run for RMSE and the pooled pointwise coverage
   check_resolution: 301  # uniform bound check: grid points per GP input dimension (d_in <= 3)
-  check_points: 65536    # uniform bound check: scrambled Sobol points for d_in > 3
+  check_points: 65536    # uniform bound check: scrambled Sobol points for d_in > 3 (a spot
+                         # check: metrics give the fraction of the box within one lengthscale)
+  certified_bound:       # d_in <= 3: the worst |d - mu|/eta bracketed (learning/ratio_bound.py):
+    enabled: true        # lower = attained (grid, refinement, multi-start L-BFGS-B), upper =
+                         # certified (grid + cell bound from kernel and d curvature constants);
+                         # a run covers when its upper bound is <= 1
+    rtol: 0.25           # refine cells whose bound exceeds the attained worst ratio x (1 + rtol)
+    max_points: 2000000  # evaluated points beyond which cells keep their (looser) bound
 
 safety:
   # prescribed-time windows [t0, t0 + duration) (also accepted: [t0, duration] pairs; [1, 3] is

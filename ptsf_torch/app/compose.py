@@ -66,6 +66,7 @@ def build(cfg: DictConfig) -> Study:
             check_resolution=cfg.bound.check_resolution,
             check_points=cfg.bound.check_points,
             seed=cfg.seed,
+            certify=_certify_options(cfg),
             on_failure=cfg.health.on_failure,
         ),
         output=OutputOptions(
@@ -78,6 +79,13 @@ def build(cfg: DictConfig) -> Study:
         ),
         meta=meta,
     )
+
+
+def _certify_options(cfg: DictConfig) -> dict | None:
+    """``bound.certified_bound`` as keyword arguments of learning.ratio_bound.bracket (None:
+    absent, its defaults)."""
+    node = cfg.bound.get("certified_bound")
+    return None if node is None else dict(OmegaConf.to_container(node, resolve=True))
 
 
 def apply_threads(cfg: DictConfig) -> None:
@@ -765,7 +773,9 @@ def error_bound(cfg: DictConfig, gp) -> ErrorBound:
             delta=b.delta, tau=b.tau, safety_factor=b.safety_factor, generator=seeded(cfg.seed, 4)
         )
     with config_path("bound"):
-        return build_bound(b.kind, gp, **options)
+        bound = build_bound(b.kind, gp, **options)
+    scale = b.get("eta_scale", 1.0)
+    return bound if scale == 1.0 else bound.scaled(float(scale))
 
 
 def _meta(cfg: DictConfig, setup: MonteCarloSetup) -> dict:

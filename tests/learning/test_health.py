@@ -105,7 +105,10 @@ def test_non_finite_posterior_fails(small_gp):
 
 def test_enforce_raises_or_warns(small_gp, caplog):
     bad = gp_health(small_gp, _report(coverage=0.5), [], fitted=False)
-    with pytest.raises(HealthError, match="uniform_coverage: uniform bound coverage 0.5"):
+    with pytest.raises(
+        HealthError,
+        match=r"uniform_coverage: fraction of runs with \|d - mu\| <= eta on the whole box 0.5 < ",
+    ):
         enforce(bad, on_failure="raise")
     with caplog.at_level(logging.WARNING, logger="ptsf_torch"):
         enforce(bad, on_failure="warn")
@@ -122,7 +125,10 @@ def test_one_data_point_stops_the_study_before_the_rollouts(compose_cfg, tmp_pat
 
     monkeypatch.setattr(study_module, "run_controllers", forbidden)
     cfg = compose_cfg([*TINY, "data.num_points=1"])
-    with pytest.raises(HealthError, match="uniform_coverage: uniform bound coverage 0 <"):
+    with pytest.raises(
+        HealthError,
+        match=r"uniform_coverage: fraction of runs with \|d - mu\| <= eta on the whole box 0 < ",
+    ):
         train.run(cfg, tmp_path)
     assert not (tmp_path / "metrics.json").exists()
 
@@ -162,3 +168,17 @@ def test_a_fit_that_breaks_down_numerically_is_a_health_error(compose_cfg, tmp_p
     cfg = compose_cfg([*TINY, "gp.optimize=true", "gp.lr=1000"])
     with pytest.raises(HealthError, match=r"fit broke down \(NanError: .*gp.lr=1000: lower gp.lr"):
         train.run(cfg, tmp_path)
+
+
+def test_coverage_check_fails_on_attained_violations_not_on_an_inconclusive_upper_bound():
+    """The certified coverage (upper bound <= 1) below the pass mark with no attained
+    violation is reported, not fatal; attained violations (lower bound > 1) are."""
+    from ptsf_torch.learning.health import _coverage
+
+    report = {"uniform_coverage": 0.0, "required_coverage": 0.98}
+    assert not _coverage(report)["ok"]  # no bracket: the check set's verdict
+    report["uniform_check"] = {"coverage_attained": 1.0}
+    assert _coverage(report)["ok"]
+    report["uniform_check"] = {"coverage_attained": 0.5}
+    check = _coverage(report)
+    assert not check["ok"] and check["value"] == 0.5
