@@ -14,6 +14,6 @@ hydra:
     params:
       bound.eta_scale: 1.0,0.35,0.05
 
-# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/health.py)
+# a sensitivity study reports where the bound fails instead of stopping there (ptsf_torch/learning/health.py)
 health:
   on_failure: warn
