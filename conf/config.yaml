@@ -118,7 +118,9 @@ bound:
     enabled: true        # lower = attained (grid, refinement, multi-start L-BFGS-B), upper =
                          # certified (grid + cell bound from kernel and d curvature constants);
                          # a run covers when its upper bound is <= 1
-    rtol: 0.25           # refine cells whose bound exceeds the attained worst ratio x (1 + rtol)
+    rtol: null           # null: refine only cells whose bound exceeds 1 (decides coverage, cheap;
+                         # upper is valid, maybe loose); a number (e.g. 0.25): refine to the
+                         # attained worst ratio x (1 + rtol), a tight bracket (~20x the time)
     max_points: 2000000  # evaluated points beyond which cells keep their (looser) bound
 
 safety:

@@ -37,11 +37,12 @@ module brackets the supremum:
      sigma^2 = min_w E(f(x) - w^T f(X))^2 + lambda ||w||^2 >= s_f^2 (1 - ||w||_1)_+^2 +
      lambda ||w||_1^2 / N).
 
-  Cells whose bound exceeds the run's target (the attained worst ratio of all runs times 1 +
-  ``rtol``, at most 1, so that coverage is decided) are refined: the flagged cells are grouped
-  into tiles of ``tile`` cells per axis and each such tile gets a ``factor`` times finer grid
-  (branch and bound, at most ``max_depth`` levels and ``max_points`` evaluated points). A cell
-  left unrefined keeps its (valid, looser) bound: ``upper`` is always an upper bound.
+  Cells whose bound exceeds the run's target (1, which decides coverage; or, for a tight
+  bracket, the attained worst ratio of all runs times 1 + ``rtol``, at most 1) are refined:
+  the flagged cells are grouped into tiles of ``tile`` cells per axis and each such tile gets a
+  ``factor`` times finer grid (branch and bound, at most ``max_depth`` levels and
+  ``max_points`` evaluated points). A cell left unrefined keeps its (valid, looser) bound:
+  ``upper`` is always an upper bound.
 
 Everything is float64 and per run, evaluated on shared points for all runs (one posterior call
 per grid); the bound is for the box the GP's data declares (``gp.data.box``).
@@ -56,6 +57,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ptsf_torch.core.exceptions import ValueRangeError, expected
 from ptsf_torch.core.settings import COVERAGE_CHUNK, GP_JITTER
 from ptsf_torch.learning.bound import ErrorBound
 from ptsf_torch.learning.data import InputMap
@@ -359,7 +361,7 @@ def bracket(
     input_map: InputMap,
     *,
     resolution: int,
-    rtol: float = 0.1,
+    rtol: float | None = None,
     tile: int = 10,
     factor: int = 4,
     max_depth: int = 3,
@@ -369,12 +371,16 @@ def bracket(
 ) -> dict:
     """``lower`` (attained) and ``upper`` (certified) of the worst ratio per run ``(R,)`` and
     over runs, from a grid of ``resolution`` points per axis refined as the module docstring
-    says (targets: the attained worst ratio times 1 + ``rtol``, at most 1). ``upper`` is None
+    says (targets: the attained worst ratio times 1 + ``rtol``, at most 1; ``rtol=None``
+    refines only cells whose bound exceeds 1, which decides coverage at a fraction of the
+    cost: ``upper`` is then valid but may be loose). ``upper`` is None
     (with ``reason``) where :func:`ratio_bound_constants` gives none. The multi-start
     maximisation runs for the ``lower_runs`` runs with the largest grid maxima, from their
     ``starts`` best grid local maxima. ``max_points``: evaluated points (shared by the runs)
     beyond which no cell is refined further (the bound stays valid, looser). ``quantiles``:
     median, 90 % and 99 % of the ratio per output on the grid, pooled over the runs."""
+    if rtol is not None and not (isinstance(rtol, (int, float)) and rtol > 0):
+        raise ValueRangeError(expected("rtol", "a number > 0 or None", rtol))
     box = gp.data.box
     d = box.shape[0]
     ev = _Evaluator(gp, bound, d_true, input_map)
@@ -403,9 +409,12 @@ def bracket(
         out.update(_summary(lower, lower_x, None), reason=constants, evaluated_points=ev.points)
         return out
     worst = float(lower.max())
-    targets = torch.maximum(
-        torch.full_like(lower, min(1.0, worst * (1 + rtol))), lower * (1 + rtol)
-    )
+    if rtol is None:  # decide coverage only: a run covers iff its bound is <= 1
+        targets = torch.ones_like(lower)
+    else:
+        targets = torch.maximum(
+            torch.full_like(lower, min(1.0, worst * (1 + rtol))), lower * (1 + rtol)
+        )
     ref = _Refinement(constants, ev, targets, tile, factor, max_depth, max_points)
     upper = _box_upper(ref, box[:, 0], box[:, 1], resolution - 1, 0, (err, sigma))
     better = ev.best > lower
