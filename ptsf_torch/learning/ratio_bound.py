@@ -330,12 +330,21 @@ def _local_maxima(ratio: torch.Tensor, resolution: int, d: int, count: int) -> t
     return top
 
 
+def _member(d_true: Callable, run: int, runs: int) -> Callable:
+    """Run ``run``'s member of the family ``d_true`` (``subset`` where the family has it; a
+    user's family without one is evaluated for all ``runs`` runs and row ``run`` kept)."""
+    subset = getattr(d_true, "subset", None)
+    if subset is not None:
+        return subset(torch.tensor([run]))
+    return lambda x: d_true(x.expand(runs, *x.shape[1:]))[run : run + 1]
+
+
 def _maximise(gp, bound, d_true, input_map, run: int, starts: torch.Tensor) -> tuple:
     """Multi-start L-BFGS-B of rho for one run from ``starts (S, d_in)``: (best value, point)."""
     from scipy.optimize import minimize
 
     idx = torch.tensor([run])
-    gp1, b1, d1 = gp.subset(idx), bound.subset(idx), d_true.subset(idx)
+    gp1, b1, d1 = gp.subset(idx), bound.subset(idx), _member(d_true, run, gp.runs)
     box = gp.data.box.detach().cpu().numpy()
 
     def negative(z: np.ndarray) -> tuple[float, np.ndarray]:
