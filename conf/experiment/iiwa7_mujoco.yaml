@@ -13,8 +13,12 @@ metrics:
   fine_substeps: 4
 
 data:
+  noise_std: null             # estimated from the logs (dq noise x the filter's gain)
   input: state
   box: [[-0.8, 0.8], [0.3, 1.6], [-0.6, 0.6], [-2.2, -0.8], [-0.6, 0.6], [0.2, 1.6], [-0.8, 0.8],
         [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0]]
   source: logs
   path: logs/iiwa7_mujoco
+
+uncertainty:
+  offset_width: 0.0          # one robot, one logged d (data.source=logs requires it)

@@ -16,5 +16,9 @@ metrics:
   fine_substeps: 4
 
 data:
+  noise_std: null             # estimated from the logs (dq noise x the filter's gain)
   source: logs                 # learning/logs.py: (x, d) pairs from the collected logs
   path: logs/panda_mujoco      # collect.output_dir of the collect command
+
+uncertainty:
+  offset_width: 0.0          # one robot, one logged d (data.source=logs requires it)

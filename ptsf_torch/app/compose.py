@@ -38,7 +38,7 @@ from ptsf_torch.core.exceptions import ConfigError, ShapeError, expected
 from ptsf_torch.core.seeding import seeded
 from ptsf_torch.dynamics.uncertainty import sample_offsets
 from ptsf_torch.learning.bound import ErrorBound, build_bound, check_delta
-from ptsf_torch.learning.data import InputMap, make_dataset, paper_box
+from ptsf_torch.learning.data import InputMap, TrainingData, make_dataset, paper_box
 from ptsf_torch.learning.health import HealthError
 from ptsf_torch.safety.blowup import PhiCap, WindowSchedule
 from ptsf_torch.safety.chain import BarrierChain
@@ -514,10 +514,28 @@ def train_gp(cfg: DictConfig, setup: MonteCarloSetup, *, record: dict | None = N
         record["data_source"] = provenance
     if _gp_kind(cfg) != "exact":
         return _train_scalable_gp(cfg, setup, data)
-    gp = _gp_model(cfg, data, dtype=setup.x0.dtype, device=setup.x0.device)
-    gp, losses, hit = _fit_or_cached(cfg, gp, data)
+    shared = identical_runs(data)
+    fit_data = shared if shared is not None else data
+    gp = _gp_model(cfg, fit_data, dtype=setup.x0.dtype, device=setup.x0.device)
+    gp, losses, hit = _fit_or_cached(cfg, gp, fit_data)
+    if shared is not None:
+        log.info("GP: the %d runs share one data set: one GP fitted, shared by all", data.runs)
+        gp = gp.subset(torch.zeros(data.runs, dtype=torch.long))
     fitted = bool(cfg.gp.optimize) and not hit
     return LearnedGP(gp=gp, bound=error_bound(cfg, gp), losses=losses, fitted=fitted)
+
+
+def identical_runs(data: TrainingData) -> TrainingData | None:
+    """The one-run TrainingData when every run of ``data`` has the same inputs and targets
+    (data.source=logs: one robot, one log), else None. R fits of identical GPs give R equal
+    hyperparameter sets; one fit expanded over the runs (MultiOutputGP.subset with index 0
+    repeated) gives the same model at 1/R of the marginal-likelihood cost, and its equal
+    hyperparameters let the posterior factorise once per output for all runs."""
+    if data.runs < 2 or not data.shared_inputs:
+        return None
+    if not bool((data.targets == data.targets[:1]).all()):
+        return None
+    return TrainingData(data.inputs, data.targets[:1], data.noise_std, data.box)
 
 
 def _gp_kind(cfg: DictConfig) -> str:

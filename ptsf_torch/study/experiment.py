@@ -578,17 +578,30 @@ def _prior_mean_report(gp: MultiOutputGP) -> dict[str, object]:
 def _trajectory_bound(setup: MonteCarloSetup, ro: Rollout) -> dict[str, torch.Tensor]:
     """|d - mu|, eta and their ratio along a rollout ``(R, T, m)`` (eta as recorded by the
     controller, the mean re-evaluated: cheap, no variance), and ``bound_ok (R, T)``: the bound
-    held for every output at the visited state. Evaluated in chunks of 256 time steps: the
-    posterior's intermediates are (R, m * n, queries), 1.4 GB for 1000 runs x 3000 steps at once."""
+    held for every output at the visited state. d is the plant's own along the trajectory where
+    the true plant has one (``d_true.d_along(x, u)``, sim.mujoco_plant: the true d under the
+    torque the loop applied, not the model's d(x)), else ``d_true(x)``. Evaluated in chunks of
+    256 time steps: the posterior's intermediates are (R, m * n, queries), 1.4 GB for 1000 runs x
+    3000 steps at once."""
     x = ro.x[:, :-1]
     err = torch.empty(*x.shape[:-1], setup.system.block_dim, dtype=x.dtype, device=x.device)
     with torch.no_grad():
+        d = _d_along(setup, x, ro.u)
         for i in range(0, x.shape[1], 256):
             xi = x[:, i : i + 256]
             mean, _ = setup.gp.posterior(setup.input_map(xi), return_var=False)
-            err[:, i : i + 256] = (setup.d_true(xi) - mean).abs()
+            di = setup.d_true(xi) if d is None else d[:, i : i + 256]
+            err[:, i : i + 256] = (di - mean).abs()
     ratio = bound_ratio(err, ro.info["eta"])
     return {"err": err, "eta": ro.info["eta"], "ratio": ratio, "bound_ok": (ratio <= 1).all(-1)}
+
+
+def _d_along(setup: MonteCarloSetup, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor | None:
+    """The true plant's d ``(R, T, m)`` at the visited states ``x (R, T, n)`` under the applied
+    inputs ``u (R, T, m)`` (its ``d_along``, whole trajectories: a delay shifts along T), or
+    None for a plant whose d is a function of x alone."""
+    along = getattr(setup.d_true, "d_along", None)
+    return None if along is None else along(x, u[:, : x.shape[1]])
 
 
 def _trajectory_reduction(traj: dict[str, torch.Tensor], ro: Rollout) -> dict:
