@@ -469,8 +469,12 @@ class MujocoUncertainty:
         return bias.reshape(*x.shape[:-1], m).to(dtype=x.dtype, device=x.device)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        """d(x) ``(..., m)`` = d_true(x, u_b(x)) = qacc_MuJoCo(x, u_b(x))."""
+        """d(x) ``(..., m)`` = d_true(x, u_b(x)) = qacc_MuJoCo(x, u_b(x)). States ``(R, Q, 2m)``
+        equal in every run (the uniform check's points, expanded over the runs) are evaluated
+        once: d is the same in every run, and each state costs one mj_forward."""
         check_last_dim("x", x, 2 * self.m)
+        if x.ndim >= 3 and x.shape[0] > 1 and bool((x == x[:1]).all()):
+            return self.d_true(x[:1], self.bias_input(x[:1])).expand(*x.shape[:-1], self.m)
         return self.d_true(x, self.bias_input(x))
 
     def d_along(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
