@@ -520,7 +520,7 @@ def train_gp(cfg: DictConfig, setup: MonteCarloSetup, *, record: dict | None = N
     gp, losses, hit = _fit_or_cached(cfg, gp, fit_data)
     if shared is not None:
         log.info("GP: the %d runs share one data set: one GP fitted, shared by all", data.runs)
-        gp = gp.subset(torch.zeros(data.runs, dtype=torch.long))
+        gp = gp.repeat_runs(data.runs)
     fitted = bool(cfg.gp.optimize) and not hit
     return LearnedGP(gp=gp, bound=error_bound(cfg, gp), losses=losses, fitted=fitted)
 
@@ -528,8 +528,7 @@ def train_gp(cfg: DictConfig, setup: MonteCarloSetup, *, record: dict | None = N
 def identical_runs(data: TrainingData) -> TrainingData | None:
     """The one-run TrainingData when every run of ``data`` has the same inputs and targets
     (data.source=logs: one robot, one log), else None. R fits of identical GPs give R equal
-    hyperparameter sets; one fit expanded over the runs (MultiOutputGP.subset with index 0
-    repeated) gives the same model at 1/R of the marginal-likelihood cost, and its equal
+    hyperparameter sets; one fit expanded over the runs (MultiOutputGP.repeat_runs) gives the same model at 1/R of the marginal-likelihood cost, and its equal
     hyperparameters let the posterior factorise once per output for all runs."""
     if data.runs < 2 or not data.shared_inputs:
         return None

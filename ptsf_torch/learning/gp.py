@@ -697,6 +697,26 @@ class MultiOutputGP(torch.nn.Module):
         """Drop the posterior cache (it is also rebuilt automatically on hyperparameter change)."""
         self._cache = None
 
+    def repeat_runs(self, runs: int) -> MultiOutputGP:
+        """This one-run model as ``runs`` identical runs (Monte Carlo runs that share one data
+        set: one fit instead of ``runs`` fits of the same data). The hyperparameters are set as
+        one value expanded over the runs (an override, :meth:`set_hyperparameters`): the
+        transformed parameters of a batched model may differ between runs in the last bit
+        (GPyTorch's vectorised softplus), and equal values are what let the posterior factorise
+        once per output for all runs."""
+        if self.runs != 1:
+            raise ShapeError(expected("repeat_runs", "a model of one run", self.runs))
+        if not (isinstance(runs, int) and runs >= 1):
+            raise ValueRangeError(expected("runs", "an integer >= 1", runs))
+        new = self.subset(torch.zeros(runs, dtype=torch.long))
+        with torch.no_grad():
+            new.set_hyperparameters(
+                lengthscale=self.lengthscale.detach(),
+                outputscale=self.outputscale.detach(),
+                noise=self.noise.detach(),
+            )
+        return new
+
     def subset(self, index: torch.Tensor | Sequence[int] | slice) -> MultiOutputGP:
         """The GPs of the runs ``index`` (in that order) as a new model with the same kernel,
         hyperparameter values (incl. a :meth:`set_hyperparameters` override) and data; used to

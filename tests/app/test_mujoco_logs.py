@@ -107,12 +107,14 @@ def test_identical_runs_fit_once_and_match_separate_fits():
     separate.fit(10, 0.05)
     shared = MultiOutputGP(one, **kw)
     shared.fit(10, 0.05)
-    shared = shared.subset(torch.zeros(3, dtype=torch.long))
+    shared = shared.repeat_runs(3)
     q = torch.rand(3, 50, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     with torch.no_grad():
         for a, b in zip(separate.posterior(q), shared.posterior(q)):
             torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
         torch.testing.assert_close(separate.lengthscale, shared.lengthscale, rtol=1e-10, atol=0)
+        assert shared.posterior_cache()["L"].shape[0] == 1  # one factor per output, all runs
+        assert separate.posterior_cache()["L"].shape[0] == 3
 
 
 def test_the_trajectory_bound_uses_the_plants_d_along_the_inputs():
@@ -124,8 +126,12 @@ def test_the_trajectory_bound_uses_the_plants_d_along_the_inputs():
     x = torch.zeros(R, T + 1, 2)
     u = torch.full((R, T, m), 3.0)
     plant_d = type(
-        "PlantD", (), {"__call__": lambda self, x: torch.zeros(*x.shape[:-1], m),
-                       "d_along": lambda self, x, u: 2.0 * u}  # fmt: skip
+        "PlantD",
+        (),
+        {
+            "__call__": lambda self, x: torch.zeros(*x.shape[:-1], m),
+            "d_along": lambda self, x, u: 2.0 * u,
+        },  # fmt: skip
     )()
     setup = SimpleNamespace(
         system=SimpleNamespace(block_dim=m),
