@@ -14,6 +14,9 @@ metrics:
 
 data:
   noise_std: null             # estimated from the logs (dq noise x the filter's gain)
+  acceleration:
+    window: 11                 # 44 ms at 250 Hz: the bias of a longer window (fast wrist
+                               # motions, ZOH torque steps) exceeds its noise (docs/guides/mujoco.md)
   input: state
   box: [[-0.8, 0.8], [0.3, 1.6], [-0.6, 0.6], [-2.2, -0.8], [-0.6, 0.6], [0.2, 1.6], [-0.8, 0.8],
         [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0]]
@@ -22,3 +25,8 @@ data:
 
 uncertainty:
   offset_width: 0.0          # one robot, one logged d (data.source=logs requires it)
+
+health:
+  # the logs-learned GP fails the uniform check against d(x) (docs/guides/mujoco.md: the payload
+  # doubles the wrist's inertia, so d depends on u); the study runs and marks the failed checks
+  on_failure: warn

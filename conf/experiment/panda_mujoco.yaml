@@ -17,6 +17,9 @@ metrics:
 
 data:
   noise_std: null             # estimated from the logs (dq noise x the filter's gain)
+  acceleration:
+    window: 11                 # 44 ms at 250 Hz: the bias of a longer window (fast wrist
+                               # motions, ZOH torque steps) exceeds its noise (docs/guides/mujoco.md)
   source: logs                 # learning/logs.py: (x, d) pairs from the collected logs
   path: logs/panda_mujoco      # collect.output_dir of the collect command
 

@@ -14,6 +14,7 @@ pytest.importorskip("pinocchio")
 SMALL = [
     "~data.source",
     "~data.path",
+    "data.noise_std=0.01",  # the experiments estimate it from the logs (null)
     "runs=2",
     "sim.horizon=0.02",
     "data.num_points=20",
