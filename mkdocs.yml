@@ -42,6 +42,7 @@ nav:
       - Sweeps and Slurm: guides/sweeps.md
       - Fine-tuning the kernel: guides/finetuning.md
       - Training data from robot logs: logs.md
+      - MuJoCo as the plant, learned from its logs: guides/mujoco.md
       - Export and deployment: exported_controller.md
       - Plot a saved run: guides/plotting.md
   - Paper reproduction: paper.md
