@@ -83,11 +83,13 @@ def _data(runs: int, same: bool):
 
     gen = torch.Generator().manual_seed(0)
     x = torch.rand(1, 30, 2, generator=gen, dtype=torch.float64)
-    y = torch.sin(3 * x).expand(runs, -1, -1).clone()
+    freq = torch.arange(1.0, 8.0, dtype=torch.float64)  # 7 outputs, as the arms (SIMD widths)
+    y = torch.sin(freq * x[..., :1] + x[..., 1:]).expand(runs, -1, -1).clone()
     if not same:
-        y[1:] += 0.01 * torch.randn(runs - 1, 30, 2, generator=gen, dtype=torch.float64)
+        y[1:] += 0.01 * torch.randn(runs - 1, 30, 7, generator=gen, dtype=torch.float64)
     box = torch.tensor([[0.0, 1.0], [0.0, 1.0]], dtype=torch.float64)
-    return TrainingData(x, y, torch.full((2,), 0.01, dtype=torch.float64), box)
+    noise = torch.linspace(0.011, 0.017, 7, dtype=torch.float64)
+    return TrainingData(x, y, noise, box)
 
 
 def test_identical_runs_fit_once_and_match_separate_fits():
