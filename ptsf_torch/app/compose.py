@@ -518,17 +518,20 @@ def train_gp(cfg: DictConfig, setup: MonteCarloSetup, *, record: dict | None = N
     fit_data = shared if shared is not None else data
     gp = _gp_model(cfg, fit_data, dtype=setup.x0.dtype, device=setup.x0.device)
     gp, losses, hit = _fit_or_cached(cfg, gp, fit_data)
+    fitted = bool(cfg.gp.optimize) and not hit
+    bound = error_bound(cfg, gp)
     if shared is not None:
         log.info("GP: the %d runs share one data set: one GP fitted, shared by all", data.runs)
         gp = gp.repeat_runs(data.runs)
-    fitted = bool(cfg.gp.optimize) and not hit
-    return LearnedGP(gp=gp, bound=error_bound(cfg, gp), losses=losses, fitted=fitted)
+        bound = bound.subset(torch.zeros(data.runs, dtype=torch.long))
+    return LearnedGP(gp=gp, bound=bound, losses=losses, fitted=fitted)
 
 
 def identical_runs(data: TrainingData) -> TrainingData | None:
     """The one-run TrainingData when every run of ``data`` has the same inputs and targets
     (data.source=logs: one robot, one log), else None. R fits of identical GPs give R equal
-    hyperparameter sets; one fit expanded over the runs (MultiOutputGP.repeat_runs) gives the same model at 1/R of the marginal-likelihood cost, and its equal
+    hyperparameter sets; one fit expanded over the runs (MultiOutputGP.repeat_runs, its error
+    bound likewise) gives the same model at 1/R of the marginal-likelihood cost, and its equal
     hyperparameters let the posterior factorise once per output for all runs."""
     if data.runs < 2 or not data.shared_inputs:
         return None

@@ -223,6 +223,8 @@ class MultiOutputGP(torch.nn.Module):
         self._cache_key = None
         self._override: dict[str, torch.Tensor] = {}
         self._override_version = 0
+        #: every run is the same GP (:meth:`repeat_runs`): a check of one run holds for all
+        self.repeated_runs = False
         self._gpytorch_values = None
         #: False for a subset() of a model that did not share one factorisation: the subset
         #: then keeps the per-run code path (same arithmetic per run as its parent)
@@ -715,6 +717,7 @@ class MultiOutputGP(torch.nn.Module):
                 outputscale=self.outputscale.detach(),
                 noise=self.noise.detach(),
             )
+        new.repeated_runs = True
         return new
 
     def subset(self, index: torch.Tensor | Sequence[int] | slice) -> MultiOutputGP:

@@ -408,6 +408,9 @@ class MujocoUncertainty:
     :meth:`true_plant` is the plant sim.rollout steps (MonteCarloSetup.plant). The same d for
     every run: ``offset_width`` must be 0."""
 
+    #: d is the same in every run (study.experiment.gp_quality checks one run of a shared GP)
+    same_in_every_run = True
+
     def __init__(
         self,
         robot,

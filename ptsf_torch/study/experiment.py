@@ -471,7 +471,7 @@ def gp_quality(
     JSON: the caller takes it out for the figure). ``workers``: forked processes for the uniform
     check (learning.coverage.uniform_check; the same result).
     """
-    uniform = uniform_check(
+    uniform = _uniform_check(
         gp,
         bound,
         d_true,
@@ -502,6 +502,20 @@ def gp_quality(
     if keep_map:
         report["uniform_map"] = uniform["map"]
     return report
+
+
+def _uniform_check(gp: MultiOutputGP, bound: ErrorBound, d_true: Callable, input_map, **options):
+    """learning.coverage.uniform_check; for runs that are one GP (MultiOutputGP.repeat_runs, the
+    bound repeated with it) and one d (``d_true.same_in_every_run``) on run 0 alone, its result
+    standing for every run: the check points are the same in every run, so is each run's
+    check (R times the posterior and the d evaluations saved)."""
+    shared = getattr(gp, "repeated_runs", False) and getattr(d_true, "same_in_every_run", False)
+    if not (gp.runs > 1 and shared):
+        return uniform_check(gp, bound, d_true, input_map, **options)
+    one = torch.zeros(1, dtype=torch.long)
+    out = uniform_check(gp.subset(one), bound.subset(one), d_true, input_map, **options)
+    out["per_run"] = out["per_run"].expand(gp.runs)
+    return out
 
 
 def _pointwise_quality(gp, bound, d_true, input_map, test_points, generator) -> dict:

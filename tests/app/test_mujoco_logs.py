@@ -145,3 +145,35 @@ def test_the_trajectory_bound_uses_the_plants_d_along_the_inputs():
     out = _trajectory_bound(setup, ro)
     np.testing.assert_allclose(out["err"].numpy(), 5.0)  # |2 u - 1|, not |0 - 1|
     assert not bool(out["bound_ok"].any())
+
+
+def test_the_uniform_check_of_identical_runs_is_one_runs():
+    """A GP repeated over runs with a d the same in every run: the uniform check of run 0
+    stands for all runs and equals the full check (per-run ratios, coverage, worst)."""
+    from ptsf_torch.learning.bound import build_bound
+    from ptsf_torch.learning.coverage import uniform_check
+    from ptsf_torch.learning.gp import MultiOutputGP
+    from ptsf_torch.study.experiment import _uniform_check
+
+    one = _data(1, same=True)
+    gp1 = MultiOutputGP(one, lengthscale=0.5, learn_noise=False)
+    bound = build_bound("lederer", gp1, generator=torch.Generator().manual_seed(0))
+    gp = gp1.repeat_runs(3)
+    bound = bound.subset(torch.zeros(3, dtype=torch.long))
+    freq = torch.arange(1.0, 8.0, dtype=torch.float64)
+
+    class SameD:
+        same_in_every_run = True
+
+        def __call__(self, x):
+            return torch.sin(freq * x[..., :1] + x[..., 1:2])
+
+    imap = SimpleNamespace(to_state=lambda z: z)  # the check's inputs are the states here
+    options = dict(resolution=11, points=121, seed=0, keep_maps=False, workers=1)
+    full = uniform_check(gp, bound, SameD(), imap, **options)
+    fast = _uniform_check(gp, bound, SameD(), imap, **options)
+    torch.testing.assert_close(fast["per_run"], full["per_run"], rtol=1e-12, atol=0)
+    assert fast["coverage"] == full["coverage"] and fast["worst"]["value"] == pytest.approx(
+        full["worst"]["value"], rel=1e-12
+    )
+    assert fast["per_run"].shape == (3,)
