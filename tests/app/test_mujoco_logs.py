@@ -177,3 +177,13 @@ def test_the_uniform_check_of_identical_runs_is_one_runs():
         full["worst"]["value"], rel=1e-12
     )
     assert fast["per_run"].shape == (3,)
+
+
+def test_repeat_runs_needs_a_one_run_model():
+    from ptsf_torch.core.exceptions import ShapeError, ValueRangeError
+    from ptsf_torch.learning.gp import MultiOutputGP
+
+    with pytest.raises(ShapeError, match=r"^repeat_runs: expected a model of one run"):
+        MultiOutputGP(_data(3, same=True)).repeat_runs(2)
+    with pytest.raises(ValueRangeError, match=r"^runs: expected an integer >= 1"):
+        MultiOutputGP(_data(1, same=True)).repeat_runs(0)

@@ -271,3 +271,24 @@ def test_offsets_and_sampling_period_are_checked(iiwa):
         mj.with_offset(torch.ones(3, 7))
     with pytest.raises(ConfigError, match="sim.dt"):
         mj.true_plant(0.0007)
+
+
+def test_states_equal_in_every_run_are_evaluated_once(iiwa, monkeypatch):
+    """d of states ``(R, Q, 2m)`` that are the same in every run (the uniform check's points)
+    equals d of each run's states, from one mj_forward per state instead of R."""
+    from ptsf_torch.sim.mujoco_plant import MujocoUncertainty
+
+    d = MujocoUncertainty(iiwa, effects=dict(payload_mass=1.0, armature=0.01))
+    gen = torch.Generator().manual_seed(0)
+    x = 0.5 * torch.randn(1, 4, 14, generator=gen, dtype=torch.float64)
+    want = torch.cat([d(x[:, k : k + 1]) for k in range(4)], 1)  # one state at a time
+    calls = []
+    real = d.arm.qacc
+    monkeypatch.setattr(d.arm, "qacc", lambda q, dq, tau: calls.append(len(q)) or real(q, dq, tau))
+    got = d(x.expand(3, -1, -1))
+    assert got.shape == (3, 4, 7) and calls == [4]
+    torch.testing.assert_close(got, want.expand(3, -1, -1), rtol=1e-12, atol=1e-12)
+    other = x.expand(3, -1, -1).clone()
+    other[1] += 0.1  # runs that differ: every state evaluated
+    d(other)
+    assert calls[-1] == 12
