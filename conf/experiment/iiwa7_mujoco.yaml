@@ -8,6 +8,8 @@ defaults:
   - _self_
 
 experiment_name: iiwa7_mujoco
+# runs: 100 (from the base experiment): 169 s on the 2-core machine with figures; the runs share
+# one data set, so one GP is fitted and checked for all (docs/guides/mujoco.md)
 
 metrics:
   fine_substeps: 4
