@@ -18,6 +18,34 @@ def compose_cfg():
     return _compose
 
 
+@pytest.fixture(scope="session")
+def log_overrides(tmp_path_factory):
+    """``overrides(name)``: the overrides that give experiment ``name`` logs to read where it
+    learns from logs (data.source: logs; tiny ones written by ptsf_torch.collect from its own
+    MuJoCo plant, once per experiment and session), else none."""
+    from omegaconf import OmegaConf
+
+    folders: dict[str, Path] = {}
+
+    def _overrides(name: str) -> list[str]:
+        with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+            cfg = compose(config_name="collect", overrides=[f"+experiment={name}"])
+        if OmegaConf.select(cfg, "data.source") != "logs":
+            return []
+        if name not in folders:
+            pytest.importorskip("mujoco")
+            from ptsf_torch.app.collect import collect
+
+            out = tmp_path_factory.mktemp(f"logs_{name}")
+            small = ["collect.trajectories=2", "collect.duration=0.4", f"collect.output_dir={out}"]
+            with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+                collect(compose(config_name="collect", overrides=[f"+experiment={name}", *small]))
+            folders[name] = out
+        return [f"data.path={folders[name]}"]
+
+    return _overrides
+
+
 @pytest.fixture(autouse=True, scope="module")  # module scope: set up before other module fixtures
 def _single_thread():
     """Every test runs single-threaded: on the 2-core CI machine torch's intra-op threads spin

@@ -29,8 +29,8 @@ def test_config_dir_found():
 
 
 @pytest.mark.parametrize("name", _options("experiment"))
-def test_every_experiment_composes_and_builds(compose_cfg, name):
-    cfg = compose_cfg([f"+experiment={name}", "runs=2"])
+def test_every_experiment_composes_and_builds(compose_cfg, log_overrides, name):
+    cfg = compose_cfg([f"+experiment={name}", "runs=2", *log_overrides(name)])
     setup, specs = build_setup(cfg)
     assert setup.x0.shape[0] == 2 and specs
 
@@ -68,10 +68,13 @@ def test_every_uncertainty_instantiates(compose_cfg, name):
     """Every uncertainty family (with its own robot where one of that name exists: the panda's d
     is computed from the robot model) has the family contract: ``m`` outputs and
     ``with_offset``, and a member maps states (R, N, m n) to (R, N, m)."""
-    robot = [f"robot={name}"] if name in _options("robot") else []
+    own = name.removesuffix("_mujoco")  # MuJoCo's d: the plant built from that robot's URDF
+    robot = [f"robot={own}"] if own in _options("robot") else []
+    if own != name:
+        pytest.importorskip("mujoco")
     cfg = compose_cfg([f"uncertainty={name}", *robot])
     family = instantiate(cfg.uncertainty.model)
-    assert isinstance(family, SinusoidalUncertainty) or name == "panda"
+    assert isinstance(family, SinusoidalUncertainty) or own in ("panda", "iiwa7")
     member = family.with_offset(torch.zeros(3, family.m, dtype=torch.float64))
     x = torch.zeros(3, 5, 2 * family.m, dtype=torch.float64)
     assert member(x).shape == (3, 5, family.m)

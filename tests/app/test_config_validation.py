@@ -345,9 +345,9 @@ def _experiments() -> list[str]:
 
 @pytest.mark.parametrize("name", _experiments())
 def test_every_packaged_experiment_passes_the_start_checks_at_full_size(
-    compose_cfg, no_training, name
+    compose_cfg, no_training, log_overrides, name
 ):
     """The schema, finite, memory and compatibility checks refuse no packaged experiment (the
     memory estimate once refused planar3's 301^3-point uniform check, which is chunked)."""
-    setup, specs = compose.build_setup(compose_cfg([f"+experiment={name}"]))
+    setup, specs = compose.build_setup(compose_cfg([f"+experiment={name}", *log_overrides(name)]))
     assert specs and setup.x0.shape[0] >= 1
