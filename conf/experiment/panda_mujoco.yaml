@@ -11,10 +11,19 @@ defaults:
   - _self_
 
 experiment_name: panda_mujoco
+# runs: 100 (from the base experiment): 170 s on the 2-core machine with figures; the runs share
+# one data set, so one GP is fitted and checked for all (docs/guides/mujoco.md)
 
 metrics:
   fine_substeps: 4
 
 data:
+  noise_std: null             # estimated from the logs (dq noise x the filter's gain)
+  acceleration:
+    window: 11                 # 44 ms at 250 Hz: the bias of a longer window (fast wrist
+                               # motions, ZOH torque steps) exceeds its noise (docs/guides/mujoco.md)
   source: logs                 # learning/logs.py: (x, d) pairs from the collected logs
   path: logs/panda_mujoco      # collect.output_dir of the collect command
+
+uncertainty:
+  offset_width: 0.0          # one robot, one logged d (data.source=logs requires it)
