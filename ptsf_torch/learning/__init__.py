@@ -12,6 +12,7 @@ from ptsf_torch.learning.kernels import (
 from ptsf_torch.learning.log_data import training_data_from_logs
 from ptsf_torch.learning.logs import TrajectoryLog, read_logs, write_log
 from ptsf_torch.learning.online import OnlineGP, OnlineGPModel
+from ptsf_torch.learning.sparse import SparseGP  # registers gp_model 'sgpr' for loading
 
 __all__ = [
     "ErrorBound",
@@ -28,6 +29,7 @@ __all__ = [
     "make_gpytorch_kernel",
     "OnlineGP",
     "OnlineGPModel",
+    "SparseGP",
     "TrajectoryLog",
     "read_logs",
     "write_log",

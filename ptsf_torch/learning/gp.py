@@ -34,11 +34,11 @@ from pathlib import Path
 import gpytorch
 import torch
 
+import ptsf_torch.learning.kronecker_mll as kronecker_mll
 from ptsf_torch.core.checks import check_finite, check_positive
 from ptsf_torch.core.exceptions import ConfigError, ShapeError, ValueRangeError, expected
 from ptsf_torch.core.progress import progress as progress_bar
 from ptsf_torch.core.settings import GP_JITTER, GP_MAX_CHOLESKY_SIZE, GP_NOISE_LOWER_BOUND
-from ptsf_torch.learning import kronecker_mll
 from ptsf_torch.learning.data import TrainingData
 from ptsf_torch.learning.kernels import (
     check_kernel,
@@ -1100,11 +1100,12 @@ class MultiOutputGP(torch.nn.Module):
 
     @classmethod
     def _saved_model_class(cls, state: dict, path: str | Path, what: str) -> type[MultiOutputGP]:
-        """The class of the saved ``gp_model`` (learning.sparse.GP_MODELS; a state written
+        """The class of the saved ``gp_model`` (the class whose ``gp_model`` it is: this class
+        or a subclass, e.g. learning.sparse.SparseGP, imported with the package; a state written
         before the key existed is an exact GP), refused unless it is ``cls`` or a subclass."""
         from ptsf_torch.core.integrity import artifact_error
-        from ptsf_torch.learning.sparse import GP_MODELS
 
+        GP_MODELS = _gp_model_classes()
         kind = state.get("gp_model", "exact")
         model_cls = GP_MODELS.get(kind) if isinstance(kind, str) else None
         if model_cls is None or not issubclass(model_cls, cls):
@@ -1153,3 +1154,15 @@ class MultiOutputGP(torch.nn.Module):
 
     def check_inputs(self, x: torch.Tensor) -> None:
         check_finite("x", x)
+
+
+def _gp_model_classes() -> dict[str, type[MultiOutputGP]]:
+    """``gp_model`` name -> class over MultiOutputGP and its subclasses, a class before its own
+    subclasses (a subclass that keeps its parent's name does not replace the parent)."""
+    out: dict[str, type[MultiOutputGP]] = {}
+    todo: list[type[MultiOutputGP]] = [MultiOutputGP]
+    while todo:
+        cls = todo.pop(0)
+        out.setdefault(cls.gp_model, cls)
+        todo.extend(cls.__subclasses__())
+    return out

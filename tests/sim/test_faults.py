@@ -168,6 +168,19 @@ def _singular_mass_matrix(monkeypatch, robot, clock, run=2):
         return out
 
     monkeypatch.setattr(robot, "dynamics", dynamics)
+    # the same for the controllers' f and g: the closed form (robots.two_link_terms) does not
+    # call dynamics_terms either; the faulted run's row comes from the Cholesky form, which does
+    closed_fg, generic_fg = robot.f_and_g, functools.partial(Manipulator.f_and_g, robot)
+
+    def f_and_g(x):
+        f, g = closed_fg(x)
+        if clock["t"] >= T_FAULT - 1e-12 and x.shape[0] == 3:
+            bad_f, bad_g = generic_fg(x)
+            f, g = f.clone(), g.clone()
+            f[run], g[run] = bad_f[run], bad_g[run]
+        return f, g
+
+    monkeypatch.setattr(robot, "f_and_g", f_and_g)
 
 
 def test_singular_g_in_filter_isolated(study, clock, monkeypatch):
