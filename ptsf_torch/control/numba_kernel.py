@@ -207,18 +207,7 @@ def _hard(G, h, u0, index, usedf, pad, feas_tol, mult_tol, singular_tol, u_out):
     best_score = math.inf
     b0 = b1 = 0.0
     for c in range(index.shape[0]):
-        i0, i1 = index[c, 0], index[c, 1]
-        w0, w1 = usedf[c, 0], usedf[c, 1]
-        ga0, ga1 = G[i0, 0] * w0, G[i0, 1] * w0
-        gb0, gb1 = G[i1, 0] * w1, G[i1, 1] * w1
-        k00 = ga0 * ga0 + ga1 * ga1 + pad[c, 0, 0]
-        k01 = ga0 * gb0 + ga1 * gb1 + pad[c, 0, 1]
-        k11 = gb0 * gb0 + gb1 * gb1 + pad[c, 1, 1]
-        d0 = (h[i0] - (G[i0, 0] * u0[0] + G[i0, 1] * u0[1])) * w0
-        d1 = (h[i1] - (G[i1, 0] * u0[0] + G[i1, 1] * u0[1])) * w1
-        l0, l1, valid = _solve2(k00, k01, k11, d0, d1, singular_tol)
-        v0 = u0[0] + l0 * ga0 + l1 * gb0
-        v1 = u0[1] + l0 * ga1 + l1 * gb1
+        v0, v1, l0, l1, valid = _hard_candidate(G, h, u0, index, usedf, pad, singular_tol, c)
         primal = -math.inf
         for i in range(rows):
             resid = (v0 * G[i, 0] + v1 * G[i, 1]) - h[i]
@@ -231,14 +220,15 @@ def _hard(G, h, u0, index, usedf, pad, feas_tol, mult_tol, singular_tol, u_out):
         if score < best_score:
             best_score, b0, b1 = score, v0, v1
     if best_score == math.inf:  # every candidate rejected: torch's argmin picks the first
-        b0, b1 = _hard_candidate(G, h, u0, index, usedf, pad, singular_tol, 0)
+        b0, b1, _, _, _ = _hard_candidate(G, h, u0, index, usedf, pad, singular_tol, 0)
     u_out[0], u_out[1] = b0, b1
     return best_score <= 1.0
 
 
 @njit(cache=True, error_model="numpy")
 def _hard_candidate(G, h, u0, index, usedf, pad, singular_tol, c):
-    """u of hard candidate c (for the all-rejected case)."""
+    """Hard candidate c (the active pair index[c]): its u (v0, v1), multipliers (l0, l1) and
+    whether its 2 x 2 system was solvable."""
     i0, i1 = index[c, 0], index[c, 1]
     w0, w1 = usedf[c, 0], usedf[c, 1]
     ga0, ga1 = G[i0, 0] * w0, G[i0, 1] * w0
@@ -248,8 +238,8 @@ def _hard_candidate(G, h, u0, index, usedf, pad, singular_tol, c):
     k11 = gb0 * gb0 + gb1 * gb1 + pad[c, 1, 1]
     d0 = (h[i0] - (G[i0, 0] * u0[0] + G[i0, 1] * u0[1])) * w0
     d1 = (h[i1] - (G[i1, 0] * u0[0] + G[i1, 1] * u0[1])) * w1
-    l0, l1, _ = _solve2(k00, k01, k11, d0, d1, singular_tol)
-    return u0[0] + l0 * ga0 + l1 * gb0, u0[1] + l0 * ga1 + l1 * gb1
+    l0, l1, valid = _solve2(k00, k01, k11, d0, d1, singular_tol)
+    return u0[0] + l0 * ga0 + l1 * gb0, u0[1] + l0 * ga1 + l1 * gb1, l0, l1, valid
 
 
 @njit(cache=True, error_model="numpy")

@@ -1792,6 +1792,14 @@ def _between_samples_lines(ctrls: dict, kinds: list[str] | None = None) -> list[
     return lines
 
 
+def _quantile_line(where: str, q: dict) -> str:
+    """One console line of the ratio quantiles ``q`` (median, q90, q99: one value per output)."""
+    per_output = zip(q["median"], q["q90"], q["q99"], strict=True)
+    return f"GP |d - mu|/eta {where}, median / 90% / 99% per output: " + "; ".join(
+        f"{a:.2g} / {b:.2g} / {c:.2g}" for a, b, c in per_output
+    )
+
+
 def _gp_lines(g: dict) -> list[str]:
     req = g["required_coverage"]
     worst = g["worst_ratio"]
@@ -1841,12 +1849,7 @@ def _gp_lines(g: dict) -> list[str]:
         )
     q = check.get("ratio_quantiles_box")
     if q is not None:
-        lines.append(
-            "GP |d - mu|/eta on the box grid, median / 90% / 99% per output: "
-            + "; ".join(
-                f"{a:.2g} / {b:.2g} / {c:.2g}" for a, b, c in zip(q["median"], q["q90"], q["q99"])
-            )
-        )
+        lines.append(_quantile_line("on the box grid", q))
     if "trajectory_uniform_coverage" in g:
         tw = g["trajectory_worst_ratio"]
         headline = " (the headline check above 3 input dimensions)" if spot is not None else ""
@@ -1857,13 +1860,7 @@ def _gp_lines(g: dict) -> list[str]:
         )
         tq = g.get("trajectory_ratio_quantiles")
         if tq is not None:
-            lines.append(
-                "GP |d - mu|/eta along the visited states, median / 90% / 99% per output: "
-                + "; ".join(
-                    f"{a:.2g} / {b:.2g} / {c:.2g}"
-                    for a, b, c in zip(tq["median"], tq["q90"], tq["q99"])
-                )
-            )
+            lines.append(_quantile_line("along the visited states", tq))
     health = g.get("health")
     if health is not None:
         failed = health["failed"]
